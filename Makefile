@@ -1,0 +1,39 @@
+# VLP Hub. `make demo` and `make test` set everything up on a fresh machine.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: install demo serve test lint clean bench
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install -e '.[test]'
+	rm -f $(VENV)/.installed-*
+	touch $(STAMP)
+
+install: $(STAMP)
+
+## demo: migrate the embedded SQLite database, start the server with a simulated fleet
+demo: install
+	$(VENV)/bin/vlp db upgrade
+	$(VENV)/bin/vlp demo
+
+serve: install
+	$(VENV)/bin/vlp serve
+
+## test: install what tests need and run them
+test: install
+	$(VENV)/bin/pytest -q
+
+lint: install
+	$(VENV)/bin/ruff check app tests bench migrations
+	$(VENV)/bin/mypy app/positioning
+
+bench: install
+	$(PY) bench/positioning.py
+	$(PY) bench/server.py
+
+clean:
+	rm -rf $(VENV) var/*.db .pytest_cache .ruff_cache .mypy_cache

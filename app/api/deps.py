@@ -1,0 +1,112 @@
+"""Dependencies as typed aliases: state, DB session, and who is calling."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, WebSocket, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from app.services.auth import Principal
+from app.state import AppState
+
+bearer = HTTPBearer(auto_error=False, description="Admin, agent or viewer token")
+
+
+def get_state(request: Request) -> AppState:
+    return request.app.state.vlp  # type: ignore[no-any-return]
+
+
+StateDep = Annotated[AppState, Depends(get_state)]
+
+
+def get_session(state: StateDep) -> Iterator[Session]:
+    with state.session_factory() as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def _unauthorized(message: str) -> HTTPException:
+    return HTTPException(
+        status.HTTP_401_UNAUTHORIZED, message, headers={"WWW-Authenticate": "Bearer"}
+    )
+
+
+def resolve_token(state: AppState, token: str) -> Principal | None:
+    hit, principal = state.verifier.cached(token)
+    if hit:
+        return principal
+    with state.session_factory() as session:
+        return state.verifier.lookup(session, token)
+
+
+def optional_principal(
+    state: StateDep,
+    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> Principal | None:
+    if creds is None:
+        return None
+    principal = resolve_token(state, creds.credentials)
+    if principal is None:
+        raise _unauthorized("invalid or revoked token")
+    return principal
+
+
+OptionalPrincipalDep = Annotated[Principal | None, Depends(optional_principal)]
+
+
+def current_principal(principal: OptionalPrincipalDep) -> Principal:
+    if principal is None:
+        raise _unauthorized("missing bearer token (Authorization: Bearer <token>)")
+    return principal
+
+
+PrincipalDep = Annotated[Principal, Depends(current_principal)]
+
+
+def require_admin(principal: PrincipalDep) -> Principal:
+    if principal.role != "admin":
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "admin token required")
+    return principal
+
+
+AdminDep = Annotated[Principal, Depends(require_admin)]
+
+
+def require_reader(state: StateDep, principal: OptionalPrincipalDep) -> Principal | None:
+    """Any valid token; no token at all only when the dashboard is public."""
+    if principal is None and not state.settings.public_dashboard:
+        raise _unauthorized("missing bearer token (Authorization: Bearer <token>)")
+    return principal
+
+
+ReaderDep = Annotated[Principal | None, Depends(require_reader)]
+
+
+def require_own_agent(agent_id: int, principal: PrincipalDep) -> Principal:
+    if principal.role != "agent":
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "an agent token is required")
+    if principal.agent_id != agent_id:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this token belongs to another agent")
+    return principal
+
+
+OwnAgentDep = Annotated[Principal, Depends(require_own_agent)]
+
+
+async def websocket_viewer(websocket: WebSocket) -> Principal | None | bool:
+    """Principal for the positions stream; ``False`` when the connection must be refused."""
+    state: AppState = websocket.app.state.vlp
+    token = websocket.query_params.get("token")
+    if not token:
+        return None if state.settings.public_dashboard else False
+    from anyio import to_thread
+
+    principal = await to_thread.run_sync(resolve_token, state, token)
+    if principal is None or principal.role not in ("admin", "viewer"):
+        return False
+    return principal

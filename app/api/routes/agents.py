@@ -1,0 +1,100 @@
+"""Agent, token and observation routes."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response, status
+
+from app.api.deps import AdminDep, OwnAgentDep, ReaderDep, SessionDep, StateDep
+from app.db.models import Agent
+from app.flows import process_observation
+from app.schemas.agent import (
+    AgentCreate,
+    AgentCreated,
+    AgentRead,
+    AgentUpdate,
+    LastPose,
+    TokenCreate,
+    TokenCreated,
+)
+from app.schemas.observation import ObservationIn, ObservationOut
+from app.services import agents as service
+from app.state import AppState
+
+router = APIRouter(prefix="/api/v1", tags=["agents"])
+
+
+def _read(agent: Agent, state: AppState) -> AgentRead:
+    out = AgentRead.model_validate(agent)
+    latest = state.latest.get(agent.id)
+    if latest is not None:
+        out.last_pose = LastPose(**{k: latest[k] for k in LastPose.model_fields})
+    return out
+
+
+@router.post(
+    "/agents",
+    response_model=AgentCreated,
+    status_code=status.HTTP_201_CREATED,
+    summary="Register an agent; its token is returned only this once",
+)
+def create_agent(
+    data: AgentCreate, session: SessionDep, state: StateDep, _: AdminDep
+) -> AgentCreated:
+    agent, token = service.create_agent(session, data)
+    return AgentCreated(id=agent.id, token=token, agent=_read(agent, state))
+
+
+@router.get("/agents", response_model=list[AgentRead], summary="List agents")
+def list_agents(session: SessionDep, state: StateDep, _: ReaderDep) -> list[AgentRead]:
+    return [_read(a, state) for a in service.list_agents(session)]
+
+
+@router.get("/agents/{agent_id}", response_model=AgentRead, summary="Get one agent")
+def get_agent(agent_id: int, session: SessionDep, state: StateDep, _: ReaderDep) -> AgentRead:
+    return _read(service.get_agent(session, agent_id), state)
+
+
+@router.patch("/agents/{agent_id}", response_model=AgentRead, summary="Change an agent")
+def update_agent(
+    agent_id: int, data: AgentUpdate, session: SessionDep, state: StateDep, _: AdminDep
+) -> AgentRead:
+    agent = service.update_agent(session, agent_id, data)
+    state.registry.invalidate_agent(agent_id)
+    return _read(agent, state)
+
+
+@router.delete(
+    "/agents/{agent_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    summary="Delete an agent, its tokens and its pose history",
+)
+def delete_agent(agent_id: int, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
+    service.delete_agent(session, agent_id)
+    state.registry.invalidate_agent(agent_id)
+    state.verifier.invalidate()
+    state.latest.pop(agent_id, None)
+    state.hub.publish_soon("agent_removed", {"agent_id": agent_id})
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post(
+    "/tokens",
+    response_model=TokenCreated,
+    status_code=status.HTTP_201_CREATED,
+    summary="Create a viewer token (shown only this once)",
+)
+def create_token(data: TokenCreate, session: SessionDep, _: AdminDep) -> TokenCreated:
+    row, secret = service.create_viewer_token(session)
+    return TokenCreated(id=row.id, token=secret, role=row.role)
+
+
+@router.post(
+    "/agents/{agent_id}/observations",
+    response_model=ObservationOut,
+    summary="Post decoded lamps; the server solves, streams and stores the pose",
+    responses={422: {"description": "Invalid input or no pose could be solved"}},
+)
+async def post_observation(
+    agent_id: int, obs: ObservationIn, state: StateDep, _: OwnAgentDep
+) -> ObservationOut:
+    return await process_observation(state, agent_id, obs)

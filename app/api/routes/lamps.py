@@ -1,0 +1,157 @@
+"""Lamp registry routes (reads: any role or public dashboard; writes: admin)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Request, Response, status
+from starlette.concurrency import run_in_threadpool
+
+from app.api.deps import AdminDep, ReaderDep, SessionDep, StateDep
+from app.schemas.lamp import FloorRead, ImportResult, LampCreate, LampRead, LampUpdate
+from app.services import lamps as service
+from app.services.errors import Invalid, TooLarge, UnsupportedMedia
+
+router = APIRouter(prefix="/api/v1", tags=["lamps"])
+MAX_IMPORT_BYTES = 20 * 1024 * 1024
+
+
+@router.get("/lamps", response_model=list[LampRead], summary="List lamps")
+def list_lamps(
+    session: SessionDep, _: ReaderDep, floor: Annotated[str | None, Query(max_length=64)] = None
+) -> list[LampRead]:
+    return [LampRead.model_validate(lp) for lp in service.list_lamps(session, floor)]
+
+
+@router.post(
+    "/lamps", response_model=LampRead, status_code=status.HTTP_201_CREATED, summary="Add a lamp"
+)
+def create_lamp(data: LampCreate, session: SessionDep, state: StateDep, _: AdminDep) -> LampRead:
+    lamp = service.create_lamp(session, data)
+    _changed(state)
+    return LampRead.model_validate(lamp)
+
+
+@router.get("/lamps/export", summary="Export the registry as CSV or JSON")
+def export_lamps(
+    session: SessionDep, _: ReaderDep, format: Literal["csv", "json"] = "csv"
+) -> Response:
+    lamps = service.list_lamps(session)
+    if format == "json":
+        return Response(
+            service.export_json(lamps),
+            media_type="application/json",
+            headers={"Content-Disposition": 'attachment; filename="lamps.json"'},
+        )
+    return Response(
+        service.export_csv(lamps),
+        media_type="text/csv",
+        headers={"Content-Disposition": 'attachment; filename="lamps.csv"'},
+    )
+
+
+@router.post(
+    "/lamps/import",
+    response_model=ImportResult,
+    summary="Import lamps (all or nothing)",
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "text/csv": {"schema": {"type": "string"}},
+                "application/json": {"schema": {"type": "array", "items": {"type": "object"}}},
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "properties": {"file": {"type": "string", "format": "binary"}},
+                    }
+                },
+            },
+            "required": True,
+        }
+    },
+)
+async def import_lamps(
+    request: Request, state: StateDep, _: AdminDep, replace: bool = False
+) -> ImportResult:
+    text, kind = await _read_import_body(request)
+    rows = service.parse_json(text) if kind == "json" else service.parse_csv(text)
+
+    def run() -> ImportResult:
+        with state.session_factory() as session:
+            return service.import_lamps(session, rows, replace=replace)
+
+    result = await run_in_threadpool(run)
+    _changed(state)
+    return result
+
+
+async def _read_import_body(request: Request) -> tuple[str, str]:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "multipart/form-data":
+        form = await request.form(max_files=1)
+        upload = form.get("file")
+        if upload is None or isinstance(upload, str):
+            raise Invalid("multipart import needs a file field named 'file'")
+        raw = await upload.read(MAX_IMPORT_BYTES + 1)
+        name = (upload.filename or "").lower()
+        kind = (
+            "json" if name.endswith(".json") or upload.content_type == "application/json" else "csv"
+        )
+    else:
+        if ctype not in ("text/csv", "application/json", "text/plain", ""):
+            raise UnsupportedMedia(
+                f"unsupported content type {ctype!r}: send text/csv, "
+                "application/json or multipart/form-data"
+            )
+        raw = b""
+        async for chunk in request.stream():
+            raw += chunk
+            if len(raw) > MAX_IMPORT_BYTES:
+                break
+        kind = "json" if ctype.endswith("json") else "csv"
+    if len(raw) > MAX_IMPORT_BYTES:
+        raise TooLarge(f"import larger than {MAX_IMPORT_BYTES // (1024 * 1024)} MiB")
+    try:
+        return raw.decode("utf-8"), kind
+    except UnicodeDecodeError as exc:
+        raise Invalid("import must be UTF-8 text") from exc
+
+
+@router.get("/lamps/{uid}", response_model=LampRead, summary="Get one lamp")
+def get_lamp(uid: str, session: SessionDep, _: ReaderDep) -> LampRead:
+    return LampRead.model_validate(service.get_lamp(session, uid))
+
+
+@router.put("/lamps/{uid}", response_model=LampRead, summary="Replace a lamp")
+def replace_lamp(
+    uid: str, data: LampCreate, session: SessionDep, state: StateDep, _: AdminDep
+) -> LampRead:
+    lamp = service.replace_lamp(session, uid, data)
+    _changed(state)
+    return LampRead.model_validate(lamp)
+
+
+@router.patch("/lamps/{uid}", response_model=LampRead, summary="Change some fields of a lamp")
+def update_lamp(
+    uid: str, data: LampUpdate, session: SessionDep, state: StateDep, _: AdminDep
+) -> LampRead:
+    lamp = service.update_lamp(session, uid, data)
+    _changed(state)
+    return LampRead.model_validate(lamp)
+
+
+@router.delete("/lamps/{uid}", status_code=status.HTTP_204_NO_CONTENT, summary="Delete a lamp")
+def delete_lamp(uid: str, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
+    service.delete_lamp(session, uid)
+    _changed(state)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get("/floors", response_model=list[FloorRead], summary="Floors with lamp counts and bounds")
+def list_floors(session: SessionDep, _: ReaderDep) -> list[FloorRead]:
+    return [FloorRead(**f) for f in service.list_floors(session)]
+
+
+def _changed(state: StateDep) -> None:
+    state.registry.invalidate_lamps()
+    state.hub.publish_soon("lamps_changed")

@@ -1,0 +1,66 @@
+"""Live positions stream over WebSocket."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
+
+from app.api.deps import websocket_viewer
+from app.state import AppState
+
+router = APIRouter(tags=["stream"])
+
+
+@router.websocket("/ws/v1/positions")
+async def positions(websocket: WebSocket) -> None:
+    """Snapshot, then every pose and registry change; heartbeats keep idle links alive."""
+    principal = await websocket_viewer(websocket)
+    if principal is False:
+        await websocket.close(
+            code=status.WS_1008_POLICY_VIOLATION, reason="viewer or admin token required"
+        )
+        return
+    state: AppState = websocket.app.state.vlp
+    await websocket.accept()
+    sub, snapshot = state.hub.subscribe(lambda: list(state.latest.values()))
+    receiver = asyncio.create_task(_drain_client(websocket))
+    try:
+        await websocket.send_text(snapshot)
+        while True:
+            getter = asyncio.ensure_future(sub.queue.get())
+            done, _ = await asyncio.wait(
+                {getter, receiver},
+                timeout=state.settings.ws_heartbeat_s,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
+            if receiver in done:
+                getter.cancel()
+                return
+            if getter in done:
+                text = getter.result()
+            else:
+                getter.cancel()
+                text = state.hub.heartbeat()
+            if sub.overflowed.is_set():
+                await websocket.close(
+                    code=status.WS_1013_TRY_AGAIN_LATER,
+                    reason="client too slow; reconnect for a fresh snapshot",
+                )
+                return
+            await websocket.send_text(text)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        state.hub.unsubscribe(sub)
+        receiver.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await receiver
+
+
+async def _drain_client(websocket: WebSocket) -> None:
+    """Read (and ignore) what the client sends, so a disconnect is noticed promptly."""
+    with contextlib.suppress(WebSocketDisconnect, RuntimeError):
+        while True:
+            await websocket.receive_text()

@@ -1,0 +1,212 @@
+"""The ``vlp`` command line: serve, demo, database and registry tools."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import httpx
+import typer
+
+from app.core.config import get_settings
+
+cli = typer.Typer(
+    help="VLP Hub: indoor positioning from LED lamps.", no_args_is_help=True, add_completion=False
+)
+db_cli = typer.Typer(help="Database migrations (Alembic).", no_args_is_help=True)
+lamps_cli = typer.Typer(
+    help="Lamp registry import and export (direct database access).", no_args_is_help=True
+)
+cli.add_typer(db_cli, name="db")
+cli.add_typer(lamps_cli, name="lamps")
+
+
+def _logging() -> None:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+
+
+@cli.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="Bind address (default VLP_HOST)")] = None,
+    port: Annotated[int | None, typer.Option(help="Port (default VLP_PORT)")] = None,
+    migrate: Annotated[bool, typer.Option(help="Run `alembic upgrade head` first")] = True,
+) -> None:
+    """Migrate the database to the latest revision, then serve the API and dashboard."""
+    import uvicorn
+
+    from app.db.migrate import upgrade
+    from app.main import create_app
+
+    settings = get_settings()
+    if migrate:
+        upgrade(settings.sqlalchemy_url)
+    uvicorn.run(
+        create_app(settings),
+        host=host or settings.host,
+        port=port or settings.port,
+        log_level="warning",
+        ws_ping_interval=20,
+        ws_ping_timeout=20,
+    )
+
+
+@db_cli.command("upgrade")
+def db_upgrade(revision: str = "head") -> None:
+    """Upgrade the database (default: to the latest revision)."""
+    from app.db.migrate import upgrade
+
+    upgrade(get_settings().sqlalchemy_url, revision)
+    typer.echo(f"database at {revision}")
+
+
+@db_cli.command("downgrade")
+def db_downgrade(
+    revision: Annotated[str, typer.Argument(help="Target, e.g. -1 or base")] = "-1",
+) -> None:
+    """Downgrade the database (default: one revision)."""
+    from app.db.migrate import downgrade
+
+    downgrade(get_settings().sqlalchemy_url, revision)
+    typer.echo(f"database downgraded to {revision}")
+
+
+@db_cli.command("current")
+def db_current() -> None:
+    """Print the database's current revision."""
+    from app.db.migrate import current
+
+    current(get_settings().sqlalchemy_url)
+
+
+def _session():  # type: ignore[no-untyped-def]
+    from app.db.migrate import upgrade
+    from app.db.session import make_engine, make_session_factory
+
+    url = get_settings().sqlalchemy_url
+    upgrade(url)
+    return make_session_factory(make_engine(url))()
+
+
+@lamps_cli.command("import")
+def lamps_import(
+    file: Annotated[Path, typer.Argument(exists=True, dir_okay=False, readable=True)],
+    replace: Annotated[bool, typer.Option(help="Delete lamps that are not in the file")] = False,
+) -> None:
+    """Import lamps from CSV or JSON (by extension): all rows or none."""
+    from app.services import lamps as service
+    from app.services.errors import ServiceError
+
+    text = file.read_text(encoding="utf-8")
+    try:
+        rows = (
+            service.parse_json(text) if file.suffix.lower() == ".json" else service.parse_csv(text)
+        )
+        with _session() as session:
+            result = service.import_lamps(session, rows, replace=replace)
+    except ServiceError as exc:
+        typer.echo(f"error: {exc.message}", err=True)
+        for err in exc.extra.get("errors", []):
+            typer.echo(f"  row {err['row']} ({err['uid']}): {err['error']}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(result.model_dump_json())
+
+
+@lamps_cli.command("export")
+def lamps_export(
+    format: Annotated[str, typer.Option("--format", help="csv or json")] = "csv",
+    output: Annotated[
+        Path | None, typer.Option("-o", "--output", help="File (default stdout)")
+    ] = None,
+) -> None:
+    """Export the lamp registry as CSV or JSON."""
+    from app.services import lamps as service
+
+    if format not in ("csv", "json"):
+        raise typer.BadParameter("format must be csv or json")
+    with _session() as session:
+        lamps = service.list_lamps(session)
+        text = service.export_json(lamps) if format == "json" else service.export_csv(lamps)
+    if output is None:
+        sys.stdout.write(text)
+    else:
+        output.write_text(text, encoding="utf-8")
+
+
+@cli.command()
+def demo(
+    host: Annotated[str, typer.Option(help="Bind address")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port")] = 8000,
+    robots: Annotated[int, typer.Option(help="Robots in the fleet")] = 4,
+    people: Annotated[int, typer.Option(help="Walking people with phones")] = 3,
+    duration: Annotated[float | None, typer.Option(help="Stop after N seconds")] = None,
+) -> None:
+    """Start the server with a public dashboard and a simulated fleet posting at 10 Hz."""
+    _logging()
+    settings = get_settings()
+    env = os.environ | {"VLP_PUBLIC_DASHBOARD": "true"}
+    server = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--host", host, "--port", str(port)], env=env
+    )
+    base = f"http://{host}:{port}"
+    try:
+        _wait_healthy(base, server)
+        typer.echo(
+            f"\n  VLP Hub demo running. Dashboard: {base}/   (admin page: {base}/admin.html, "
+            f"admin token: {settings.admin_token if settings.env == 'development' else '***'})\n"
+            "  Press Ctrl-C to stop.\n"
+        )
+        from app.sim.fleet import run_fleet
+
+        stop = asyncio.Event()
+
+        async def main() -> None:
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, stop.set)
+            await run_fleet(
+                base,
+                settings.admin_token,
+                robots=robots,
+                people=people,
+                duration_s=duration,
+                stop_event=stop,
+            )
+
+        asyncio.run(main())
+    finally:
+        server.terminate()
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
+def _wait_healthy(base: str, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise typer.Exit(f"server exited with code {server.returncode}")  # type: ignore[arg-type]
+        try:
+            if httpx.get(f"{base}/healthz", timeout=1.0).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise typer.Exit("server did not become healthy in time")  # type: ignore[arg-type]
+
+
+def main() -> None:
+    cli()
+
+
+if __name__ == "__main__":
+    main()

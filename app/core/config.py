@@ -1,0 +1,65 @@
+"""The one settings object (pydantic-settings, environment prefix ``VLP_``)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEV_ADMIN_TOKEN = "dev-admin-token"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def default_database_url() -> str:
+    return f"sqlite:///{REPO_ROOT / 'var' / 'vlp.db'}"
+
+
+class Settings(BaseSettings):
+    """Typed configuration; every field reads ``VLP_<NAME>`` from the environment."""
+
+    model_config = SettingsConfigDict(env_prefix="VLP_", env_file=".env", extra="ignore")
+
+    env: Literal["development", "production"] = "development"
+    database_url: str = Field(default_factory=default_database_url)
+    admin_token: str = DEV_ADMIN_TOKEN
+    public_dashboard: bool = False
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+    web_dir: Path = REPO_ROOT / "web"
+    # Live stream: per-client queue bound and heartbeat period (seconds).
+    ws_queue_size: int = Field(default=1000, ge=10)
+    ws_heartbeat_s: float = Field(default=10.0, gt=0, le=15.0)
+    # Pose history is written in batches by a background writer.
+    history_flush_s: float = Field(default=0.5, gt=0)
+    # Pixel noise assumed by the solvers when estimating accuracy.
+    pixel_sigma: float = Field(default=1.0, gt=0)
+    # Default camera height (m) per agent kind for single-lamp fixes when the agent has none.
+    phone_height_m: float = 1.3
+    token_cache_s: float = Field(default=5.0, ge=0)
+
+    @model_validator(mode="after")
+    def _refuse_default_secrets(self) -> Settings:
+        if self.env != "development" and (
+            self.admin_token == DEV_ADMIN_TOKEN or len(self.admin_token) < 24
+        ):
+            raise ValueError(
+                "VLP_ADMIN_TOKEN must be set to a secret of at least 24 characters outside "
+                "development (VLP_ENV=production)"
+            )
+        return self
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        """Database URL with a driver: plain ``postgresql://`` means psycopg 3."""
+        url = self.database_url
+        if url.startswith("postgresql://") or url.startswith("postgres://"):
+            url = "postgresql+psycopg://" + url.split("://", 1)[1]
+        return url
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,54 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app import __version__
+from app.api.routes import agents, lamps, misc, stream
+from app.core.config import Settings, get_settings
+from app.services.errors import ServiceError
+from app.state import AppState
+
+log = logging.getLogger(__name__)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        state = AppState.create(settings)
+        state.hub.bind_loop(asyncio.get_running_loop())
+        state.load_latest_poses()
+        state.history.start()
+        app.state.vlp = state
+        try:
+            yield
+        finally:
+            await state.history.stop()
+            state.engine.dispose()
+
+    app = FastAPI(
+        title="VLP Hub",
+        version=__version__,
+        summary="Indoor positioning from LED lamps: registry, poses, live map",
+        lifespan=lifespan,
+    )
+
+    @app.exception_handler(ServiceError)
+    async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
+
+    for module in (misc, lamps, agents, stream):
+        app.include_router(module.router)
+    if settings.web_dir.is_dir():
+        app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
+    return app

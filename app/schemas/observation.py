@@ -1,0 +1,64 @@
+"""Observation (decoded lamps) input and pose output. Pixels (u, v); metres; degrees."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+from app.schemas.agent import PoseOut
+from app.schemas.common import INPUT, Finite, Timestamp
+
+
+class LampSighting(BaseModel):
+    model_config = INPUT
+
+    uid: str = Field(min_length=1, max_length=32)
+    u: Finite = Field(ge=-1e5, le=1e5)
+    v: Finite = Field(ge=-1e5, le=1e5)
+
+
+class Odometry(BaseModel):
+    model_config = INPUT
+
+    v: Finite | None = Field(default=None, description="Linear velocity, m/s")
+    omega: Finite | None = Field(default=None, description="Angular velocity, rad/s")
+    dx: Finite | None = None
+    dy: Finite | None = None
+    dyaw_deg: Finite | None = None
+    cov: list[Finite] | None = Field(default=None, max_length=9)
+
+
+class ClaimedPose(BaseModel):
+    model_config = INPUT
+
+    x: Finite
+    y: Finite
+    z: Finite | None = None
+    yaw_deg: Finite | None = None
+
+
+class ObservationIn(BaseModel):
+    model_config = INPUT
+
+    ts: Timestamp
+    lamps: list[LampSighting] = Field(max_length=256)
+    gravity_cam: list[Finite] | None = Field(default=None, min_length=3, max_length=3)
+    heading_deg: Finite | None = Field(default=None, ge=-720, le=720)
+    odometry: Odometry | None = None
+    pose: ClaimedPose | None = None
+
+
+class Validation(BaseModel):
+    consistent: bool
+    error_m: float
+    reason: str
+
+
+class ObservationOut(BaseModel):
+    pose: PoseOut
+    accuracy_m: float
+    method: str
+    lamps_used: int
+    residual_px: float
+    unknown_uids: list[str]
+    seq: int
+    validation: Validation | None = None

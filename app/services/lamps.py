@@ -1,0 +1,319 @@
+"""Lamp registry: create, update, delete, import and export, each in one transaction."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import ValidationError
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.db.models import Floor, Lamp, Site
+from app.schemas.lamp import ImportResult, LampCreate, LampUpdate
+from app.services.errors import Conflict, Invalid, NotFound
+
+CSV_COLUMNS = ["uid", "x", "y", "z", "diameter_m", "unit_us", "frequency_hz", "floor"]
+REQUIRED_CSV_COLUMNS = CSV_COLUMNS[:4]
+# Two lamps closer than this (3-D, same floor) are "at the same place".
+MIN_LAMP_SPACING_M = 0.05
+MAX_IMPORT_ROWS = 100_000
+DEFAULT_SITE = "default"
+
+
+def list_lamps(session: Session, floor: str | None = None) -> list[Lamp]:
+    stmt = select(Lamp).order_by(Lamp.floor, Lamp.uid)
+    if floor is not None:
+        stmt = stmt.where(Lamp.floor == floor)
+    return list(session.scalars(stmt))
+
+
+def get_lamp(session: Session, uid: str) -> Lamp:
+    lamp = session.scalar(select(Lamp).where(Lamp.uid == uid))
+    if lamp is None:
+        raise NotFound(f"lamp {uid!r} not found")
+    return lamp
+
+
+def ensure_floor(session: Session, name: str) -> None:
+    """Create the floor (in the default site) the first time it is referenced."""
+    if session.scalar(select(Floor.id).where(Floor.name == name)) is not None:
+        return
+    site = session.scalar(select(Site).where(Site.name == DEFAULT_SITE))
+    if site is None:
+        site = Site(name=DEFAULT_SITE)
+        session.add(site)
+        session.flush()
+    session.add(Floor(name=name, site_id=site.id))
+    session.flush()
+
+
+def _too_close(a: Any, b: Any) -> float | None:
+    if a.floor != b.floor:
+        return None
+    d = math.dist((a.x, a.y, a.z), (b.x, b.y, b.z))
+    return d if d < MIN_LAMP_SPACING_M else None
+
+
+def _check_place_free(session: Session, candidate: Any, ignore_uid: str) -> None:
+    others = session.scalars(
+        select(Lamp).where(Lamp.floor == candidate.floor, Lamp.uid != ignore_uid)
+    )
+    for other in others:
+        d = _too_close(candidate, other)
+        if d is not None:
+            raise Conflict(
+                f"lamp {other.uid!r} is already at ({other.x:g}, {other.y:g}, {other.z:g}) on "
+                f"floor {other.floor!r}, {d * 100:.1f} cm away "
+                f"(minimum {MIN_LAMP_SPACING_M * 100:g} cm)"
+            )
+
+
+def create_lamp(session: Session, data: LampCreate) -> Lamp:
+    if session.scalar(select(Lamp.id).where(Lamp.uid == data.uid)) is not None:
+        raise Conflict(f"a lamp with uid {data.uid!r} already exists")
+    _check_place_free(session, data, ignore_uid=data.uid)
+    ensure_floor(session, data.floor)
+    lamp = Lamp(**data.model_dump())
+    session.add(lamp)
+    _commit(session)
+    return lamp
+
+
+def replace_lamp(session: Session, uid: str, data: LampCreate) -> Lamp:
+    if data.uid != uid:
+        raise Invalid(f"body uid {data.uid!r} does not match the path uid {uid!r}")
+    lamp = get_lamp(session, uid)
+    return _apply(session, lamp, data.model_dump(exclude={"uid"}))
+
+
+def update_lamp(session: Session, uid: str, data: LampUpdate) -> Lamp:
+    lamp = get_lamp(session, uid)
+    changes = data.model_dump(exclude_unset=True)
+    merged = {c: getattr(lamp, c) for c in CSV_COLUMNS} | changes
+    try:
+        LampCreate(**merged)
+    except ValidationError as exc:
+        raise Invalid(_first_error(exc)) from exc
+    return _apply(session, lamp, changes)
+
+
+def _apply(session: Session, lamp: Lamp, changes: dict[str, Any]) -> Lamp:
+    for key, value in changes.items():
+        setattr(lamp, key, value)
+    _check_place_free(session, lamp, ignore_uid=lamp.uid)
+    ensure_floor(session, lamp.floor)
+    _commit(session)
+    return lamp
+
+
+def delete_lamp(session: Session, uid: str) -> None:
+    session.delete(get_lamp(session, uid))
+    _commit(session)
+
+
+def _commit(session: Session) -> None:
+    try:
+        session.commit()
+    except IntegrityError as exc:
+        session.rollback()
+        raise Conflict("the change conflicts with an existing lamp") from exc
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    where = ".".join(str(p) for p in err["loc"]) or "body"
+    return f"{where}: {err['msg']}"
+
+
+# --- import / export -------------------------------------------------------------------------
+
+
+@dataclass
+class RowError:
+    row: int
+    uid: str | None
+    error: str
+
+
+def parse_csv(text: str) -> list[dict[str, Any]]:
+    reader = csv.DictReader(io.StringIO(text.lstrip("\ufeff")))
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    missing = [c for c in REQUIRED_CSV_COLUMNS if c not in header]
+    if missing:
+        raise Invalid(f"CSV header must start with {','.join(CSV_COLUMNS)}; missing {missing}")
+    unknown = [c for c in header if c not in CSV_COLUMNS]
+    if unknown:
+        raise Invalid(f"unknown CSV columns {unknown}; allowed: {','.join(CSV_COLUMNS)}")
+    rows = []
+    for raw in reader:
+        row = {k.strip(): (v.strip() if isinstance(v, str) else v) for k, v in raw.items() if k}
+        rows.append({k: v for k, v in row.items() if v not in ("", None)})
+        if len(rows) > MAX_IMPORT_ROWS:
+            raise Invalid(f"at most {MAX_IMPORT_ROWS} rows per import")
+    return rows
+
+
+def parse_json(text: str) -> list[dict[str, Any]]:
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise Invalid(f"invalid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from exc
+    if isinstance(data, dict) and isinstance(data.get("lamps"), list):
+        data = data["lamps"]
+    if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+        raise Invalid('JSON import must be a list of lamp objects (or {"lamps": [...]})')
+    if len(data) > MAX_IMPORT_ROWS:
+        raise Invalid(f"at most {MAX_IMPORT_ROWS} rows per import")
+    return data
+
+
+def validate_rows(rows: list[dict[str, Any]]) -> tuple[list[LampCreate], list[RowError]]:
+    """Validate each row; row numbers are 1-based data rows (CSV line = row + 1)."""
+    lamps: list[LampCreate] = []
+    errors: list[RowError] = []
+    seen: dict[str, int] = {}
+    for i, row in enumerate(rows, start=1):
+        uid = str(row.get("uid")) if row.get("uid") is not None else None
+        try:
+            lamp = LampCreate(**row)
+        except ValidationError as exc:
+            errors.append(RowError(i, uid, _first_error(exc)))
+            continue
+        except TypeError as exc:
+            errors.append(RowError(i, uid, str(exc)))
+            continue
+        if lamp.uid in seen:
+            errors.append(RowError(i, lamp.uid, f"duplicate uid (also in row {seen[lamp.uid]})"))
+            continue
+        seen[lamp.uid] = i
+        lamps.append(lamp)
+    return lamps, errors
+
+
+def _placement_errors(
+    lamps: list[LampCreate], rows_of: dict[str, int], kept: Iterable[Lamp]
+) -> list[RowError]:
+    """Lamps of the result that would stand at the same place (file vs file, file vs kept)."""
+    errors: list[RowError] = []
+    by_floor: dict[str, list[Any]] = {}
+    for lamp in [*kept, *lamps]:
+        by_floor.setdefault(lamp.floor, []).append(lamp)
+    for group in by_floor.values():
+        group.sort(key=lambda lp: lp.x)
+        for i, a in enumerate(group):
+            for b in group[i + 1 :]:
+                if b.x - a.x >= MIN_LAMP_SPACING_M:
+                    break
+                if _too_close(a, b) is not None:
+                    culprit = b if b.uid in rows_of else a
+                    other = a if culprit is b else b
+                    errors.append(
+                        RowError(
+                            rows_of.get(culprit.uid, 0),
+                            culprit.uid,
+                            f"at the same place as lamp {other.uid!r}",
+                        )
+                    )
+    return errors
+
+
+def import_lamps(
+    session: Session, rows: list[dict[str, Any]], replace: bool = False
+) -> ImportResult:
+    """Upsert every row, or nothing: on any error, 422 with the per-row report."""
+    lamps, errors = validate_rows(rows)
+    existing = {lp.uid: lp for lp in session.scalars(select(Lamp))}
+    incoming = {lp.uid for lp in lamps}
+    kept = [lp for uid, lp in existing.items() if uid not in incoming and not replace]
+    if not errors:
+        rows_of = {str(r.get("uid")): i for i, r in enumerate(rows, start=1)}
+        errors = _placement_errors(lamps, rows_of, kept)
+    if errors:
+        raise Invalid(
+            f"import rejected: {len(errors)} of {len(rows)} rows have errors; nothing was changed",
+            errors=[e.__dict__ for e in errors[:1000]],
+        )
+    created = updated = deleted = 0
+    try:
+        if replace:
+            for uid, lamp in existing.items():
+                if uid not in incoming:
+                    session.delete(lamp)
+                    deleted += 1
+            session.flush()
+        for data in lamps:
+            ensure_floor(session, data.floor)
+            current = existing.get(data.uid)
+            if current is None:
+                session.add(Lamp(**data.model_dump()))
+                created += 1
+            else:
+                for key, value in data.model_dump(exclude={"uid"}).items():
+                    setattr(current, key, value)
+                updated += 1
+        session.commit()
+    except IntegrityError as exc:
+        session.rollback()
+        raise Conflict("import conflicts with the registry; nothing was changed") from exc
+    except BaseException:
+        session.rollback()
+        raise
+    total = session.scalar(select(func.count(Lamp.id))) or 0
+    return ImportResult(created=created, updated=updated, deleted=deleted, total=total)
+
+
+def lamp_record(lamp: Lamp) -> dict[str, Any]:
+    return {c: getattr(lamp, c) for c in CSV_COLUMNS}
+
+
+def export_csv(lamps: list[Lamp]) -> str:
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for lamp in lamps:
+        rec = lamp_record(lamp)
+        writer.writerow(
+            [
+                "" if rec[c] is None else (repr(rec[c]) if isinstance(rec[c], float) else rec[c])
+                for c in CSV_COLUMNS
+            ]
+        )
+    return out.getvalue()
+
+
+def export_json(lamps: list[Lamp]) -> str:
+    return json.dumps([lamp_record(lp) for lp in lamps], indent=1)
+
+
+def list_floors(session: Session) -> list[dict[str, Any]]:
+    stats = {
+        row.floor: row
+        for row in session.execute(
+            select(
+                Lamp.floor,
+                func.count(Lamp.id).label("n"),
+                func.min(Lamp.x).label("x0"),
+                func.min(Lamp.y).label("y0"),
+                func.max(Lamp.x).label("x1"),
+                func.max(Lamp.y).label("y1"),
+            ).group_by(Lamp.floor)
+        )
+    }
+    out = []
+    for name in session.scalars(select(Floor.name).order_by(Floor.name)):
+        s = stats.get(name)
+        out.append(
+            {
+                "name": name,
+                "lamp_count": s.n if s else 0,
+                "bounds": [s.x0, s.y0, s.x1, s.y1] if s else None,
+            }
+        )
+    return out

@@ -1,0 +1,191 @@
+"""Process-wide runtime state: engine, caches of the registry and agents, live hub, history."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.core.config import Settings
+from app.db.models import Agent, Lamp, PoseRecord
+from app.db.session import make_engine, make_session_factory
+from app.live.hub import StreamHub
+from app.positioning.camera import CameraModel
+from app.services.auth import TokenVerifier
+from app.services.history import HistoryWriter
+
+
+@dataclass(frozen=True)
+class LampInfo:
+    uid: str
+    floor: str
+    position: np.ndarray
+    diameter_m: float
+    unit_us: float
+    frequency_hz: float | None
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    id: int
+    name: str
+    kind: str
+    camera: CameraModel
+    height_m: float | None
+    floor: str | None
+
+
+def camera_from_spec(spec: dict[str, Any]) -> CameraModel:
+    return CameraModel(
+        width=int(spec["width"]),
+        height=int(spec["height"]),
+        fx=float(spec["fx"]),
+        fy=float(spec["fy"]),
+        cx=float(spec["cx"]),
+        cy=float(spec["cy"]),
+        dist=tuple(float(d) for d in (spec.get("dist") or (0.0,) * 5)),
+        row_time_us=spec.get("row_time_us"),
+        exposure_us=spec.get("exposure_us"),
+    )
+
+
+class RegistryCache:
+    """Lamps and agents as the hot path needs them; reloaded after any change."""
+
+    def __init__(self, factory: sessionmaker[Session]) -> None:
+        self._factory = factory
+        self._lock = threading.Lock()
+        self._lamps: dict[str, LampInfo] | None = None
+        self._agents: dict[int, AgentInfo] = {}
+
+    def lamps(self) -> dict[str, LampInfo]:
+        lamps = self._lamps
+        if lamps is None:
+            with self._lock, self._factory() as session:
+                lamps = {
+                    lp.uid: LampInfo(
+                        lp.uid,
+                        lp.floor,
+                        np.array([lp.x, lp.y, lp.z]),
+                        lp.diameter_m,
+                        lp.unit_us,
+                        lp.frequency_hz,
+                    )
+                    for lp in session.scalars(select(Lamp))
+                }
+                self._lamps = lamps
+        return lamps
+
+    def agent(self, agent_id: int) -> AgentInfo | None:
+        info = self._agents.get(agent_id)
+        if info is None:
+            with self._factory() as session:
+                row = session.get(Agent, agent_id)
+                if row is None:
+                    return None
+                info = AgentInfo(
+                    row.id,
+                    row.name,
+                    row.kind,
+                    camera_from_spec(row.camera),
+                    row.height_m,
+                    row.floor,
+                )
+            self._agents[agent_id] = info
+        return info
+
+    def invalidate_lamps(self) -> None:
+        self._lamps = None
+
+    def invalidate_agent(self, agent_id: int) -> None:
+        self._agents.pop(agent_id, None)
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    engine: Engine
+    session_factory: sessionmaker[Session]
+    verifier: TokenVerifier
+    hub: StreamHub
+    registry: RegistryCache
+    history: HistoryWriter
+    latest: dict[int, dict[str, Any]] = field(default_factory=dict)
+    stats: dict[str, int] = field(default_factory=lambda: {"accepted": 0, "rejected": 0})
+
+    @classmethod
+    def create(cls, settings: Settings) -> AppState:
+        engine = make_engine(settings.sqlalchemy_url)
+        factory = make_session_factory(engine)
+        return cls(
+            settings=settings,
+            engine=engine,
+            session_factory=factory,
+            verifier=TokenVerifier(settings.admin_token, settings.token_cache_s),
+            hub=StreamHub(settings.ws_queue_size),
+            registry=RegistryCache(factory),
+            history=HistoryWriter(factory, settings.history_flush_s),
+        )
+
+    def load_latest_poses(self) -> None:
+        """Latest stored pose of every agent, so a restart keeps the map populated."""
+        with self.session_factory() as session:
+            newest = (
+                select(PoseRecord.agent_id, func.max(PoseRecord.id).label("pid"))
+                .group_by(PoseRecord.agent_id)
+                .subquery()
+            )
+            rows = session.execute(
+                select(PoseRecord, Agent)
+                .join(newest, PoseRecord.id == newest.c.pid)
+                .join(Agent, Agent.id == PoseRecord.agent_id)
+            )
+            for rec, agent in rows:
+                self.latest[agent.id] = pose_message(
+                    agent.id,
+                    agent.name,
+                    agent.kind,
+                    rec.floor,
+                    {
+                        "x": rec.x,
+                        "y": rec.y,
+                        "z": rec.z,
+                        "yaw_deg": rec.yaw_deg,
+                        "pitch_deg": rec.pitch_deg,
+                        "roll_deg": rec.roll_deg,
+                    },
+                    rec.accuracy_m,
+                    rec.method,
+                    rec.ts.timestamp(),
+                )
+
+
+def pose_message(
+    agent_id: int,
+    name: str,
+    kind: str,
+    floor: str | None,
+    pose: dict[str, float],
+    accuracy_m: float,
+    method: str,
+    ts: float,
+) -> dict[str, Any]:
+    return {
+        "agent_id": agent_id,
+        "name": name,
+        "kind": kind,
+        "floor": floor,
+        "x": pose["x"],
+        "y": pose["y"],
+        "z": pose["z"],
+        "yaw_deg": pose["yaw_deg"],
+        "pitch_deg": pose["pitch_deg"],
+        "roll_deg": pose["roll_deg"],
+        "accuracy_m": accuracy_m,
+        "method": method,
+        "ts": ts,
+    }
