@@ -1,0 +1,81 @@
+"""Every revision upgrades, downgrades and upgrades again, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, inspect, text
+
+from app.core.config import Settings
+from app.db.migrate import downgrade, upgrade
+from app.db.models import Base
+
+TABLES = {"sites", "floors", "lamps", "agents", "api_tokens", "poses"}
+
+
+@pytest.fixture
+def sqlite_url(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'm.db'}"
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    base = os.environ.get("VLP_TEST_POSTGRES_URL")
+    if not base:
+        pytest.skip("VLP_TEST_POSTGRES_URL not set (e.g. postgresql://postgres@127.0.0.1/test)")
+    url = Settings(database_url=base, _env_file=None).sqlalchemy_url
+    schema = f"t_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    sep = "&" if "?" in url else "?"
+    try:
+        yield f"{url}{sep}options=-csearch_path%3D{schema}"
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
+
+
+def _tables(url: str) -> set[str]:
+    engine = create_engine(url)
+    try:
+        return set(inspect(engine).get_table_names()) - {"alembic_version"}
+    finally:
+        engine.dispose()
+
+
+def _round_trip(url: str) -> None:
+    upgrade(url)
+    assert _tables(url) == TABLES
+    downgrade(url, "base")
+    assert _tables(url) == set()
+    upgrade(url)
+    assert _tables(url) == TABLES
+
+
+def _models_match_migrations(url: str) -> None:
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    engine = create_engine(url)
+    try:
+        with engine.connect() as conn:
+            ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+            assert compare_metadata(ctx, Base.metadata) == []
+    finally:
+        engine.dispose()
+
+
+def test_sqlite_upgrade_downgrade_upgrade(sqlite_url: str) -> None:
+    _round_trip(sqlite_url)
+    _models_match_migrations(sqlite_url)
+
+
+def test_postgres_upgrade_downgrade_upgrade(postgres_url: str) -> None:
+    _round_trip(postgres_url)
+    _models_match_migrations(postgres_url)
