@@ -92,10 +92,16 @@ def _finite_or(value: float, default: float) -> float:
 
 
 async def process_observation(state: AppState, agent_id: int, obs: ObservationIn) -> ObservationOut:
-    agent = await to_thread.run_sync(state.registry.agent, agent_id)
+    # Cache hits stay on the event loop; only database reloads go to a worker thread.
+    agent = state.registry.cached_agent(agent_id)
+    if agent is None:
+        agent = await to_thread.run_sync(state.registry.agent, agent_id)
     if agent is None:
         raise NotFound(f"agent {agent_id} not found")
-    solution, used, unknown = await to_thread.run_sync(_solve, state, agent, obs)
+    if not state.registry.lamps_loaded():
+        await to_thread.run_sync(state.registry.lamps)
+    # A pose solve takes well under a few milliseconds; a thread hop would cost more.
+    solution, used, unknown = _solve(state, agent, obs)
     if not solution.ok:
         state.stats["rejected"] += 1
         raise Invalid(

@@ -80,6 +80,12 @@ class RegistryCache:
                 self._lamps = lamps
         return lamps
 
+    def cached_agent(self, agent_id: int) -> AgentInfo | None:
+        return self._agents.get(agent_id)
+
+    def lamps_loaded(self) -> bool:
+        return self._lamps is not None
+
     def agent(self, agent_id: int) -> AgentInfo | None:
         info = self._agents.get(agent_id)
         if info is None:

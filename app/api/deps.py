@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
+from anyio import to_thread
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
@@ -15,7 +16,7 @@ from app.state import AppState
 bearer = HTTPBearer(auto_error=False, description="Admin, agent or viewer token")
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
     return request.app.state.vlp  # type: ignore[no-any-return]
 
 
@@ -44,13 +45,21 @@ def resolve_token(state: AppState, token: str) -> Principal | None:
         return state.verifier.lookup(session, token)
 
 
-def optional_principal(
+async def resolve_token_async(state: AppState, token: str) -> Principal | None:
+    """Cache hits stay on the event loop; a database look-up goes to a worker thread."""
+    hit, principal = state.verifier.cached(token)
+    if hit:
+        return principal
+    return await to_thread.run_sync(resolve_token, state, token)
+
+
+async def optional_principal(
     state: StateDep,
     creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> Principal | None:
     if creds is None:
         return None
-    principal = resolve_token(state, creds.credentials)
+    principal = await resolve_token_async(state, creds.credentials)
     if principal is None:
         raise _unauthorized("invalid or revoked token")
     return principal
@@ -59,7 +68,7 @@ def optional_principal(
 OptionalPrincipalDep = Annotated[Principal | None, Depends(optional_principal)]
 
 
-def current_principal(principal: OptionalPrincipalDep) -> Principal:
+async def current_principal(principal: OptionalPrincipalDep) -> Principal:
     if principal is None:
         raise _unauthorized("missing bearer token (Authorization: Bearer <token>)")
     return principal
@@ -68,7 +77,7 @@ def current_principal(principal: OptionalPrincipalDep) -> Principal:
 PrincipalDep = Annotated[Principal, Depends(current_principal)]
 
 
-def require_admin(principal: PrincipalDep) -> Principal:
+async def require_admin(principal: PrincipalDep) -> Principal:
     if principal.role != "admin":
         raise HTTPException(status.HTTP_403_FORBIDDEN, "admin token required")
     return principal
@@ -77,7 +86,7 @@ def require_admin(principal: PrincipalDep) -> Principal:
 AdminDep = Annotated[Principal, Depends(require_admin)]
 
 
-def require_reader(state: StateDep, principal: OptionalPrincipalDep) -> Principal | None:
+async def require_reader(state: StateDep, principal: OptionalPrincipalDep) -> Principal | None:
     """Any valid token; no token at all only when the dashboard is public."""
     if principal is None and not state.settings.public_dashboard:
         raise _unauthorized("missing bearer token (Authorization: Bearer <token>)")
@@ -87,7 +96,7 @@ def require_reader(state: StateDep, principal: OptionalPrincipalDep) -> Principa
 ReaderDep = Annotated[Principal | None, Depends(require_reader)]
 
 
-def require_own_agent(agent_id: int, principal: PrincipalDep) -> Principal:
+async def require_own_agent(agent_id: int, principal: PrincipalDep) -> Principal:
     if principal.role != "agent":
         raise HTTPException(status.HTTP_403_FORBIDDEN, "an agent token is required")
     if principal.agent_id != agent_id:
@@ -104,9 +113,7 @@ async def websocket_viewer(websocket: WebSocket) -> Principal | None | bool:
     token = websocket.query_params.get("token")
     if not token:
         return None if state.settings.public_dashboard else False
-    from anyio import to_thread
-
-    principal = await to_thread.run_sync(resolve_token, state, token)
+    principal = await resolve_token_async(state, token)
     if principal is None or principal.role not in ("admin", "viewer"):
         return False
     return principal
