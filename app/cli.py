@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import getpass
 import logging
 import os
 import signal
@@ -111,7 +112,9 @@ def lamps_import(
             service.parse_json(text) if file.suffix.lower() == ".json" else service.parse_csv(text)
         )
         with _session() as session:
-            result = service.import_lamps(session, rows, replace=replace)
+            result = service.import_lamps(
+                session, rows, replace=replace, actor=f"cli:{getpass.getuser()}"
+            )
     except ServiceError as exc:
         typer.echo(f"error: {exc.message}", err=True)
         for err in exc.extra.get("errors", []):

@@ -16,7 +16,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from app import __version__
-from app.api.routes import agents, lamps, misc, stream
+from app.api.routes import agents, audit, lamps, misc, stream
 from app.core.config import Settings, get_settings
 from app.services.errors import ServiceError
 from app.state import AppState
@@ -66,7 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
 
-    for module in (misc, lamps, agents, stream):
+    for module in (misc, lamps, agents, audit, stream):
         app.include_router(module.router)
     if settings.web_dir.is_dir():
         app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")

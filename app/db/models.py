@@ -147,3 +147,18 @@ class PoseRecord(Base):
     method: Mapped[str] = mapped_column(String(32))
     lamps_used: Mapped[int] = mapped_column(Integer)
     residual_px: Mapped[float] = mapped_column(Float)
+
+
+class AuditEntry(Base):
+    """One registry change: who, when, what, before and after (JSON records)."""
+
+    __tablename__ = "audit_log"
+    __table_args__ = (Index("ix_audit_log_ts", "ts"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    ts: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    actor: Mapped[str] = mapped_column(String(64))
+    action: Mapped[str] = mapped_column(String(32))
+    target: Mapped[str] = mapped_column(String(64))
+    before: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    after: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

@@ -24,6 +24,13 @@ class Principal:
     agent_id: int | None = None
     token_id: int | None = None
 
+    @property
+    def actor(self) -> str:
+        """Who, for the audit log: the bootstrap admin or a token id."""
+        if self.token_id is None:
+            return self.role
+        return f"{self.role}:token-{self.token_id}"
+
 
 def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode("utf-8")).hexdigest()

@@ -15,7 +15,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.db.models import Floor, Lamp, Site
+from app.db.models import AuditEntry, Floor, Lamp, Site
 from app.schemas.lamp import ImportResult, LampCreate, LampUpdate
 from app.services.errors import Conflict, Invalid, NotFound
 
@@ -75,25 +75,38 @@ def _check_place_free(session: Session, candidate: Any, ignore_uid: str) -> None
             )
 
 
-def create_lamp(session: Session, data: LampCreate) -> Lamp:
+def audit(
+    session: Session,
+    actor: str,
+    action: str,
+    target: str,
+    before: dict[str, Any] | None,
+    after: dict[str, Any] | None,
+) -> None:
+    """Record a registry change in the caller's transaction."""
+    session.add(AuditEntry(actor=actor, action=action, target=target, before=before, after=after))
+
+
+def create_lamp(session: Session, data: LampCreate, actor: str = "system") -> Lamp:
     if session.scalar(select(Lamp.id).where(Lamp.uid == data.uid)) is not None:
         raise Conflict(f"a lamp with uid {data.uid!r} already exists")
     _check_place_free(session, data, ignore_uid=data.uid)
     ensure_floor(session, data.floor)
     lamp = Lamp(**data.model_dump())
     session.add(lamp)
+    audit(session, actor, "lamp.create", data.uid, None, data.model_dump())
     _commit(session)
     return lamp
 
 
-def replace_lamp(session: Session, uid: str, data: LampCreate) -> Lamp:
+def replace_lamp(session: Session, uid: str, data: LampCreate, actor: str = "system") -> Lamp:
     if data.uid != uid:
         raise Invalid(f"body uid {data.uid!r} does not match the path uid {uid!r}")
     lamp = get_lamp(session, uid)
-    return _apply(session, lamp, data.model_dump(exclude={"uid"}))
+    return _apply(session, lamp, data.model_dump(exclude={"uid"}), actor, "lamp.replace")
 
 
-def update_lamp(session: Session, uid: str, data: LampUpdate) -> Lamp:
+def update_lamp(session: Session, uid: str, data: LampUpdate, actor: str = "system") -> Lamp:
     lamp = get_lamp(session, uid)
     changes = data.model_dump(exclude_unset=True)
     merged = {c: getattr(lamp, c) for c in CSV_COLUMNS} | changes
@@ -101,20 +114,24 @@ def update_lamp(session: Session, uid: str, data: LampUpdate) -> Lamp:
         LampCreate(**merged)
     except ValidationError as exc:
         raise Invalid(_first_error(exc)) from exc
-    return _apply(session, lamp, changes)
+    return _apply(session, lamp, changes, actor, "lamp.update")
 
 
-def _apply(session: Session, lamp: Lamp, changes: dict[str, Any]) -> Lamp:
+def _apply(session: Session, lamp: Lamp, changes: dict[str, Any], actor: str, action: str) -> Lamp:
+    before = lamp_record(lamp)
     for key, value in changes.items():
         setattr(lamp, key, value)
+    audit(session, actor, action, lamp.uid, before, lamp_record(lamp))
     _check_place_free(session, lamp, ignore_uid=lamp.uid)
     ensure_floor(session, lamp.floor)
     _commit(session)
     return lamp
 
 
-def delete_lamp(session: Session, uid: str) -> None:
-    session.delete(get_lamp(session, uid))
+def delete_lamp(session: Session, uid: str, actor: str = "system") -> None:
+    lamp = get_lamp(session, uid)
+    audit(session, actor, "lamp.delete", uid, lamp_record(lamp), None)
+    session.delete(lamp)
     _commit(session)
 
 
@@ -225,7 +242,7 @@ def _placement_errors(
 
 
 def import_lamps(
-    session: Session, rows: list[dict[str, Any]], replace: bool = False
+    session: Session, rows: list[dict[str, Any]], replace: bool = False, actor: str = "system"
 ) -> ImportResult:
     """Upsert every row, or nothing: on any error, 422 with the per-row report."""
     lamps, errors = validate_rows(rows)
@@ -245,6 +262,7 @@ def import_lamps(
         if replace:
             for uid, lamp in existing.items():
                 if uid not in incoming:
+                    audit(session, actor, "lamp.delete", uid, lamp_record(lamp), None)
                     session.delete(lamp)
                     deleted += 1
             session.flush()
@@ -253,11 +271,16 @@ def import_lamps(
             current = existing.get(data.uid)
             if current is None:
                 session.add(Lamp(**data.model_dump()))
+                audit(session, actor, "lamp.create", data.uid, None, data.model_dump())
                 created += 1
-            else:
-                for key, value in data.model_dump(exclude={"uid"}).items():
-                    setattr(current, key, value)
-                updated += 1
+                continue
+            before = lamp_record(current)
+            if before == data.model_dump():
+                continue  # unchanged rows are neither written nor audited
+            for key, value in data.model_dump(exclude={"uid"}).items():
+                setattr(current, key, value)
+            audit(session, actor, "lamp.update", data.uid, before, data.model_dump())
+            updated += 1
         session.commit()
     except IntegrityError as exc:
         session.rollback()

@@ -154,3 +154,23 @@ def test_floors(client: TestClient) -> None:
     create_lamps(client, grid_lamps(floor="testbed"))
     floors = client.get("/api/v1/floors", headers=H).json()
     assert floors == [{"name": "testbed", "lamp_count": 9, "bounds": [0.0, 0.0, 1.24, 1.24]}]
+
+
+def test_every_registry_change_is_audited(client: TestClient) -> None:
+    client.post("/api/v1/lamps", json=lamp("0001", 0, 0), headers=H)
+    client.patch("/api/v1/lamps/0001", json={"x": 2.0}, headers=H)
+    client.post("/api/v1/lamps/import", json=[lamp("0001", 2, 0), lamp("0002", 5, 5)], headers=H)
+    client.delete("/api/v1/lamps/0001", headers=H)
+    client.post("/api/v1/lamps", json=lamp("0001", 0, 0.001), headers=H)
+    client.post("/api/v1/lamps", json=lamp("0003", 0, 0.001), headers=H)  # 409: not audited
+    entries = client.get("/api/v1/audit", headers=H).json()
+    actions = [(e["action"], e["target"]) for e in reversed(entries)]
+    assert actions == [("lamp.create", "0001"), ("lamp.update", "0001"),
+                       ("lamp.create", "0002"), ("lamp.delete", "0001"), ("lamp.create", "0001")]
+    update = entries[-2]
+    assert update["before"]["x"] == 0.0 and update["after"]["x"] == 2.0
+    assert update["actor"] == "admin"
+    assert entries[1]["before"]["x"] == 2.0 and entries[1]["after"] is None
+    only = client.get("/api/v1/audit?target=0002", headers=H).json()
+    assert [e["action"] for e in only] == ["lamp.create"]
+    assert client.get("/api/v1/audit", headers={}).status_code == 401

@@ -14,7 +14,7 @@ from app.core.config import Settings
 from app.db.migrate import downgrade, upgrade
 from app.db.models import Base
 
-TABLES = {"sites", "floors", "lamps", "agents", "api_tokens", "poses"}
+TABLES = {"sites", "floors", "lamps", "agents", "api_tokens", "poses", "audit_log"}
 
 
 @pytest.fixture

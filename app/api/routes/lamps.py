@@ -26,8 +26,10 @@ def list_lamps(
 @router.post(
     "/lamps", response_model=LampRead, status_code=status.HTTP_201_CREATED, summary="Add a lamp"
 )
-def create_lamp(data: LampCreate, session: SessionDep, state: StateDep, _: AdminDep) -> LampRead:
-    lamp = service.create_lamp(session, data)
+def create_lamp(
+    data: LampCreate, session: SessionDep, state: StateDep, admin: AdminDep
+) -> LampRead:
+    lamp = service.create_lamp(session, data, admin.actor)
     _changed(state)
     return LampRead.model_validate(lamp)
 
@@ -71,14 +73,14 @@ def export_lamps(
     },
 )
 async def import_lamps(
-    request: Request, state: StateDep, _: AdminDep, replace: bool = False
+    request: Request, state: StateDep, admin: AdminDep, replace: bool = False
 ) -> ImportResult:
     text, kind = await _read_import_body(request)
     rows = service.parse_json(text) if kind == "json" else service.parse_csv(text)
 
     def run() -> ImportResult:
         with state.session_factory() as session:
-            return service.import_lamps(session, rows, replace=replace)
+            return service.import_lamps(session, rows, replace=replace, actor=admin.actor)
 
     result = await run_in_threadpool(run)
     _changed(state)
@@ -124,25 +126,25 @@ def get_lamp(uid: str, session: SessionDep, _: ReaderDep) -> LampRead:
 
 @router.put("/lamps/{uid}", response_model=LampRead, summary="Replace a lamp")
 def replace_lamp(
-    uid: str, data: LampCreate, session: SessionDep, state: StateDep, _: AdminDep
+    uid: str, data: LampCreate, session: SessionDep, state: StateDep, admin: AdminDep
 ) -> LampRead:
-    lamp = service.replace_lamp(session, uid, data)
+    lamp = service.replace_lamp(session, uid, data, admin.actor)
     _changed(state)
     return LampRead.model_validate(lamp)
 
 
 @router.patch("/lamps/{uid}", response_model=LampRead, summary="Change some fields of a lamp")
 def update_lamp(
-    uid: str, data: LampUpdate, session: SessionDep, state: StateDep, _: AdminDep
+    uid: str, data: LampUpdate, session: SessionDep, state: StateDep, admin: AdminDep
 ) -> LampRead:
-    lamp = service.update_lamp(session, uid, data)
+    lamp = service.update_lamp(session, uid, data, admin.actor)
     _changed(state)
     return LampRead.model_validate(lamp)
 
 
 @router.delete("/lamps/{uid}", status_code=status.HTTP_204_NO_CONTENT, summary="Delete a lamp")
-def delete_lamp(uid: str, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
-    service.delete_lamp(session, uid)
+def delete_lamp(uid: str, session: SessionDep, state: StateDep, admin: AdminDep) -> Response:
+    service.delete_lamp(session, uid, admin.actor)
     _changed(state)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 

@@ -1,0 +1,139 @@
+"""Tests for lamp ROI detection on rendered frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.positioning.camera import CameraModel
+from app.positioning.geometry import Pose
+from app.positioning.render import RenderLamp, RenderResult, render_crop, render_frame
+from app.positioning.roi import (
+    LampRegion,
+    detect_regions,
+    detect_regions_reference,
+    ellipse_chord,
+)
+
+CAM = CameraModel(width=1600, height=1200, fx=1400.0, fy=1400.0, cx=799.5, cy=599.5)
+DETECTORS = [detect_regions, detect_regions_reference]
+
+
+def _grid(seed: int, dx: float = 0.0, dy: float = 0.0) -> list[RenderLamp]:
+    rng = np.random.default_rng(seed)
+    return [
+        RenderLamp(f"{int(rng.integers(10000)):04d}", [(i - 1.5) * 0.62 + dx, (j - 1) * 0.62 + dy, 2.04])
+        for i in range(4)
+        for j in range(3)
+    ]  # fmt: skip
+
+
+def _match(regions: list[LampRegion], frame: RenderResult) -> list[tuple[LampRegion, int, float]]:
+    out = []
+    for reg in regions:
+        d = [
+            float(np.hypot(*(np.asarray(reg.center) - t.center_uv))) if t.visible else np.inf
+            for t in frame.truths
+        ]
+        k = int(np.argmin(d))
+        out.append((reg, k, d[k]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def grid_frame() -> RenderResult:
+    return render_frame(CAM, Pose.from_ypr(0.0, 0.0, 0.0), _grid(0), row_time_us=100 / 6,
+                        exposure_us=20.0, rng=1)  # fmt: skip
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_twelve_lamps_found_with_subpixel_centres(detector, grid_frame: RenderResult) -> None:  # type: ignore[no-untyped-def]
+    regions = detector(grid_frame.image)
+    assert len(regions) == 12
+    matches = _match(regions, grid_frame)
+    assert sorted(k for _, k, _ in matches) == list(range(12))
+    for reg, k, err in matches:
+        assert err < 1.0
+        assert not reg.cut_by_border and not reg.too_small
+        assert reg.stripes_along == "rows"
+        x, y, w, h = reg.bbox
+        tx, ty, tw, th = grid_frame.truths[k].bbox
+        assert abs(x - tx) <= 2 and abs(x + w - tx - tw) <= 2  # along the stripes: exact
+        assert ty - 2 <= y and y + h <= ty + th + 2
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_border_lamps_flagged(detector) -> None:  # type: ignore[no-untyped-def]
+    # Shift the grid so the outer lamps are cut by the left and top borders.
+    frame = render_frame(CAM, Pose.from_ypr(0.0, 0.0, 0.0), _grid(1, dx=-0.5, dy=-0.28),
+                         row_time_us=100 / 6, exposure_us=20.0, rng=2)  # fmt: skip
+    regions = detector(frame.image)
+    visible = [t for t in frame.truths if t.visible_fraction > 0.15]
+    assert len(regions) >= len(visible)
+    for reg, k, err in _match(regions, frame):
+        truth = frame.truths[k]
+        assert reg.cut_by_border == truth.cut_by_border
+        if not truth.cut_by_border:
+            assert err < 1.0
+    assert any(r.cut_by_border for r in regions) and any(not r.cut_by_border for r in regions)
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_portrait_stripes_along_columns(detector) -> None:  # type: ignore[no-untyped-def]
+    cam = CameraModel(width=1200, height=1600, fx=1400.0, fy=1400.0, cx=599.5, cy=799.5)
+    lamps = [RenderLamp("1111", [0.3, 0.5, 2.0]), RenderLamp("2222", [-0.3, -0.4, 2.0])]
+    frame = render_frame(cam, Pose.from_ypr(0.0, 0.0, 0.0), lamps, row_time_us=100 / 6,
+                         exposure_us=20.0, rng=3, rotate90=True)  # fmt: skip
+    regions = detector(frame.image)
+    assert len(regions) == 2
+    for reg, _, err in _match(regions, frame):
+        assert reg.stripes_along == "cols"
+        assert err < 1.0
+
+
+def test_tilted_camera_and_blur() -> None:
+    pose = Pose.from_ypr(0.1, 0.05, 0.0, yaw_deg=20.0, pitch_deg=10.0, roll_deg=-6.0)
+    frame = render_frame(CAM, pose, _grid(2), row_time_us=100 / 6, exposure_us=20.0, rng=4,
+                         motion_blur_px=6.0, motion_angle_deg=45.0, jpeg_quality=90)  # fmt: skip
+    regions = detect_regions(frame.image)
+    full = [t for t in frame.truths if t.visible and not t.cut_by_border]
+    inner = [m for m in _match(regions, frame) if not m[0].cut_by_border]
+    assert len(inner) == len(full)
+    # Perspective moves the ellipse centre off the projected disc centre a little.
+    assert all(err < 2.5 for _, _, err in inner)
+
+
+def test_big_crop_is_one_region() -> None:
+    # 600 px lamp, narrow = 6 rows: the quiet gap is 60 dark rows inside the disc.
+    for seed in range(3):
+        crop = render_crop(f"{seed * 3:04d}", rng=seed)
+        regions = detect_regions(crop.image)
+        assert len(regions) == 1
+        assert np.hypot(*(np.asarray(regions[0].center) - crop.truths[0].center_uv)) < 1.0
+        # edges found in gamma-encoded grey levels sit a few pixels out
+        assert regions[0].diameter_px == pytest.approx(600, abs=12)
+
+
+def test_small_lamp_flag_and_empty_image() -> None:
+    crop = render_crop(None, size=200, diameter_px=12, rng=0)  # steady lamp
+    regions = detect_regions(crop.image, min_diameter_px=16)
+    assert len(regions) == 1 and regions[0].too_small
+    assert detect_regions(np.zeros((100, 100), dtype=np.uint8)) == []
+    noise = np.random.default_rng(0).integers(0, 6, size=(100, 100)).astype(np.uint8)
+    assert detect_regions(noise) == []
+
+
+def test_ellipse_chord() -> None:
+    ell = (50.0, 40.0, 20.0, 10.0, np.radians(30.0))
+    lo, hi = ellipse_chord(ell, 40.0, "rows")  # type: ignore[misc]
+    assert (lo + hi) / 2 == pytest.approx(50.0)
+    assert ellipse_chord(ell, 80.0, "rows") is None
+    # A point on the chord end satisfies the ellipse equation.
+    c, s = np.cos(ell[4]), np.sin(ell[4])
+    for v in (35.0, 45.0):
+        for u in ellipse_chord(ell, v, "rows"):  # type: ignore[union-attr]
+            x = (u - 50) * c + (v - 40) * s
+            y = -(u - 50) * s + (v - 40) * c
+            assert (x / 20) ** 2 + (y / 10) ** 2 == pytest.approx(1.0)
+    lo_c, hi_c = ellipse_chord(ell, 50.0, "cols")  # type: ignore[misc]
+    assert (lo_c + hi_c) / 2 == pytest.approx(40.0)
