@@ -118,8 +118,7 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
     message = pose_message(
         agent.id, agent.name, agent.kind, floor, pose.model_dump(), accuracy, solution.method, ts
     )
-    state.latest[agent.id] = message
-    seq = state.hub.publish("pose", message, ts=ts)
+    seq = await state.bus.publish("pose", message, ts=ts)
     state.history.add(_history_record(agent.id, obs, floor, pose, accuracy, solution, residual))
     state.stats["accepted"] += 1
     return ObservationOut(

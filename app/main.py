@@ -41,14 +41,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         state = AppState.create(settings)
-        state.hub.bind_loop(asyncio.get_running_loop())
+        state.loop = asyncio.get_running_loop()
         state.load_latest_poses()
+        await state.bus.start()
         state.history.start()
         app.state.vlp = state
         try:
             yield
         finally:
             await state.history.stop()
+            await state.bus.stop()
             state.engine.dispose()
 
     app = FastAPI(

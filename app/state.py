@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import threading
 from dataclasses import dataclass, field
 from typing import Any
@@ -13,10 +15,13 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.core.config import Settings
 from app.db.models import Agent, Lamp, PoseRecord
 from app.db.session import make_engine, make_session_factory
+from app.live.bus import Bus, LocalBus, RedisBus
 from app.live.hub import StreamHub
 from app.positioning.camera import CameraModel
 from app.services.auth import TokenVerifier
 from app.services.history import HistoryWriter
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -120,8 +125,42 @@ class AppState:
     hub: StreamHub
     registry: RegistryCache
     history: HistoryWriter
+    bus: Bus = field(init=False)
+    loop: asyncio.AbstractEventLoop | None = None
     latest: dict[int, dict[str, Any]] = field(default_factory=dict)
     stats: dict[str, int] = field(default_factory=lambda: {"accepted": 0, "rejected": 0})
+
+    def __post_init__(self) -> None:
+        if self.settings.redis_url:
+            self.bus = RedisBus(self.settings.redis_url, self.apply_message)
+        else:
+            self.bus = LocalBus(self.apply_message, lambda: self.hub.seq)
+
+    def publish_from_thread(self, msg_type: str, data: Any = None) -> None:
+        """Publish from a sync route (worker thread) and wait until it is on the bus."""
+        if self.loop is None or self.loop.is_closed():
+            return
+        future = asyncio.run_coroutine_threadsafe(self.bus.publish(msg_type, data), self.loop)
+        try:
+            future.result(timeout=5)
+        except Exception:
+            log.warning("could not publish %s", msg_type, exc_info=True)
+
+    def apply_message(self, message: dict[str, Any]) -> None:
+        """Every replica applies every live message to its caches, then fans it out."""
+        kind = message["type"]
+        if kind == "pose":
+            self.latest[message["data"]["agent_id"]] = message["data"]
+        elif kind == "agent_removed":
+            agent_id = message["data"]["agent_id"]
+            self.latest.pop(agent_id, None)
+            self.registry.invalidate_agent(agent_id)
+            self.verifier.invalidate()
+        elif kind == "agent_changed":
+            self.registry.invalidate_agent(message["data"]["agent_id"])
+        elif kind == "lamps_changed":
+            self.registry.invalidate_lamps()
+        self.hub.deliver(message)
 
     @classmethod
     def create(cls, settings: Settings) -> AppState:

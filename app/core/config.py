@@ -26,6 +26,7 @@ class Settings(BaseSettings):
     database_url: str = Field(default_factory=default_database_url)
     admin_token: str = DEV_ADMIN_TOKEN
     public_dashboard: bool = False
+    redis_url: str | None = Field(default=None, description="Fan-out across replicas")
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
     web_dir: Path = REPO_ROOT / "web"

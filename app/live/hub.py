@@ -1,8 +1,10 @@
-"""In-process fan-out of live messages to WebSocket clients.
+"""Local fan-out of live messages to this process's WebSocket clients.
 
-Each message gets the next ``seq`` and is encoded once. Every client has a bounded queue; a
-client whose queue is full is disconnected (it reconnects and gets a fresh snapshot), so a
-slow reader never delays the others.
+Messages arrive already numbered (``seq``) from the bus (``app.live.bus``) and are encoded once.
+Every client has a bounded queue; a client whose queue is full is dropped (it reconnects and
+gets a fresh snapshot), so a slow reader never delays the others. The last ``ring_size``
+messages are kept so that a client that reconnects with the last ``seq`` it saw can be replayed
+what it missed.
 """
 
 from __future__ import annotations
@@ -11,16 +13,22 @@ import asyncio
 import json
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
 log = logging.getLogger(__name__)
 
 
+def encode(message: dict[str, Any]) -> str:
+    return json.dumps(message, separators=(",", ":"))
+
+
 class Subscriber:
     def __init__(self, maxsize: int) -> None:
         self.queue: asyncio.Queue[str] = asyncio.Queue(maxsize=maxsize)
         self.overflowed = asyncio.Event()
+        self.must_resync = False
 
     def offer(self, message: str) -> bool:
         try:
@@ -32,53 +40,87 @@ class Subscriber:
 
 
 class StreamHub:
-    def __init__(self, queue_size: int = 1000) -> None:
+    def __init__(self, queue_size: int = 1000, ring_size: int = 10_000) -> None:
         self.seq = 0
         self._queue_size = queue_size
         self._subscribers: set[Subscriber] = set()
+        self._ring: deque[tuple[int, str]] = deque(maxlen=ring_size)
         self.dropped_clients = 0
-
-    def bind_loop(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._loop = loop
-
-    def publish_soon(self, msg_type: str, data: Any = None, **fields: Any) -> None:
-        """Publish from any thread (sync routes run in a thread pool)."""
-        loop = getattr(self, "_loop", None)
-        if loop is None or loop.is_closed():
-            return
-        loop.call_soon_threadsafe(lambda: self.publish(msg_type, data, **fields))
+        self.resyncs = 0
 
     @property
     def client_count(self) -> int:
         return len(self._subscribers)
 
-    def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int:
-        """Send ``{"type", "seq", **fields, "data"}`` to every subscriber; returns its seq."""
-        self.seq += 1
-        message: dict[str, Any] = {"type": msg_type, "seq": self.seq, **fields}
-        if data is not None:
-            message["data"] = data
-        text = json.dumps(message, separators=(",", ":"))
+    def queue_depths(self) -> list[int]:
+        return [s.queue.qsize() for s in self._subscribers]
+
+    def deliver(self, message: dict[str, Any]) -> None:
+        """Fan a numbered message out. A seq that does not follow the last one (the bus was
+        restarted or messages were lost) makes every client resync instead of missing them."""
+        seq = int(message["seq"])
+        if self.seq and seq != self.seq + 1:
+            self._resync_all(seq)
+        self.seq = seq
+        text = encode(message)
+        self._ring.append((seq, text))
         for sub in list(self._subscribers):
             if not sub.offer(text):
                 self._subscribers.discard(sub)
                 self.dropped_clients += 1
+
+    def _resync_all(self, new_seq: int) -> None:
+        log.warning("live stream seq jumped from %d to %d: clients resync", self.seq, new_seq)
+        self.resyncs += 1
+        self._ring.clear()
+        text = encode(
+            {
+                "type": "resync",
+                "seq": new_seq,
+                "reason": "live stream restarted; reconnect for a fresh snapshot",
+            }
+        )
+        for sub in list(self._subscribers):
+            sub.must_resync = True
+            sub.offer(text)
+            self._subscribers.discard(sub)
+
+    def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int:
+        """Number and deliver a message locally (single-process deployments and tests)."""
+        message: dict[str, Any] = {"type": msg_type, "seq": self.seq + 1, **fields}
+        if data is not None:
+            message["data"] = data
+        self.deliver(message)
         return self.seq
 
-    def subscribe(self, snapshot: Callable[[], list[Any]]) -> tuple[Subscriber, str]:
-        """Register a subscriber and build its snapshot with no await in between, so the
-        snapshot's seq and the first queued message are consecutive."""
+    def subscribe(
+        self, snapshot: Callable[[], list[Any]], since: int | None = None
+    ) -> tuple[Subscriber, list[str]]:
+        """Register a subscriber; return the messages to send first.
+
+        With ``since`` and every later message still held: a ``resumed`` note and the missed
+        messages. Otherwise a ``snapshot``. Built with no await in between, so nothing falls
+        between the first messages and the queue.
+        """
         sub = Subscriber(self._queue_size)
-        text = json.dumps(
-            {"type": "snapshot", "seq": self.seq, "data": snapshot()}, separators=(",", ":")
-        )
+        first: list[str]
+        replay = self._replay_after(since) if since is not None else None
+        if replay is not None:
+            first = [encode({"type": "resumed", "seq": since, "replayed": len(replay)}), *replay]
+        else:
+            first = [encode({"type": "snapshot", "seq": self.seq, "data": snapshot()})]
         self._subscribers.add(sub)
-        return sub, text
+        return sub, first
+
+    def _replay_after(self, since: int) -> list[str] | None:
+        if since == self.seq:
+            return []
+        if since > self.seq or not self._ring or self._ring[0][0] > since + 1:
+            return None
+        return [text for seq, text in self._ring if seq > since]
 
     def unsubscribe(self, sub: Subscriber) -> None:
         self._subscribers.discard(sub)
 
     def heartbeat(self) -> str:
-        return json.dumps(
-            {"type": "heartbeat", "seq": self.seq, "ts": time.time()}, separators=(",", ":")
-        )
+        return encode({"type": "heartbeat", "seq": self.seq, "ts": time.time()})

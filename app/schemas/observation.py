@@ -60,5 +60,5 @@ class ObservationOut(BaseModel):
     lamps_used: int
     residual_px: float
     unknown_uids: list[str]
-    seq: int
+    seq: int | None = Field(description="Live stream seq of the pose; null if fan-out failed")
     validation: Validation | None = None

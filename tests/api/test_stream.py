@@ -71,6 +71,33 @@ def test_heartbeat_on_an_idle_stream(settings: Settings) -> None:
         assert time.monotonic() - t0 < 2.0
 
 
+def test_resume_replays_missed_messages_or_sends_a_snapshot(client: TestClient) -> None:
+    create_lamps(client, LAMPS)
+    agent_id, headers = create_agent(client)
+    lamps = sightings(Pose.from_ypr(0.6, 0.6, 0.2))
+    with client.websocket_connect(f"/ws/v1/positions?token={ADMIN}") as ws:
+        last = ws.receive_json()["seq"]
+    seqs = [post(client, agent_id, headers, lamps=lamps).json()["seq"] for _ in range(4)]
+    with client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&since={last}") as ws:
+        note = ws.receive_json()
+        assert note == {"type": "resumed", "seq": last, "replayed": 4}
+        assert [ws.receive_json()["seq"] for _ in range(4)] == seqs
+    with client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&since={seqs[-1] + 50}") as ws:
+        assert ws.receive_json()["type"] == "snapshot"
+    with pytest.raises(WebSocketDisconnect), \
+            client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&since=x") as ws:
+        ws.receive_json()
+
+
+async def test_a_seq_jump_makes_clients_resync() -> None:
+    hub = StreamHub()
+    hub.publish("pose", {"i": 1})
+    sub, _ = hub.subscribe(list)
+    hub.deliver({"type": "pose", "seq": 1, "data": {}})  # the bus restarted its numbering
+    assert json.loads(await sub.queue.get())["type"] == "resync"
+    assert sub.must_resync and hub.client_count == 0 and hub.resyncs == 1
+
+
 async def test_a_full_subscriber_is_dropped_and_others_keep_receiving() -> None:
     hub = StreamHub(queue_size=10)
     slow, _ = hub.subscribe(list)

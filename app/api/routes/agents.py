@@ -60,6 +60,7 @@ def update_agent(
 ) -> AgentRead:
     agent = service.update_agent(session, agent_id, data)
     state.registry.invalidate_agent(agent_id)
+    state.publish_from_thread("agent_changed", {"agent_id": agent_id})
     return _read(agent, state)
 
 
@@ -72,8 +73,7 @@ def delete_agent(agent_id: int, session: SessionDep, state: StateDep, _: AdminDe
     service.delete_agent(session, agent_id)
     state.registry.invalidate_agent(agent_id)
     state.verifier.invalidate()
-    state.latest.pop(agent_id, None)
-    state.hub.publish_soon("agent_removed", {"agent_id": agent_id})
+    state.publish_from_thread("agent_removed", {"agent_id": agent_id})
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

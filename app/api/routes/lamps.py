@@ -83,7 +83,8 @@ async def import_lamps(
             return service.import_lamps(session, rows, replace=replace, actor=admin.actor)
 
     result = await run_in_threadpool(run)
-    _changed(state)
+    state.registry.invalidate_lamps()
+    await state.bus.publish("lamps_changed")
     return result
 
 
@@ -156,4 +157,4 @@ def list_floors(session: SessionDep, _: ReaderDep) -> list[FloorRead]:
 
 def _changed(state: StateDep) -> None:
     state.registry.invalidate_lamps()
-    state.hub.publish_soon("lamps_changed")
+    state.publish_from_thread("lamps_changed")

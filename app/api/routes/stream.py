@@ -8,48 +8,45 @@ import contextlib
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
 from app.api.deps import websocket_viewer
+from app.live.hub import Subscriber
 from app.state import AppState
 
 router = APIRouter(tags=["stream"])
 
 
+def _since(websocket: WebSocket) -> int | None:
+    raw = websocket.query_params.get("since")
+    if raw is None or raw == "":
+        return None
+    try:
+        value = int(raw)
+    except ValueError:
+        return -1
+    return value if value >= 0 else -1
+
+
 @router.websocket("/ws/v1/positions")
 async def positions(websocket: WebSocket) -> None:
-    """Snapshot, then every pose and registry change; heartbeats keep idle links alive."""
+    """Snapshot (or, with ``?since=SEQ``, the missed messages), then every live message;
+    heartbeats keep idle links alive."""
     principal = await websocket_viewer(websocket)
     if principal is False:
-        await websocket.close(
-            code=status.WS_1008_POLICY_VIOLATION, reason="viewer or admin token required"
-        )
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION,
+                              reason="viewer or admin token required")
+        return
+    since = _since(websocket)
+    if since == -1:
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION,
+                              reason="since must be a non-negative integer seq")
         return
     state: AppState = websocket.app.state.vlp
     await websocket.accept()
-    sub, snapshot = state.hub.subscribe(lambda: list(state.latest.values()))
+    sub, first = state.hub.subscribe(lambda: list(state.latest.values()), since)
     receiver = asyncio.create_task(_drain_client(websocket))
     try:
-        await websocket.send_text(snapshot)
-        while True:
-            getter = asyncio.ensure_future(sub.queue.get())
-            done, _ = await asyncio.wait(
-                {getter, receiver},
-                timeout=state.settings.ws_heartbeat_s,
-                return_when=asyncio.FIRST_COMPLETED,
-            )
-            if receiver in done:
-                getter.cancel()
-                return
-            if getter in done:
-                text = getter.result()
-            else:
-                getter.cancel()
-                text = state.hub.heartbeat()
-            if sub.overflowed.is_set():
-                await websocket.close(
-                    code=status.WS_1013_TRY_AGAIN_LATER,
-                    reason="client too slow; reconnect for a fresh snapshot",
-                )
-                return
+        for text in first:
             await websocket.send_text(text)
+        await _pump(websocket, state, sub, receiver)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
@@ -57,6 +54,30 @@ async def positions(websocket: WebSocket) -> None:
         receiver.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await receiver
+
+
+async def _pump(websocket: WebSocket, state: AppState, sub: Subscriber,
+                receiver: asyncio.Task[None]) -> None:
+    while True:
+        getter = asyncio.ensure_future(sub.queue.get())
+        done, _ = await asyncio.wait({getter, receiver}, timeout=state.settings.ws_heartbeat_s,
+                                     return_when=asyncio.FIRST_COMPLETED)
+        if receiver in done:
+            getter.cancel()
+            return
+        if getter in done:
+            text = getter.result()
+        else:
+            getter.cancel()
+            text = state.hub.heartbeat()
+        if sub.overflowed.is_set():
+            await websocket.close(code=status.WS_1013_TRY_AGAIN_LATER,
+                                  reason="client too slow; reconnect for a fresh snapshot")
+            return
+        await websocket.send_text(text)
+        if sub.must_resync and sub.queue.empty():
+            await websocket.close(code=1012, reason="resync: reconnect for a fresh snapshot")
+            return
 
 
 async def _drain_client(websocket: WebSocket) -> None:

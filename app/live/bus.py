@@ -1,0 +1,158 @@
+"""The fan-out bus: numbers live messages and delivers them to every replica.
+
+``LocalBus`` (default) delivers within this process. ``RedisBus`` (``VLP_REDIS_URL``) appends
+each message to a Redis stream with a sequence number taken atomically in the same Lua call, so
+every replica sees the same messages in the same order with consecutive ``seq``; each replica
+reads the stream and delivers to its own WebSocket clients. After a Redis restart the counter
+starts again, the hub notices the jump and tells its clients to resync.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from collections.abc import Callable
+from typing import Any, Protocol
+
+log = logging.getLogger(__name__)
+
+Deliver = Callable[[dict[str, Any]], None]
+
+
+class Bus(Protocol):
+    async def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+    async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int | None: ...
+
+    async def ping(self) -> bool: ...
+
+
+def _message(msg_type: str, seq: int, data: Any, fields: dict[str, Any]) -> dict[str, Any]:
+    message: dict[str, Any] = {"type": msg_type, "seq": seq, **fields}
+    if data is not None:
+        message["data"] = data
+    return message
+
+
+class LocalBus:
+    """Single process: numbering and delivery happen at once, in the event loop."""
+
+    def __init__(self, deliver: Deliver, current_seq: Callable[[], int]) -> None:
+        self._deliver = deliver
+        self._current_seq = current_seq
+
+    async def start(self) -> None:
+        return None
+
+    async def stop(self) -> None:
+        return None
+
+    async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int:
+        seq = self._current_seq() + 1
+        self._deliver(_message(msg_type, seq, data, fields))
+        return seq
+
+    async def ping(self) -> bool:
+        return True
+
+
+# KEYS[1] counter, KEYS[2] stream; ARGV[1] body (JSON without seq), ARGV[2] approximate maxlen.
+_PUBLISH_LUA = """
+local seq = redis.call('INCR', KEYS[1])
+redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[2], '*', 'seq', seq, 'body', ARGV[1])
+return seq
+"""
+
+
+class RedisBus:
+    def __init__(self, url: str, deliver: Deliver, *, prefix: str = "vlp",
+                 maxlen: int = 10_000, block_ms: int = 1000) -> None:
+        import redis.asyncio as aioredis
+
+        self._redis = aioredis.from_url(url, socket_connect_timeout=2, socket_timeout=5,
+                                        health_check_interval=10)
+        self._deliver = deliver
+        self._counter = f"{prefix}:live:seq"
+        self._stream = f"{prefix}:live:stream"
+        self._maxlen = maxlen
+        self._block_ms = block_ms
+        self._script = self._redis.register_script(_PUBLISH_LUA)
+        self._reader: asyncio.Task[None] | None = None
+        self._last_id = "$"
+        self.connected = False
+        self.reconnects = 0
+
+    async def start(self) -> None:
+        with contextlib.suppress(Exception):
+            # Start from the newest entry: history before this replica started is not replayed.
+            info = await self._redis.xinfo_stream(self._stream)
+            last = info.get("last-generated-id") or info.get(b"last-generated-id")
+            if last:
+                self._last_id = last.decode() if isinstance(last, bytes) else str(last)
+        if self._last_id == "$":
+            self._last_id = "0-0"
+        self._reader = asyncio.create_task(self._read_forever(), name="redis-bus-reader")
+
+    async def stop(self) -> None:
+        if self._reader is not None:
+            self._reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reader
+        await self._redis.aclose()
+
+    async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int | None:
+        body: dict[str, Any] = {"type": msg_type, **fields}
+        if data is not None:
+            body["data"] = data
+        try:
+            seq = await self._script(keys=[self._counter, self._stream],
+                                     args=[json.dumps(body, separators=(",", ":")), self._maxlen])
+        except Exception as exc:  # Redis down: the fix is still stored, only the fan-out fails
+            log.warning("live publish failed (%s): %s", type(exc).__name__, exc)
+            return None
+        return int(seq)
+
+    async def ping(self) -> bool:
+        try:
+            return bool(await self._redis.ping())
+        except Exception:
+            return False
+
+    async def _read_forever(self) -> None:
+        backoff = 0.1
+        while True:
+            try:
+                entries = await self._redis.xread({self._stream: self._last_id},
+                                                  block=self._block_ms, count=1000)
+                if not self.connected:
+                    self.connected = True
+                backoff = 0.1
+                for _stream, items in entries or []:
+                    for entry_id, fields in items:
+                        self._last_id = entry_id.decode() if isinstance(entry_id, bytes) \
+                            else entry_id
+                        self._deliver_entry(fields)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                if self.connected:
+                    log.warning("redis bus disconnected: %s; reconnecting", exc)
+                    self.reconnects += 1
+                self.connected = False
+                # Keep _last_id: a restarted Redis numbers new entries from the current time,
+                # so they still come after it, and the hub sees the seq restart and resyncs.
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, 5.0)
+
+    def _deliver_entry(self, fields: dict[bytes, bytes]) -> None:
+        try:
+            message = json.loads(fields[b"body"])
+            seq = int(fields[b"seq"])
+        except (KeyError, ValueError) as exc:
+            log.error("bad live stream entry %r: %s", fields, exc)
+            return
+        self._deliver({"type": message.pop("type"), "seq": seq, **message})
