@@ -44,10 +44,12 @@ def serve(
     """Migrate the database to the latest revision, then serve the API and dashboard."""
     import uvicorn
 
+    from app.core.logging import configure_logging
     from app.db.migrate import upgrade
     from app.main import create_app
 
     settings = get_settings()
+    configure_logging(settings.log_format, settings.log_level)
     if migrate:
         upgrade(settings.sqlalchemy_url)
     uvicorn.run(

@@ -6,12 +6,14 @@ Web code calls this; this module calls the pure algorithms in ``app.positioning`
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
 from typing import Any
 
 import numpy as np
 from anyio import to_thread
 
+from app.core.metrics import BUS_PUBLISH_FAILURES, OBSERVATIONS, SOLVE_SECONDS
 from app.positioning.solvers import PoseSolution, solve_pose, validate_pose
 from app.schemas.agent import PoseOut
 from app.schemas.observation import ObservationIn, ObservationOut, Validation
@@ -100,10 +102,13 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
         raise NotFound(f"agent {agent_id} not found")
     if not state.registry.lamps_loaded():
         await to_thread.run_sync(state.registry.lamps)
-    # A pose solve takes well under a few milliseconds; a thread hop would cost more.
+    # A pose solve takes well under a millisecond; a thread hop would cost more.
+    t0 = time.perf_counter()
     solution, used, unknown = _solve(state, agent, obs)
+    SOLVE_SECONDS.labels(solution.method or "none").observe(time.perf_counter() - t0)
     if not solution.ok:
         state.stats["rejected"] += 1
+        OBSERVATIONS.labels("rejected", solution.reason.value if solution.reason else "").inc()
         raise Invalid(
             solution.message,
             reason=solution.reason.value if solution.reason else None,
@@ -119,8 +124,11 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
         agent.id, agent.name, agent.kind, floor, pose.model_dump(), accuracy, solution.method, ts
     )
     seq = await state.bus.publish("pose", message, ts=ts)
+    if seq is None:
+        BUS_PUBLISH_FAILURES.inc()
     state.history.add(_history_record(agent.id, obs, floor, pose, accuracy, solution, residual))
     state.stats["accepted"] += 1
+    OBSERVATIONS.labels("accepted", "").inc()
     return ObservationOut(
         pose=pose,
         accuracy_m=accuracy,

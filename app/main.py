@@ -14,10 +14,13 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
 from app.api.routes import agents, audit, lamps, misc, stream
 from app.core.config import Settings, get_settings
+from app.core.logging import RequestIdMiddleware
+from app.core.metrics import bind_live_source
 from app.services.errors import ServiceError
 from app.state import AppState
 
@@ -31,6 +34,7 @@ def _json_safe(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_json_safe(v) for v in value]
     return value
+
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +50,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await state.bus.start()
         state.history.start()
         app.state.vlp = state
+        bind_live_source(
+            lambda: (state.hub.client_count, state.hub.queue_depths(), state.hub.dropped_clients)
+        )
         try:
             yield
         finally:
@@ -70,6 +77,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     for module in (misc, lamps, agents, audit, stream):
         app.include_router(module.router)
+    Instrumentator(excluded_handlers=["/metrics", "/healthz"]).instrument(app).expose(
+        app, include_in_schema=False
+    )
+    app.add_middleware(RequestIdMiddleware)
     if settings.web_dir.is_dir():
         app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
     return app

@@ -27,6 +27,8 @@ class Settings(BaseSettings):
     admin_token: str = DEV_ADMIN_TOKEN
     public_dashboard: bool = False
     redis_url: str | None = Field(default=None, description="Fan-out across replicas")
+    log_format: Literal["json", "text"] = "text"
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
     web_dir: Path = REPO_ROOT / "web"

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from anyio import to_thread
 from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from sqlalchemy import text
 
 from app import __version__
 from app.api.deps import StateDep
+from app.state import AppState
 
 router = APIRouter(tags=["misc"])
 
@@ -13,6 +17,33 @@ router = APIRouter(tags=["misc"])
 @router.get("/healthz", summary="Liveness (no auth)")
 def healthz() -> dict[str, str]:
     return {"status": "ok"}
+
+
+@router.get(
+    "/readyz",
+    summary="Readiness: database and bus reachable (no auth)",
+    responses={503: {"description": "A dependency is down"}},
+)
+async def readyz(state: StateDep) -> JSONResponse:
+    checks: dict[str, str] = {}
+    try:
+        await to_thread.run_sync(_ping_database, state)
+        checks["database"] = "ok"
+    except Exception as exc:
+        checks["database"] = f"error: {type(exc).__name__}"
+    if state.settings.redis_url:
+        checks["redis"] = "ok" if await state.bus.ping() else "error: unreachable"
+    else:
+        checks["redis"] = "disabled"
+    ok = all(v in ("ok", "disabled") for v in checks.values())
+    return JSONResponse(
+        {"status": "ok" if ok else "unavailable", **checks}, status_code=200 if ok else 503
+    )
+
+
+def _ping_database(state: AppState) -> None:
+    with state.engine.connect() as conn:
+        conn.execute(text("SELECT 1"))
 
 
 @router.get("/api/v1/config", summary="What the dashboard needs to know (no auth)")

@@ -31,13 +31,15 @@ async def positions(websocket: WebSocket) -> None:
     heartbeats keep idle links alive."""
     principal = await websocket_viewer(websocket)
     if principal is False:
-        await websocket.close(code=status.WS_1008_POLICY_VIOLATION,
-                              reason="viewer or admin token required")
+        await websocket.close(
+            code=status.WS_1008_POLICY_VIOLATION, reason="viewer or admin token required"
+        )
         return
     since = _since(websocket)
     if since == -1:
-        await websocket.close(code=status.WS_1008_POLICY_VIOLATION,
-                              reason="since must be a non-negative integer seq")
+        await websocket.close(
+            code=status.WS_1008_POLICY_VIOLATION, reason="since must be a non-negative integer seq"
+        )
         return
     state: AppState = websocket.app.state.vlp
     await websocket.accept()
@@ -56,12 +58,16 @@ async def positions(websocket: WebSocket) -> None:
             await receiver
 
 
-async def _pump(websocket: WebSocket, state: AppState, sub: Subscriber,
-                receiver: asyncio.Task[None]) -> None:
+async def _pump(
+    websocket: WebSocket, state: AppState, sub: Subscriber, receiver: asyncio.Task[None]
+) -> None:
     while True:
         getter = asyncio.ensure_future(sub.queue.get())
-        done, _ = await asyncio.wait({getter, receiver}, timeout=state.settings.ws_heartbeat_s,
-                                     return_when=asyncio.FIRST_COMPLETED)
+        done, _ = await asyncio.wait(
+            {getter, receiver},
+            timeout=state.settings.ws_heartbeat_s,
+            return_when=asyncio.FIRST_COMPLETED,
+        )
         if receiver in done:
             getter.cancel()
             return
@@ -71,8 +77,10 @@ async def _pump(websocket: WebSocket, state: AppState, sub: Subscriber,
             getter.cancel()
             text = state.hub.heartbeat()
         if sub.overflowed.is_set():
-            await websocket.close(code=status.WS_1013_TRY_AGAIN_LATER,
-                                  reason="client too slow; reconnect for a fresh snapshot")
+            await websocket.close(
+                code=status.WS_1013_TRY_AGAIN_LATER,
+                reason="client too slow; reconnect for a fresh snapshot",
+            )
             return
         await websocket.send_text(text)
         if sub.must_resync and sub.queue.empty():

@@ -1,0 +1,42 @@
+"""Operations endpoints: readiness, metrics, request ids."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+from app.core.config import Settings
+from app.positioning.geometry import Pose
+from tests.api.test_observations import LAMPS, post, sightings
+from tests.conftest import create_agent, create_lamps, make_client
+
+
+def test_readyz_reports_database_and_bus(client: TestClient) -> None:
+    r = client.get("/readyz")
+    assert r.status_code == 200
+    assert r.json() == {"status": "ok", "database": "ok", "redis": "disabled"}
+
+
+def test_readyz_is_503_when_redis_is_unreachable(settings: Settings) -> None:
+    broken = settings.model_copy(update={"redis_url": "redis://127.0.0.1:1/0"})
+    with make_client(broken) as client:
+        r = client.get("/readyz")
+        assert r.status_code == 503
+        assert r.json()["redis"].startswith("error")
+
+
+def test_metrics_count_observations_and_solve_time(client: TestClient) -> None:
+    create_lamps(client, LAMPS)
+    agent_id, headers = create_agent(client)
+    post(client, agent_id, headers, lamps=sightings(Pose.from_ypr(0.6, 0.6, 0.2)))
+    post(client, agent_id, headers, lamps=[])
+    text = client.get("/metrics").text
+    assert 'vlp_observations_total{reason="",result="accepted"}' in text
+    assert 'result="rejected"' in text
+    assert "vlp_solve_seconds_bucket" in text and "vlp_ws_clients" in text
+    assert "http_request_duration_seconds" in text
+
+
+def test_request_id_is_echoed_or_made(client: TestClient) -> None:
+    assert client.get("/healthz", headers={"X-Request-ID": "abc-1"}).headers["x-request-id"] \
+        == "abc-1"
+    assert len(client.get("/healthz").headers["x-request-id"]) == 32
