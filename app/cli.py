@@ -30,6 +30,7 @@ cli.add_typer(lamps_cli, name="lamps")
 
 
 def _logging() -> None:
+    logging.getLogger("httpx").setLevel(logging.WARNING)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
