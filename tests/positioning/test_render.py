@@ -148,3 +148,18 @@ def test_readout_reversed_flips_code() -> None:
     b = render_crop("1234", size=200, diameter_px=180, phase_us=0.0, rng=0, read_noise=0.0,
                     full_well_e=None, readout_reversed=True)  # fmt: skip
     assert np.array_equal(a.line_times_us[::-1], b.line_times_us)
+
+
+def test_radial_profile_paths_agree() -> None:
+    from app.positioning.render import _radial
+
+    pose = Pose.from_ypr(0.1, 0.0, 0.0, yaw_deg=15.0, pitch_deg=7.0)
+    lamp = RenderLamp(None, [0.2, 0.1, 2.0], diameter_m=0.4)
+    cam_d = CameraModel(width=640, height=480, fx=500.0, fy=500.0, cx=319.5, cy=239.5,
+                        dist=(1e-12, 0.0, 0.0, 0.0, 0.0))  # fmt: skip
+    a = _radial(CAM, pose, lamp, 200, 150, 160, 120)
+    b = _radial(cam_d, pose, lamp, 200, 150, 160, 120)
+    assert a.shape == (120, 160) and np.allclose(a, b, atol=1e-4)
+    uv, _ = CAM.project(np.array([[0.2, 0.1, 2.0]]), pose)
+    u, v = np.round(uv[0]).astype(int)
+    assert a[v - 150, u - 200] < 0.02

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -17,15 +19,17 @@ from app.positioning.roi import (
 
 CAM = CameraModel(width=1600, height=1200, fx=1400.0, fy=1400.0, cx=799.5, cy=599.5)
 DETECTORS = [detect_regions, detect_regions_reference]
+Detector = Callable[..., list[LampRegion]]
 
 
 def _grid(seed: int, dx: float = 0.0, dy: float = 0.0) -> list[RenderLamp]:
     rng = np.random.default_rng(seed)
-    return [
-        RenderLamp(f"{int(rng.integers(10000)):04d}", [(i - 1.5) * 0.62 + dx, (j - 1) * 0.62 + dy, 2.04])
-        for i in range(4)
-        for j in range(3)
-    ]  # fmt: skip
+    lamps = []
+    for i in range(4):
+        for j in range(3):
+            pos = [(i - 1.5) * 0.62 + dx, (j - 1) * 0.62 + dy, 2.04]
+            lamps.append(RenderLamp(f"{int(rng.integers(10000)):04d}", pos))
+    return lamps
 
 
 def _match(regions: list[LampRegion], frame: RenderResult) -> list[tuple[LampRegion, int, float]]:
@@ -47,7 +51,9 @@ def grid_frame() -> RenderResult:
 
 
 @pytest.mark.parametrize("detector", DETECTORS)
-def test_twelve_lamps_found_with_subpixel_centres(detector, grid_frame: RenderResult) -> None:  # type: ignore[no-untyped-def]
+def test_twelve_lamps_found_with_subpixel_centres(
+    detector: Detector, grid_frame: RenderResult
+) -> None:
     regions = detector(grid_frame.image)
     assert len(regions) == 12
     matches = _match(regions, grid_frame)
@@ -63,7 +69,7 @@ def test_twelve_lamps_found_with_subpixel_centres(detector, grid_frame: RenderRe
 
 
 @pytest.mark.parametrize("detector", DETECTORS)
-def test_border_lamps_flagged(detector) -> None:  # type: ignore[no-untyped-def]
+def test_border_lamps_flagged(detector: Detector) -> None:
     # Shift the grid so the outer lamps are cut by the left and top borders.
     frame = render_frame(CAM, Pose.from_ypr(0.0, 0.0, 0.0), _grid(1, dx=-0.5, dy=-0.28),
                          row_time_us=100 / 6, exposure_us=20.0, rng=2)  # fmt: skip
@@ -79,7 +85,7 @@ def test_border_lamps_flagged(detector) -> None:  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.parametrize("detector", DETECTORS)
-def test_portrait_stripes_along_columns(detector) -> None:  # type: ignore[no-untyped-def]
+def test_portrait_stripes_along_columns(detector: Detector) -> None:
     cam = CameraModel(width=1200, height=1600, fx=1400.0, fy=1400.0, cx=599.5, cy=799.5)
     lamps = [RenderLamp("1111", [0.3, 0.5, 2.0]), RenderLamp("2222", [-0.3, -0.4, 2.0])]
     frame = render_frame(cam, Pose.from_ypr(0.0, 0.0, 0.0), lamps, row_time_us=100 / 6,

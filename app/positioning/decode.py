@@ -1,0 +1,466 @@
+"""Classical (non-learned) lamp decoders: ITF codes and FDMA frequencies from stripes.
+
+Pipeline for one :class:`~app.positioning.roi.LampRegion`:
+
+1. :func:`stripe_profile`: for every sensor line crossing the disc, the mean grey level over the
+   central ``chord_fraction`` of the disc's chord on that line (only pixels inside the fitted
+   disc outline), giving a 1-D profile across the stripes.
+2. ITF (:class:`ITFDecoder`), self-clocked, two passes: (a) a global mid-level threshold gives
+   runs whose median is a narrow element; (b) with that scale, the disc's brightness envelope
+   (running max / min over 12 narrow elements, longer than the 10-tau quiet) normalises the
+   profile and the mid-envelope threshold gives sub-line run lengths. Runs go to
+   :func:`app.positioning.itf.decode_linear` (every whole frame in view votes). Both passes
+   must agree if both decode.
+3. FDMA (:class:`FDMADecoder`): a log profile reaching past the bright core
+   (:func:`fdma_profile`), detrended by a one-period moving average, is
+   Fourier-analysed (Hann window, zero padding, parabolic peak); with ``row_time_us`` known the
+   stripe period gives the frequency, matched to the candidate frequencies. A square-wave check
+   (even run lengths) keeps ITF lamps out.
+
+Decoders follow the :class:`Decoder` protocol and are tried in order of cost by
+:func:`decode_region`; a learned decoder or a registry-constrained one fits in the same list.
+
+Conventions:
+
+- Images ``(H, W)`` indexed ``[row, col]`` = ``[v, u]``; pixel ``(u, v)`` with the origin at
+  the centre of the top-left pixel.
+- A *line* is a sensor line: an image row when ``region.stripes_along == "rows"``, an image
+  column for ``"cols"``. Profiles are indexed by line in increasing image coordinate (v, or u);
+  a code read against that order is reported ``reversed``.
+- Timing in microseconds (``row_time_us`` = time between successive sensor lines of *this*
+  image, so a 2x downscaled image has twice the sensor's row time); frequencies in Hz; widths
+  and periods in lines.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.positioning.itf import DecodeResult, decode_linear
+from app.positioning.roi import LampRegion, ellipse_chord
+
+FloatArray = NDArray[np.float64]
+ImageArray = NDArray[Any]
+
+
+@dataclass(frozen=True)
+class DecodeContext:
+    """What a decoder may know besides the image.
+
+    ``row_time_us`` of this image (needed for FDMA and to report ``unit_us``);
+    ``frequencies_hz`` the FDMA candidates; ``uids`` the registry's UIDs (None = any);
+    ``unit_us_range`` allowed ITF unit (spec: 10..1000 us).
+    """
+
+    row_time_us: float | None = None
+    frequencies_hz: tuple[float, ...] = ()
+    uids: frozenset[str] | None = None
+    unit_us_range: tuple[float, float] = (10.0, 1000.0)
+
+
+@dataclass(frozen=True)
+class LampDecode:
+    """A decoded lamp: ``uid`` (ITF) or ``frequency_hz`` (FDMA, the matched candidate, with the
+    measured value in ``measured_frequency_hz``). ``tau_lines`` is the narrow element (ITF) or
+    the stripe period (FDMA) in lines."""
+
+    kind: Literal["itf", "fdma"]
+    uid: str | None
+    frequency_hz: float | None
+    confidence: float
+    decoder: str
+    reversed: bool = False
+    tau_lines: float | None = None
+    unit_us: float | None = None
+    measured_frequency_hz: float | None = None
+    votes: int = 1
+
+
+class Decoder(Protocol):
+    """A lamp decoder; ``cost`` orders a chain (cheapest first)."""
+
+    name: str
+    cost: float
+
+    def decode(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext
+    ) -> LampDecode | None: ...
+
+
+@dataclass(frozen=True)
+class StripeProfile:
+    """``values`` (n,) mean grey level per line; ``lines`` (n,) the line coordinate (v for row
+    stripes, u for column stripes); ``widths`` (n,) chord pixels averaged per line."""
+
+    lines: FloatArray
+    values: FloatArray
+    widths: FloatArray
+
+
+def stripe_profile(
+    image: ImageArray, region: LampRegion, *, chord_fraction: float = 0.6, margin: float = 0.92
+) -> StripeProfile:
+    """Profile across the stripes of ``region`` (see module doc).
+
+    Lines are those whose disc chord, shrunk to ``margin`` of the radius, is non-empty; on each
+    the central ``chord_fraction`` of the chord is averaged. Without an ellipse the bbox is
+    used.
+    """
+    img = np.asarray(image)
+    if region.stripes_along == "cols":
+        img = img.T
+    n_lines, n_cols = img.shape
+    x, y, w, h = region.bbox
+    if region.stripes_along == "cols":
+        x, y, w, h = y, x, h, w
+    lines: list[float] = []
+    vals: list[float] = []
+    widths: list[float] = []
+    if region.ellipse is not None:
+        cu, cv, a, b, th = region.ellipse
+        ell = (cu, cv, a * margin, b * margin, th)
+        if region.stripes_along == "cols":
+            # in the transposed frame u and v swap: mirror the ellipse across the diagonal
+            ell = (cv, cu, a * margin, b * margin, np.pi / 2.0 - th)
+        ext = float(max(a, b))
+        centre_line = ell[1]
+        lo_line = max(int(np.floor(centre_line - ext)), 0)
+        hi_line = min(int(np.ceil(centre_line + ext)), n_lines - 1)
+        for r in range(lo_line, hi_line + 1):
+            ch = ellipse_chord(ell, float(r), "rows")
+            if ch is None:
+                continue
+            mid, half = 0.5 * (ch[0] + ch[1]), 0.5 * (ch[1] - ch[0]) * chord_fraction
+            c0 = max(int(np.ceil(mid - half)), 0)
+            c1 = min(int(np.floor(mid + half)), n_cols - 1)
+            if c1 < c0:
+                continue
+            lines.append(float(r))
+            vals.append(float(img[r, c0 : c1 + 1].mean()))
+            widths.append(float(c1 - c0 + 1))
+    else:
+        mid, half = x + 0.5 * (w - 1), 0.5 * w * chord_fraction
+        c0, c1 = max(int(np.ceil(mid - half)), 0), min(int(np.floor(mid + half)), n_cols - 1)
+        for r in range(y, y + h):
+            lines.append(float(r))
+            vals.append(float(img[r, c0 : c1 + 1].mean()))
+            widths.append(float(c1 - c0 + 1))
+    return StripeProfile(np.array(lines), np.array(vals), np.array(widths))
+
+
+def fdma_profile(
+    image: ImageArray, region: LampRegion, *, extend: float = 1.5, chord_fraction: float = 0.6
+) -> FloatArray:
+    """Log profile (n,) across the stripes for frequency estimation.
+
+    Real lamps are much brighter in the core than at the rim, and the thresholded region covers
+    the core only, while the stripes continue into the dim halo. So the profile spans
+    ``extend`` x the region's half-size on either side of its centre across the stripes,
+    averages the central ``chord_fraction`` of the region's width along them, and takes
+    ``log1p`` of the mean to flatten the brightness envelope.
+    """
+    img = np.asarray(image)
+    u, v = region.center
+    x, y, w, h = region.bbox
+    if region.stripes_along == "cols":
+        img = img.T
+        u, v, x, y, w, h = v, u, y, x, h, w
+    half = 0.5 * max(w, h)
+    l0 = max(int(np.floor(v - extend * half)), 0)
+    l1 = min(int(np.ceil(v + extend * half)) + 1, img.shape[0])
+    c0 = max(int(np.floor(u - 0.5 * chord_fraction * w)), 0)
+    c1 = min(int(np.ceil(u + 0.5 * chord_fraction * w)) + 1, img.shape[1])
+    if l1 <= l0 or c1 <= c0:
+        return np.zeros(0)
+    return np.asarray(np.log1p(img[l0:l1, c0:c1].astype(np.float64).mean(axis=1)))
+
+
+def _running(values: FloatArray, window: int, mode: str) -> FloatArray:
+    """Running max / min / mean over ``window`` samples (edges padded by reflection)."""
+    window = max(int(window) | 1, 1)
+    if window == 1 or values.size == 0:
+        return values.copy()
+    pad = window // 2
+    padded = np.pad(values, pad, mode="edge" if mode != "mean" else "reflect")
+    view = np.lib.stride_tricks.sliding_window_view(padded, window)
+    if mode == "max":
+        return np.asarray(view.max(axis=1), dtype=np.float64)
+    if mode == "min":
+        return np.asarray(view.min(axis=1), dtype=np.float64)
+    return np.asarray(view.mean(axis=1), dtype=np.float64)
+
+
+def runs_from_profile(
+    values: FloatArray, threshold: FloatArray | float
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Run widths (m,) in lines (sub-line, from linear interpolation of the threshold
+    crossings) and levels (m,) (True = above threshold) of a profile (n,). The first and last
+    runs end at the profile's ends (-0.5 and n - 0.5)."""
+    s = np.asarray(values, dtype=np.float64) - np.asarray(threshold, dtype=np.float64)
+    if s.size == 0:
+        return np.zeros(0), np.zeros(0, dtype=np.bool_)
+    s = np.where(s == 0, 1e-9, s)
+    pos = s > 0
+    idx = np.flatnonzero(pos[1:] != pos[:-1])
+    cross = idx + s[idx] / (s[idx] - s[idx + 1])
+    bounds = np.concatenate([[-0.5], cross, [s.size - 0.5]])
+    widths = np.diff(bounds)
+    levels = np.empty(widths.size, dtype=np.bool_)
+    levels[0] = bool(pos[0])
+    levels[1:] = ~levels[0]
+    levels[2::2] = levels[0]
+    return widths, levels
+
+
+@dataclass
+class ITFDecoder:
+    """Self-clocked classical ITF decoder (two binarisation passes, frames voted)."""
+
+    name: str = "itf-classical"
+    cost: float = 1.0
+    chord_fraction: float = 0.6
+    min_confidence: float = 0.1
+
+    def decode_profile(self, values: FloatArray) -> DecodeResult | None:
+        """Decode a stripe profile (n,) in line order."""
+        p = np.asarray(values, dtype=np.float64)
+        if p.size < 30:
+            return None
+        lo, hi = np.percentile(p, [5, 95])
+        if hi - lo < 8.0:
+            return None
+        results: list[DecodeResult] = []
+        w1, l1 = runs_from_profile(p, 0.5 * (lo + hi))
+        r1 = decode_linear(w1, l1, min_confidence=self.min_confidence)
+        if r1 is not None:
+            results.append(r1)
+        inner = w1[1:-1]
+        if inner.size >= 5:
+            tau = float(np.median(inner))
+            win = int(round(12 * tau))
+            up = _running(_running(p, win, "max"), max(int(tau), 1), "mean")
+            down = _running(_running(p, max(int(4 * tau), 3), "min"), max(int(tau), 1), "mean")
+            w2, l2 = runs_from_profile(p, 0.5 * (up + down))
+            r2 = decode_linear(w2, l2, min_confidence=self.min_confidence)
+            if r2 is not None:
+                results.append(r2)
+        if not results:
+            return None
+        if len({r.uid for r in results}) > 1 or len({r.reversed for r in results}) > 1:
+            return None  # the passes disagree: never guess
+        return max(results, key=lambda r: r.confidence)
+
+    def decode(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext
+    ) -> LampDecode | None:
+        prof = stripe_profile(image, region, chord_fraction=self.chord_fraction)
+        res = self.decode_profile(prof.values)
+        if res is None:
+            return None
+        if context.uids is not None and res.uid not in context.uids:
+            return None
+        unit_us = None
+        if context.row_time_us is not None:
+            unit_us = res.tau * context.row_time_us
+            lo, hi = context.unit_us_range
+            if not lo * 0.8 <= unit_us <= hi * 1.25:
+                return None
+        return LampDecode(
+            kind="itf",
+            uid=res.uid,
+            frequency_hz=None,
+            confidence=res.confidence,
+            decoder=self.name,
+            reversed=res.reversed,
+            tau_lines=res.tau,
+            unit_us=unit_us,
+            votes=res.votes,
+        )
+
+
+@dataclass(frozen=True)
+class FrequencyEstimate:
+    """Stripe period (lines), its frequency (Hz, if the row time is known), the share of the
+    profile's AC power in the peak (0..1), and the coefficient of variation of the cycle
+    lengths (pairs of neighbouring runs; a square wave has even cycles)."""
+
+    period_lines: float
+    frequency_hz: float | None
+    peak_share: float
+    run_cv: float
+
+
+def estimate_stripe_period(
+    values: FloatArray,
+    *,
+    min_period: float = 3.0,
+    max_period: float | None = None,
+    row_time_us: float | None = None,
+) -> FrequencyEstimate | None:
+    """Dominant stripe period of a profile (n,) within ``[min_period, max_period]`` lines."""
+    p = np.asarray(values, dtype=np.float64)
+    n = p.size
+    if n < 8:
+        return None
+    max_p = float(max_period) if max_period is not None else n / 2.0
+    max_p = min(max_p, float(n))
+    trend = _running(p, int(round(max_p)), "mean")
+    x = (p - trend) * np.hanning(n)
+    nfft = 1 << int(np.ceil(np.log2(max(n * 16, 1024))))
+    spec = np.abs(np.fft.rfft(x, nfft)) ** 2
+    freqs = np.fft.rfftfreq(nfft)
+    band = (freqs >= 1.0 / max_p) & (freqs <= 1.0 / min_period)
+    if not np.any(band):
+        return None
+    idx_band = np.flatnonzero(band)
+    k = int(idx_band[np.argmax(spec[band])])
+    if 0 < k < spec.size - 1:
+        a, b, c = np.log(spec[k - 1 : k + 2] + 1e-12)
+        den = a - 2 * b + c
+        shift = 0.5 * (a - c) / den if den < 0 else 0.0
+    else:
+        shift = 0.0
+    f = (k + float(np.clip(shift, -0.5, 0.5))) / nfft
+    period = 1.0 / f
+    # Share of the AC power within +-1.5 natural bins of the peak.
+    nat = nfft / n
+    near = np.abs(np.arange(spec.size) - k) <= 1.5 * nat
+    total = float(spec[1:].sum())
+    share = float(spec[near].sum() / total) if total > 0 else 0.0
+    widths, _ = runs_from_profile(p, trend)
+    inner = widths[1:-1]
+    # Cycle lengths (ON + OFF neighbours): even for a square wave even when blooming widens
+    # the bright stripes; very uneven for an ITF code (2..13 tau).
+    cycles = inner[:-1] + inner[1:]
+    cv = float(cycles.std() / cycles.mean()) if cycles.size >= 2 else 1.0
+    freq_hz = 1e6 / (period * row_time_us) if row_time_us else None
+    return FrequencyEstimate(period, freq_hz, share, cv)
+
+
+@dataclass
+class FDMADecoder:
+    """Stripe-frequency decoder for FDMA lamps (square waves, 50 % duty)."""
+
+    name: str = "fdma-fft"
+    cost: float = 0.5
+    chord_fraction: float = 0.6
+    extend: float = 1.5
+    rel_tolerance: float = 0.06
+    min_peak_share: float = 0.25
+    max_run_cv: float = 0.3
+    min_periods: float = 1.5
+
+    def decode(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext
+    ) -> LampDecode | None:
+        rt = context.row_time_us
+        if rt is None or not context.frequencies_hz:
+            return None
+        cands = np.asarray(sorted(context.frequencies_hz), dtype=np.float64)
+        periods = 1e6 / (cands * rt)
+        # Two views: past the core into the halo (real lamps), and inside the fitted disc
+        # (sharp-edged lamps, whose rim would dominate the first). The first that passes wins.
+        inside = np.log1p(stripe_profile(image, region, chord_fraction=self.chord_fraction).values)
+        for values in (
+            fdma_profile(image, region, extend=self.extend, chord_fraction=self.chord_fraction),
+            np.asarray(inside, dtype=np.float64),
+        ):
+            res = self._match(values, cands, periods, rt)
+            if res is not None:
+                return res
+        return None
+
+    def _match(
+        self, values: FloatArray, cands: FloatArray, periods: FloatArray, rt: float
+    ) -> LampDecode | None:
+        n = values.size
+        max_p = min(float(periods.max()) * 1.3, n / self.min_periods)
+        min_p = max(float(periods.min()) / 1.3, 2.0)
+        if max_p <= min_p:
+            return None
+        est = estimate_stripe_period(values, min_period=min_p, max_period=max_p, row_time_us=rt)
+        if est is None or est.frequency_hz is None:
+            return None
+        if est.peak_share < self.min_peak_share or est.run_cv > self.max_run_cv:
+            return None
+        rel = np.abs(np.log(cands / est.frequency_hz))
+        best = int(np.argmin(rel))
+        err = float(np.exp(rel[best]) - 1.0)
+        if err > self.rel_tolerance:
+            return None
+        # Separation from the runner-up candidate also counts.
+        second = float(np.exp(np.sort(rel)[1]) - 1.0) if cands.size > 1 else 1.0
+        conf = float(
+            np.clip(1.0 - err / self.rel_tolerance, 0.0, 1.0)
+            * min(1.0, est.peak_share / 0.5)
+            * min(1.0, (second - err) / max(second, 1e-9) * 2.0)
+        )
+        return LampDecode(
+            kind="fdma",
+            uid=None,
+            frequency_hz=float(cands[best]),
+            confidence=conf,
+            decoder=self.name,
+            tau_lines=est.period_lines,
+            measured_frequency_hz=est.frequency_hz,
+        )
+
+
+def default_decoders() -> list[Decoder]:
+    """The classical chain, cheapest first."""
+    return sorted([FDMADecoder(), ITFDecoder()], key=lambda d: d.cost)
+
+
+@dataclass
+class DecoderChain:
+    """Try ``decoders`` in order of cost; the first result with ``confidence >= min_confidence``
+    wins."""
+
+    decoders: list[Decoder] = field(default_factory=default_decoders)
+    min_confidence: float = 0.0
+
+    def decode(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext
+    ) -> LampDecode | None:
+        for dec in sorted(self.decoders, key=lambda d: d.cost):
+            res = dec.decode(image, region, context)
+            if res is not None and res.confidence >= self.min_confidence:
+                return res
+        return None
+
+
+def decode_region(
+    image: ImageArray,
+    region: LampRegion,
+    context: DecodeContext | None = None,
+    decoders: Sequence[Decoder] | None = None,
+) -> LampDecode | None:
+    """Decode one region with ``decoders`` (default: the classical chain)."""
+    chain = DecoderChain(list(decoders) if decoders is not None else default_decoders())
+    return chain.decode(image, region, context or DecodeContext())
+
+
+def decode_regions(
+    image: ImageArray,
+    regions: Sequence[LampRegion],
+    context: DecodeContext | None = None,
+    decoders: Sequence[Decoder] | None = None,
+    *,
+    skip_flagged: bool = True,
+) -> list[LampDecode | None]:
+    """Decode each region (``None`` where it fails). With ``skip_flagged`` regions cut by the
+    border or too small are not tried (paper A: failed decodes there cost time)."""
+    ctx = context or DecodeContext()
+    chain = DecoderChain(list(decoders) if decoders is not None else default_decoders())
+    out: list[LampDecode | None] = []
+    for reg in regions:
+        if skip_flagged and (reg.cut_by_border or reg.too_small):
+            out.append(None)
+            continue
+        out.append(chain.decode(image, reg, ctx))
+    return out

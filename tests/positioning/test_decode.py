@@ -1,0 +1,141 @@
+"""Tests for the classical decoders on rendered crops and frames and on real Luxapose photos."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from app.positioning.camera import CameraModel
+from app.positioning.decode import (
+    DecodeContext,
+    DecoderChain,
+    FDMADecoder,
+    ITFDecoder,
+    decode_region,
+    decode_regions,
+    runs_from_profile,
+)
+from app.positioning.geometry import Pose
+from app.positioning.render import RenderLamp, render_crop, render_frame
+from app.positioning.roi import detect_regions
+
+FREQS = (2000.0, 2500.0, 3000.0, 3500.0, 4000.0)
+LUX = Path(__file__).resolve().parents[3] / "shared" / "data" / "luxapose"
+if not LUX.is_dir():
+    LUX = Path("/work/shared/data/luxapose")
+
+
+def test_runs_from_profile_subpixel() -> None:
+    p = np.array([0, 0, 10, 10, 10, 0, 0, 0, 10, 10], dtype=float)
+    w, lv = runs_from_profile(p, 5.0)
+    assert np.allclose(w, [2.0, 3.0, 3.0, 2.0]) and list(lv) == [False, True, False, True]
+    assert w.sum() == pytest.approx(p.size)
+
+
+def test_clear_crops_all_right() -> None:
+    rng = np.random.default_rng(11)
+    for i in range(24):
+        uid = f"{int(rng.integers(10000)):04d}"
+        rot, rev = bool(i % 2), bool((i // 2) % 2)
+        crop = render_crop(uid, size=360, diameter_px=300, narrow_rows=float(rng.uniform(3, 4.5)),
+                           rng=i, rotate90=rot, readout_reversed=rev)  # fmt: skip
+        regions = detect_regions(crop.image)
+        assert len(regions) == 1
+        res = decode_region(crop.image, regions[0], DecodeContext(row_time_us=crop.row_time_us))
+        assert res is not None and res.kind == "itf"
+        assert res.uid == uid and res.reversed == rev
+        assert res.unit_us == pytest.approx(100.0, rel=0.08)
+
+
+def test_background_d_crop_and_jpeg() -> None:
+    crop = render_crop("0427", rng=5, jpeg_quality=75)  # 800 x 800, 600 px, 6 rows per narrow
+    regions = detect_regions(crop.image)
+    res = decode_region(crop.image, regions[0], DecodeContext(row_time_us=crop.row_time_us))
+    assert res is not None and res.uid == "0427" and res.votes >= 2
+
+
+def test_blurred_crops_never_wrong() -> None:
+    rng = np.random.default_rng(12)
+    wrong = 0
+    for i in range(12):
+        uid = f"{int(rng.integers(10000)):04d}"
+        crop = render_crop(uid, size=360, diameter_px=300, narrow_rows=4.0, rng=100 + i,
+                           motion_blur_px=float(rng.uniform(5, 30)),
+                           motion_angle_deg=float(rng.choice([45.0, 90.0])),
+                           defocus_px=float(rng.uniform(0, 6)))  # fmt: skip
+        for reg in detect_regions(crop.image):
+            res = decode_region(crop.image, reg, DecodeContext(row_time_us=crop.row_time_us))
+            wrong += res is not None and res.uid != uid
+    assert wrong == 0
+
+
+def test_full_frame() -> None:
+    cam = CameraModel(width=1600, height=1200, fx=2400.0, fy=2400.0, cx=799.5, cy=599.5)
+    uids = ["1234", "5678", "0007", "9990"]
+    xy = [(-0.31, -0.2), (0.31, -0.2), (-0.31, 0.22), (0.31, 0.22)]
+    lamps = [RenderLamp(u, [x, y, 2.04]) for u, (x, y) in zip(uids, xy, strict=True)]
+    frame = render_frame(cam, Pose.from_ypr(0.0, 0.0, 0.0, yaw_deg=3.0), lamps,
+                         row_time_us=40.0, exposure_us=20.0, rng=9)  # fmt: skip
+    regions = detect_regions(frame.image)
+    results = decode_regions(frame.image, regions, DecodeContext(row_time_us=40.0))
+    got = {r.uid for r in results if r is not None}
+    assert got == set(uids)
+
+
+def test_fdma_crops_and_itf_not_fdma() -> None:
+    ctx_rt = 100.0 / 4.75  # about the Luxapose row time
+    for i, f in enumerate(FREQS * 2):
+        crop = render_crop(None, frequency_hz=f, size=200, diameter_px=120, narrow_rows=4.75,
+                           rng=i, rotate90=i >= 5)  # fmt: skip
+        reg = detect_regions(crop.image)[0]
+        res = decode_region(
+            crop.image, reg, DecodeContext(row_time_us=ctx_rt, frequencies_hz=FREQS)
+        )
+        assert res is not None and res.kind == "fdma" and res.frequency_hz == f
+        assert res.measured_frequency_hz == pytest.approx(f, rel=0.03)
+    # An ITF lamp with FDMA candidates in the context: the FDMA decoder (tried first) rejects it.
+    for seed in range(4):
+        crop = render_crop(
+            f"{seed * 1111:04d}", size=360, diameter_px=300, narrow_rows=4.0, rng=seed
+        )
+        reg = detect_regions(crop.image)[0]
+        ctx = DecodeContext(row_time_us=crop.row_time_us, frequencies_hz=(1000.0, 1500.0, 2500.0))
+        assert FDMADecoder().decode(crop.image, reg, ctx) is None
+        res = DecoderChain().decode(crop.image, reg, ctx)
+        assert res is not None and res.kind == "itf" and res.uid == f"{seed * 1111:04d}"
+
+
+def test_registry_constraint_and_chain_order() -> None:
+    crop = render_crop("2468", size=360, diameter_px=300, narrow_rows=4.0, rng=1)
+    reg = detect_regions(crop.image)[0]
+    ctx = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset({"1111"}))
+    assert ITFDecoder().decode(crop.image, reg, ctx) is None
+    chain = DecoderChain()
+    assert [d.cost for d in chain.decoders] == sorted(d.cost for d in chain.decoders)
+
+
+@pytest.mark.skipif(not LUX.is_dir(), reason="Luxapose photos not available")
+@pytest.mark.parametrize(
+    ("name", "axis", "expected"),
+    [
+        ("x_0_y_1.27.jpg", "rows", {2000.0, 2500.0, 3000.0, 3500.0, 4000.0}),
+        ("2014-02-27--18-16-34-97.jpg", "cols", {2000.0, 3000.0, 3500.0, 4000.0}),
+    ],
+)
+def test_luxapose_real_photos(name: str, axis: str, expected: set[float]) -> None:
+    # Decoded at half resolution by libjpeg (fast); one image line is then two sensor rows.
+    image = cv2.imread(str(LUX / name), cv2.IMREAD_REDUCED_GRAYSCALE_2)
+    assert image is not None
+    regions = detect_regions(image, threshold_fraction=0.12)
+    assert len(regions) == len(expected)
+    assert all(r.stripes_along == axis and not r.cut_by_border for r in regions)
+    ctx = DecodeContext(row_time_us=2 * 21.035, frequencies_hz=FREQS)
+    results = decode_regions(image, regions, ctx)
+    assert all(r is not None and r.kind == "fdma" for r in results)
+    assert {r.frequency_hz for r in results if r is not None} == expected
+    for r in results:
+        assert r is not None and r.measured_frequency_hz is not None
+        assert abs(r.measured_frequency_hz - r.frequency_hz) / r.frequency_hz < 0.03  # type: ignore[operator]
