@@ -45,5 +45,7 @@ async def test_fleet_runs_against_the_app(settings: Settings) -> None:
         assert a.mean_error_m is not None and a.mean_error_m < 0.05, a.as_dict()
     for a in phones:
         assert a.mean_error_m is not None and a.mean_error_m < 0.15, a.as_dict()
+    # the true pose, sent as the agent's claim, is judged consistent
+    assert sum(a.inconsistent for a in stats.per_agent.values()) <= 0.05 * stats.accepted
     assert {a["name"] for a in agents} == set(stats.per_agent)
     assert all(a["last_pose"] is not None for a in agents)
