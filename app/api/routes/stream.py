@@ -58,31 +58,29 @@ async def positions(websocket: WebSocket) -> None:
             await receiver
 
 
-async def _pump(
-    websocket: WebSocket, state: AppState, sub: Subscriber, receiver: asyncio.Task[None]
-) -> None:
+async def _pump(websocket: WebSocket, state: AppState, sub: Subscriber,
+                receiver: asyncio.Task[None]) -> None:
     while True:
         getter = asyncio.ensure_future(sub.queue.get())
-        done, _ = await asyncio.wait(
-            {getter, receiver},
-            timeout=state.settings.ws_heartbeat_s,
-            return_when=asyncio.FIRST_COMPLETED,
-        )
+        done, _ = await asyncio.wait({getter, receiver}, timeout=state.settings.ws_heartbeat_s,
+                                     return_when=asyncio.FIRST_COMPLETED)
         if receiver in done:
             getter.cancel()
             return
         if getter in done:
-            text = getter.result()
+            batch = [getter.result()]
+            # Everything already queued goes out now: one wake-up per burst, not per message.
+            while not sub.queue.empty():
+                batch.append(sub.queue.get_nowait())
         else:
             getter.cancel()
-            text = state.hub.heartbeat()
+            batch = [state.hub.heartbeat()]
         if sub.overflowed.is_set():
-            await websocket.close(
-                code=status.WS_1013_TRY_AGAIN_LATER,
-                reason="client too slow; reconnect for a fresh snapshot",
-            )
+            await websocket.close(code=status.WS_1013_TRY_AGAIN_LATER,
+                                  reason="client too slow; reconnect for a fresh snapshot")
             return
-        await websocket.send_text(text)
+        for text in batch:
+            await websocket.send_text(text)
         if sub.must_resync and sub.queue.empty():
             await websocket.close(code=1012, reason="resync: reconnect for a fresh snapshot")
             return
