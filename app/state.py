@@ -132,7 +132,8 @@ class AppState:
 
     def __post_init__(self) -> None:
         if self.settings.redis_url:
-            self.bus = RedisBus(self.settings.redis_url, self.apply_message)
+            self.bus = RedisBus(self.settings.redis_url, self.apply_message,
+                                prefix=self.settings.redis_prefix)
         else:
             self.bus = LocalBus(self.apply_message, lambda: self.hub.seq)
 

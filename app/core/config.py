@@ -27,6 +27,7 @@ class Settings(BaseSettings):
     admin_token: str = DEV_ADMIN_TOKEN
     public_dashboard: bool = False
     redis_url: str | None = Field(default=None, description="Fan-out across replicas")
+    redis_prefix: str = Field(default="vlp", pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
     log_format: Literal["json", "text"] = "text"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     host: str = "127.0.0.1"

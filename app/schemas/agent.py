@@ -66,6 +66,7 @@ class PoseOut(BaseModel):
 
 class LastPose(PoseOut):
     ts: float
+    floor: str | None
     accuracy_m: float
     method: str
 

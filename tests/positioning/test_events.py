@@ -1,0 +1,348 @@
+"""Event-camera VLP: event batches, frequency detection, GM-PHD tracking, pairwise positioning."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from app.positioning.event_sim import (
+    davis346_camera,
+    linear_trajectory,
+    simulate_events,
+    static_trajectory,
+)
+from app.positioning.events import (
+    EVENT_DTYPE,
+    EventBatch,
+    LedDetection,
+    PairwiseResult,
+    choose_position,
+    detect_leds,
+    load_events,
+    load_npz,
+    make_events,
+    match_frequencies,
+    pack_events,
+    pairwise_position,
+    unpack_events,
+)
+from app.positioning.geometry import Pose, gravity_in_camera
+from app.positioning.gmphd import GmPhdConfig, GmPhdFilter, Track
+from app.positioning.solvers import solve_pose
+
+CAM = davis346_camera()
+DISTORTED = davis346_camera(dist=(-0.12, 0.02, 0.0, 0.0, 0.0))
+LAYOUT = np.array(
+    [
+        [x / 1000.0, y / 1000.0, 1.0]
+        for x, y in [(200, 100), (500, 100), (200, 500), (350, 500), (500, 500), (350, 300)]
+    ]
+)
+
+
+def _batch(n: int, seed: int = 0) -> EventBatch:
+    rng = np.random.default_rng(seed)
+    return make_events(
+        np.sort(rng.integers(0, 10**9, n)),
+        rng.integers(0, 346, n),
+        rng.integers(0, 260, n),
+        rng.choice([-1, 1], n),
+    )
+
+
+# ------------------------------------------------------------------------------ batches
+
+
+def test_dtype_is_packed_13_bytes() -> None:
+    assert EVENT_DTYPE.itemsize == 13
+    assert EVENT_DTYPE.names == ("t", "x", "y", "p")
+
+
+def test_pack_unpack_round_trip() -> None:
+    ev = _batch(1000)
+    data = pack_events(ev)
+    assert len(data) == 13 * 1000
+    back = unpack_events(data)
+    assert back.dtype == EVENT_DTYPE
+    assert np.array_equal(back, ev)
+    # Layout: little-endian t, x, y, p with no padding.
+    first = data[:13]
+    assert int.from_bytes(first[:8], "little", signed=True) == int(ev["t"][0])
+    assert int.from_bytes(first[8:10], "little") == int(ev["x"][0])
+    assert int.from_bytes(first[10:12], "little") == int(ev["y"][0])
+    assert int.from_bytes(first[12:13], "little", signed=True) == int(ev["p"][0])
+    assert unpack_events(b"").size == 0
+
+
+@pytest.mark.parametrize("size", [1, 12, 14, 25, 13 * 7 + 5])
+def test_unpack_rejects_bad_sizes(size: int) -> None:
+    with pytest.raises(ValueError, match="multiple of 13"):
+        unpack_events(b"\x00" * size)
+
+
+def test_unpack_validation() -> None:
+    with pytest.raises(ValueError, match="too many events"):
+        unpack_events(pack_events(_batch(10)), max_events=9)
+    raw = bytearray(pack_events(_batch(3)))
+    raw[12] = 5  # polarity of the first event
+    with pytest.raises(ValueError, match="polarity"):
+        unpack_events(bytes(raw))
+    raw[12] = 0  # DV style OFF
+    assert unpack_events(bytes(raw))["p"][0] == -1
+
+
+def test_npz_round_trip_and_autodetect() -> None:
+    ev = _batch(500, seed=1)
+    buf = io.BytesIO()
+    np.savez(buf, t=ev["t"], x=ev["x"], y=ev["y"], p=(ev["p"] > 0).astype(np.uint8))
+    data = buf.getvalue()
+    assert np.array_equal(load_npz(data), ev)
+    assert np.array_equal(load_events(data), ev)
+    assert np.array_equal(load_events(pack_events(ev)), ev)
+    bad = io.BytesIO()
+    np.savez(bad, t=ev["t"], x=ev["x"], y=ev["y"])
+    with pytest.raises(ValueError, match="miss arrays"):
+        load_npz(bad.getvalue())
+    with pytest.raises(ValueError):
+        load_npz(b"PK\x03\x04 not a zip")
+
+
+def test_make_events_validation() -> None:
+    with pytest.raises(ValueError, match="length"):
+        make_events([1, 2], [0], [0, 1], [1, 1])
+    with pytest.raises(ValueError, match="65535"):
+        make_events([1], [70000], [0], [1])
+    with pytest.raises(ValueError, match="polarity"):
+        make_events([1], [0], [0], [2])
+
+
+# ------------------------------------------------------------------------------ frequencies
+
+FREQS = [300.0, 620.0, 1000.0, 1500.0]
+
+
+@pytest.mark.parametrize("duty", [0.1, 0.5, 0.9])
+def test_frequencies_identified_within_one_percent(duty: float) -> None:
+    rng = np.random.default_rng(int(duty * 100))
+    leds = [(LAYOUT[i], FREQS[i], duty) for i in range(4)]
+    pose = Pose.from_ypr(0.35, 0.3, 0.0, yaw_deg=25.0)
+    ev = simulate_events(
+        leds, CAM, static_trajectory(pose), 0.05, rng=rng, noise_rate_hz_per_pixel=5.0
+    )
+    dets = detect_leds(ev, width=CAM.width, height=CAM.height)
+    assert len(dets) == 4
+    match = match_frequencies(dets, FREQS, tol=0.01)
+    assert sorted(m for m in match if m is not None) == [0, 1, 2, 3]
+    truth, _ = CAM.project(LAYOUT[:4], pose)
+    for det, j in zip(dets, match, strict=True):
+        assert j is not None
+        assert abs(det.frequency_hz - FREQS[j]) / FREQS[j] < 0.01
+        assert np.linalg.norm(det.center - truth[j]) < 1.0
+        assert 0.5 < det.confidence <= 1.0
+
+
+def test_noise_only_gives_no_detection() -> None:
+    rng = np.random.default_rng(5)
+    ev = simulate_events(
+        [],
+        CAM,
+        static_trajectory(Pose.from_ypr(0, 0, 0)),
+        0.05,
+        rng=rng,
+        noise_rate_hz_per_pixel=20.0,
+    )
+    assert ev.size > 5000
+    assert detect_leds(ev, width=CAM.width, height=CAM.height) == []
+
+
+def test_known_frequencies_short_window_and_unsorted_input() -> None:
+    rng = np.random.default_rng(9)
+    leds = [(LAYOUT[i], FREQS[i], 0.3) for i in range(4)]
+    ev = simulate_events(leds, CAM, static_trajectory(Pose.from_ypr(0.35, 0.3, 0.0)), 0.01, rng=rng)
+    shuffled = ev[rng.permutation(ev.size)]
+    a = detect_leds(ev, frequencies=FREQS, width=346, height=260)
+    b = detect_leds(shuffled, frequencies=FREQS, width=346, height=260)
+    assert len(a) == len(b) == 4
+    for da, db in zip(a, b, strict=True):
+        assert da.frequency_hz == pytest.approx(db.frequency_hz)
+        assert_allclose(da.center, db.center)
+
+
+def test_match_frequencies_one_to_one() -> None:
+    def det(f: float, conf: float) -> LedDetection:
+        return LedDetection(f, np.zeros(2), 10, conf)
+
+    dets = [det(1000.0, 0.5), det(1005.0, 0.9), det(700.0, 0.9), det(2000.0, 1.0)]
+    assert match_frequencies(dets, [700.0, 1000.0], tol=0.03) == [None, 1, 0, None]
+    assert match_frequencies(dets, []) == [None] * 4
+
+
+def test_simulator_properties() -> None:
+    leds = [(LAYOUT[0], 500.0, 0.5)]
+    traj = static_trajectory(Pose.from_ypr(0.2, 0.1, 0.0))
+    a = simulate_events(leds, CAM, traj, 0.02, rng=np.random.default_rng(1), refractory_us=30.0)
+    b = simulate_events(leds, CAM, traj, 0.02, rng=np.random.default_rng(1), refractory_us=30.0)
+    assert np.array_equal(a, b)
+    assert a.dtype == EVENT_DTYPE
+    assert np.all(np.diff(a["t"]) >= 0)
+    assert a["x"].max() < 346 and a["y"].max() < 260
+    assert set(np.unique(a["p"]).tolist()) == {-1, 1}
+    pix = a["y"].astype(np.int64) * 346 + a["x"]
+    order = np.lexsort((a["t"], pix))
+    same = pix[order][1:] == pix[order][:-1]
+    assert np.all(np.diff(a["t"][order])[same] >= 30)
+
+
+# ------------------------------------------------------------------------------ GM-PHD
+
+
+def _track_run() -> list[list[Track]]:
+    """LEDs at 700 Hz (in view throughout), 400 Hz (leaves ~0.39 s), 1200 Hz (enters ~0.51 s)."""
+    rng = np.random.default_rng(3)
+    leds = [
+        (np.array([0.0, 0.0, 1.0]), 700.0, 0.5),
+        (np.array([-0.6, 0.1, 1.0]), 400.0, 0.2),
+        (np.array([0.9, -0.1, 1.0]), 1200.0, 0.8),
+    ]
+    traj = linear_trajectory([-0.3, 0.0, 0.0], [1.0, 0.0, 0.0])  # 250 px/s in the image
+    ev = simulate_events(leds, CAM, traj, 0.8, rng=rng, noise_rate_hz_per_pixel=2.0)
+    filt = GmPhdFilter(GmPhdConfig(width=346, height=260))
+    win = 10_000
+    edges = np.searchsorted(ev["t"], np.arange(0, 800_001, win))
+    out = []
+    for k in range(len(edges) - 1):
+        dets = detect_leds(
+            ev[edges[k] : edges[k + 1]], frequencies=[400.0, 700.0, 1200.0], width=346, height=260
+        )
+        z = np.array([d.center for d in dets]).reshape(-1, 2)
+        out.append(filt.step(z, win * 1e-6, tags=[d.frequency_hz for d in dets]))
+        assert filt.n_components <= 30
+    return out
+
+
+def _labels(steps: list[list[Track]], freq: float, ks: range) -> set[int]:
+    return {t.label for k in ks for t in steps[k] if abs(t.tag - freq) < 0.05 * freq}
+
+
+def test_gmphd_tracks_leds_entering_and_leaving() -> None:
+    steps = _track_run()
+    assert len(steps) == 80
+    # Always-visible LED: one label from the second step to the end.
+    stay = _labels(steps, 700.0, range(2, 80))
+    assert len(stay) == 1
+    assert all(any(abs(t.tag - 700.0) < 35 for t in s) for s in steps[2:])
+    # The leaving LED is tracked (one label) until it leaves, then dies.
+    leave = _labels(steps, 400.0, range(2, 36))
+    assert len(leave) == 1
+    assert _labels(steps, 400.0, range(42, 80)) == set()
+    # The entering LED is born with a new label that persists.
+    assert _labels(steps, 1200.0, range(0, 50)) == set()
+    enter = _labels(steps, 1200.0, range(56, 80))
+    assert len(enter) == 1
+    assert all(any(abs(t.tag - 1200.0) < 60 for t in s) for s in steps[56:])
+    assert len(stay | leave | enter) == 3
+    # Velocity estimate: the image moves by -250 px/s in u.
+    last = next(t for t in steps[-1] if abs(t.tag - 700.0) < 35)
+    assert last.mean[2] == pytest.approx(-250.0, abs=40.0)
+
+
+def test_gmphd_ignores_clutter() -> None:
+    rng = np.random.default_rng(11)
+    filt = GmPhdFilter(GmPhdConfig(clutter_rate=3.0))
+    counts = []
+    labels: set[int] = set()
+    for k in range(60):
+        target = np.array([[100.0 + 2.0 * k, 80.0]]) + rng.normal(0, 0.5, (1, 2))
+        clutter = rng.uniform([0, 0], [346, 260], (rng.poisson(3), 2))
+        tracks = filt.step(np.vstack([target, clutter]), 0.01)
+        counts.append(len(tracks))
+        if k >= 2:
+            labels |= {t.label for t in tracks if abs(t.position[1] - 80.0) < 5}
+        assert filt.n_components <= 30
+    assert np.mean(np.array(counts[2:]) == 1) > 0.9
+    assert len(labels) == 1
+    assert filt.expected_count == pytest.approx(1.0, abs=0.3)
+
+
+def test_gmphd_track_survives_one_missed_detection() -> None:
+    filt = GmPhdFilter()
+    labels = []
+    for k in range(20):
+        z = np.zeros((0, 2)) if k == 10 else np.array([[50.0 + k, 60.0]])
+        tracks = filt.step(z, 0.01)
+        if k != 10 and k >= 2:
+            assert len(tracks) == 1
+            labels.append(tracks[0].label)
+    assert len(set(labels)) == 1
+
+
+# ------------------------------------------------------------------------------ positioning
+
+
+@pytest.mark.parametrize(
+    ("pose", "tilted"),
+    [
+        (Pose.from_ypr(0.35, 0.3, 0.0), False),
+        (Pose.from_ypr(0.2, 0.45, 0.1, yaw_deg=-140.0), False),
+        (Pose.from_ypr(0.45, 0.2, 0.0, yaw_deg=60.0, pitch_deg=3.0, roll_deg=-2.0), True),
+    ],
+)
+def test_pairwise_exact(pose: Pose, tilted: bool) -> None:
+    uv, _ = DISTORTED.project(LAYOUT, pose)
+    g = gravity_in_camera(pose.r_wc) if tilted else None
+    res = pairwise_position(LAYOUT, uv, DISTORTED, gravity_cam=g)
+    assert res.pair_estimates.shape == (15, 3)
+    assert_allclose(res.position, pose.position, atol=1e-9)
+    assert_allclose(res.spread, 0.0, atol=1e-9)
+    yaw = pose.ypr()[0]
+    assert math.remainder(res.heading_deg - yaw, 360.0) == pytest.approx(0.0, abs=1e-6)
+    assert 0.0 < res.accuracy_m < 0.01  # 1 px at 1 m and fx 250: a few mm
+
+
+def test_pairwise_median_robust_to_one_misidentified_led() -> None:
+    rng = np.random.default_rng(2)
+    pose = Pose.from_ypr(0.33, 0.28, 0.0, yaw_deg=15.0)
+    uv, _ = CAM.project(LAYOUT, pose)
+    uv = uv + rng.normal(0.0, 0.1, uv.shape)
+    wrong = LAYOUT.copy()
+    wrong[5, :2] = LAYOUT[0, :2] + [0.25, -0.3]  # LED 5 identified as the wrong lamp
+    good = pairwise_position(LAYOUT, uv, CAM)
+    bad = pairwise_position(wrong, uv, CAM)
+    mean_bad = bad.pair_estimates.mean(axis=0)
+    assert np.linalg.norm(good.position - pose.position) < 0.005
+    assert np.linalg.norm(bad.position - good.position) < 0.005  # the median does not move
+    assert np.linalg.norm(mean_bad - pose.position) > 0.05  # the mean does
+    assert bad.spread_m > good.spread_m
+
+
+def test_pairwise_validation() -> None:
+    with pytest.raises(ValueError):
+        pairwise_position(LAYOUT[:1], np.zeros((1, 2)), CAM)
+    with pytest.raises(ValueError):
+        pairwise_position(LAYOUT, np.zeros((5, 2)), CAM)
+    with pytest.raises(ValueError):
+        pairwise_position(LAYOUT[:2], np.array([[10.0, 10.0], [10.5, 10.0]]), CAM)
+
+
+def test_choose_position() -> None:
+    pose = Pose.from_ypr(0.3, 0.3, 0.0, yaw_deg=10.0)
+    uv, _ = CAM.project(LAYOUT, pose)
+    pw = pairwise_position(LAYOUT, uv, CAM)
+    sol = solve_pose(LAYOUT, uv, CAM, gravity_cam=gravity_in_camera(pose.r_wc))
+    assert sol.ok
+    choice = choose_position(pw, sol)
+    assert choice is not None
+    best = min(pw.accuracy_m, sol.accuracy_m)
+    assert choice.accuracy_m <= best * 1.1 + 1e-12
+    only_pw = choose_position(pw, None)
+    assert only_pw is not None and only_pw.method == "pairwise"
+    only_pnp = choose_position(None, sol)
+    assert only_pnp is not None and only_pnp.method == sol.method
+    assert choose_position(None, None) is None
+    worse = PairwiseResult(**{**pw.__dict__, "accuracy_m": sol.accuracy_m * 10})
+    chosen = choose_position(worse, sol)
+    assert chosen is not None and chosen.method == sol.method

@@ -1,0 +1,181 @@
+// Admin page, agents and tokens: list, create (token shown once), delete, viewer tokens.
+
+import { apiFetch } from "./api.js";
+import { $, el, formatAge } from "./dom.js";
+import { clearFieldErrors, FLOOR_PATTERN, inputText, parseNumber, showFieldErrors, showSecret } from "./forms.js";
+
+export const DEFAULT_CAMERA = {
+  width: 1280,
+  height: 720,
+  fx: 1000,
+  fy: 1000,
+  cx: 639.5,
+  cy: 359.5,
+  dist: [0, 0, 0, 0, 0],
+  row_time_us: 15,
+  exposure_us: 100,
+};
+
+/** Client checks of the camera JSON; returns {camera} or {error}. */
+export function parseCamera(text) {
+  let camera;
+  try {
+    camera = JSON.parse(text);
+  } catch (error) {
+    return { error: `not valid JSON (${error.message})` };
+  }
+  if (!camera || typeof camera !== "object" || Array.isArray(camera)) return { error: "must be a JSON object" };
+  for (const key of ["width", "height"]) {
+    if (!Number.isInteger(camera[key]) || camera[key] <= 0) return { error: `${key} must be a positive integer (px)` };
+  }
+  for (const key of ["fx", "fy"]) {
+    if (!(typeof camera[key] === "number" && camera[key] > 0)) return { error: `${key} must be a positive number (px)` };
+  }
+  for (const key of ["cx", "cy"]) {
+    if (typeof camera[key] !== "number") return { error: `${key} is required (px)` };
+  }
+  if (camera.dist != null && !(Array.isArray(camera.dist) && [4, 5].includes(camera.dist.length))) {
+    return { error: "dist must be [k1, k2, p1, p2] or [k1, k2, p1, p2, k3]" };
+  }
+  return { camera };
+}
+
+function validateAgent(form) {
+  const errors = {};
+  const data = { kind: form.querySelector("#agent-kind").value };
+  const name = form.querySelector("#agent-name").value.trim();
+  if (!name) errors.name = "required";
+  else if (name.length > 100) errors.name = "at most 100 characters";
+  data.name = name;
+  const floor = form.querySelector("#agent-floor").value.trim();
+  if (floor && !FLOOR_PATTERN.test(floor)) errors.floor = "letters, digits, space . _ - (max 64)";
+  else if (floor) data.floor = floor;
+  const height = parseNumber(inputText(form.querySelector("#agent-height_m")), { min: -100, max: 100 });
+  if (height.error) errors.height_m = height.error;
+  else if (height.value !== null) data.height_m = height.value;
+  const camera = parseCamera(form.querySelector("#agent-camera").value);
+  if (camera.error) errors.camera = camera.error;
+  else data.camera = camera.camera;
+  return { data, errors };
+}
+
+export class AgentsSection {
+  /** ctx: {token(), status(message, kind), onAuthError(error)} */
+  constructor(ctx) {
+    this.ctx = ctx;
+    this.agents = [];
+    this.tbody = $("#agent-rows");
+    this.resetCamera();
+    $("#agents-refresh").addEventListener("click", () => this.load());
+    $("#camera-default").addEventListener("click", () => this.resetCamera());
+    $("#add-agent-form").addEventListener("submit", (e) => this.submitCreate(e));
+    $("#create-viewer").addEventListener("click", () => this.createViewerToken());
+  }
+
+  async call(path, options = {}) {
+    return apiFetch(path, { token: this.ctx.token(), ...options });
+  }
+
+  fail(error, prefix) {
+    this.ctx.status(`${prefix}: ${error.message}`, "error");
+    if (error.isAuthError) this.ctx.onAuthError(error);
+  }
+
+  resetCamera() {
+    $("#agent-camera").value = JSON.stringify(DEFAULT_CAMERA, null, 2);
+  }
+
+  async load() {
+    try {
+      this.agents = await this.call("agents");
+      this.render();
+    } catch (error) {
+      this.fail(error, "Could not load agents");
+    }
+  }
+
+  render() {
+    this.tbody.replaceChildren(...this.agents.map((a) => this.row(a)));
+    $("#agent-count").textContent = String(this.agents.length);
+    $("#agent-empty").hidden = this.agents.length > 0;
+  }
+
+  row(agent) {
+    return el(
+      "tr",
+      {},
+      el("td", { class: "num" }, String(agent.id)),
+      el("th", { scope: "row" }, agent.name),
+      el("td", {}, agent.kind),
+      el("td", {}, agent.floor ?? "—"),
+      el("td", { class: "num" }, agent.height_m == null ? "—" : String(agent.height_m)),
+      el("td", {}, describeLastPose(agent.last_pose)),
+      el("td", {}, new Date(agent.created_at).toLocaleString()),
+      el(
+        "td",
+        {},
+        el(
+          "button",
+          { type: "button", class: "button-danger button-small", "aria-label": `Delete agent ${agent.name}`, onclick: () => this.remove(agent) },
+          "Delete",
+        ),
+      ),
+    );
+  }
+
+  async remove(agent) {
+    if (!window.confirm(`Delete agent "${agent.name}" (#${agent.id})? Its token stops working.`)) return;
+    try {
+      await this.call(`agents/${agent.id}`, { method: "DELETE" });
+      this.agents = this.agents.filter((a) => a.id !== agent.id);
+      this.render();
+      this.ctx.status(`Agent ${agent.name} deleted.`, "ok");
+      $("#agents-refresh").focus();
+    } catch (error) {
+      this.fail(error, `Could not delete agent ${agent.name}`);
+    }
+  }
+
+  async submitCreate(event) {
+    event.preventDefault();
+    const form = event.target;
+    const formError = $("#add-agent-error");
+    formError.textContent = "";
+    const { data, errors } = validateAgent(form);
+    if (Object.keys(errors).length) {
+      showFieldErrors(form, errors, "agent-");
+      formError.textContent = "Please correct the highlighted fields.";
+      return;
+    }
+    clearFieldErrors(form);
+    try {
+      const created = await this.call("agents", { method: "POST", json: data });
+      this.agents.push(created.agent);
+      this.render();
+      form.querySelector("#agent-name").value = "";
+      showSecret($("#agent-secret"), `Token of agent #${created.id} (${created.agent.name})`, created.token, this.ctx.status);
+      this.ctx.status(`Agent ${created.agent.name} created (#${created.id}).`, "ok");
+    } catch (error) {
+      formError.textContent = error.message;
+      this.fail(error, "Could not create agent");
+    }
+  }
+
+  async createViewerToken() {
+    try {
+      const created = await this.call("tokens", { method: "POST", json: { role: "viewer" } });
+      showSecret($("#viewer-secret"), `Viewer token #${created.id}`, created.token, this.ctx.status);
+      this.ctx.status("Viewer token created.", "ok");
+    } catch (error) {
+      this.fail(error, "Could not create a viewer token");
+    }
+  }
+}
+
+function describeLastPose(pose) {
+  if (!pose) return "—";
+  const where = `(${pose.x.toFixed(2)}, ${pose.y.toFixed(2)})`;
+  const accuracy = Number.isFinite(pose.accuracy_m) ? ` ±${pose.accuracy_m.toFixed(2)} m` : "";
+  const age = Number.isFinite(pose.ts) ? `, ${formatAge(Date.now() / 1000 - pose.ts)} ago` : "";
+  return `${where}${accuracy} ${pose.method ?? ""}${age}`;
+}

@@ -1,0 +1,65 @@
+// Admin page entry: admin token handling, status messages, and the lamp/agent sections.
+
+import { AgentsSection } from "./admin-agents.js";
+import { LampsSection } from "./admin-lamps.js";
+import { loadToken, saveToken, TOKEN_KEYS } from "./api.js";
+import { $, announce } from "./dom.js";
+
+const statusRegion = $("#status");
+const tokenInput = $("#admin-token");
+const tokenState = $("#token-state");
+
+let token = loadToken(TOKEN_KEYS.admin);
+
+function status(message, kind = "info") {
+  announce(statusRegion, message, kind);
+}
+
+function describeToken() {
+  tokenState.textContent = token ? `Token saved in this browser (…${token.slice(-4)}).` : "No token saved.";
+}
+
+function onAuthError(error) {
+  const reason = error.status === 401 ? "missing or invalid" : "not an admin token";
+  tokenState.textContent = `The server refused the token (${reason}).`;
+  tokenInput.setAttribute("aria-invalid", "true");
+}
+
+const ctx = { token: () => token, status, onAuthError };
+const lamps = new LampsSection(ctx);
+const agents = new AgentsSection(ctx);
+
+$("#token-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const value = tokenInput.value.trim();
+  if (!value) {
+    tokenInput.setAttribute("aria-invalid", "true");
+    status("Enter the admin token first.", "error");
+    tokenInput.focus();
+    return;
+  }
+  token = value;
+  saveToken(TOKEN_KEYS.admin, token);
+  tokenInput.value = "";
+  tokenInput.removeAttribute("aria-invalid");
+  describeToken();
+  status("Admin token saved.", "ok");
+  reload();
+});
+
+$("#token-clear").addEventListener("click", () => {
+  token = "";
+  saveToken(TOKEN_KEYS.admin, "");
+  tokenInput.value = "";
+  describeToken();
+  status("Admin token cleared.", "ok");
+  tokenInput.focus();
+});
+
+function reload() {
+  lamps.load();
+  agents.load();
+}
+
+describeToken();
+reload();
