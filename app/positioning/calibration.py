@@ -1,0 +1,1269 @@
+"""Lamp-map calibration from a robot survey (background B, issue 5): pure pipeline.
+
+A robot that knows its own pose (LIDAR SLAM, odometry) drives under the lamps with an upward
+camera; every frame gives detections ``(identity, u, v)`` where the identity is an ITF UID or an
+FDMA frequency. :func:`calibrate_survey` turns the samples into a lamp map without being told how
+many lamps there are:
+
+1. *Back-projection*: every detection is a ray from the camera centre; it meets the lamp plane
+   ``z = lamp_height_m``. The height is given, or estimated (:func:`triangulate_rays`, the least
+   squares closest point of the rays of one identity seen from several poses, then the weighted
+   median over identities, then refined jointly in step 4).
+2. *Identities*: a UID is its own identity; FDMA frequencies (measured with ~100 Hz noise) are
+   clustered in 1-D without knowing the number of lamps (:func:`cluster_frequencies`).
+3. *The background-B filters, in order*, on the back-projected positions of the detections
+   within ``center_radius_px`` of the principal point: per-identity 2-sigma outlier removal
+   (:func:`sigma_filter`), averaging (:func:`average_positions`), minimum occurrences
+   (:func:`min_occurrence_filter`), spatial filter (:func:`spatial_filter`, minimum lamp spacing)
+   and, for FDMA, spectral filter (:func:`spectral_filter`, minimum frequency spacing).
+4. *Beyond the paper*: a joint weighted least-squares refinement of all lamp positions (and the
+   common lamp height when it is estimated) from the reprojection error of all their detections
+   (:func:`refine_lamps`), each detection weighted by its pixel noise plus the robot pose
+   covariance projected into the image; a per-lamp covariance and ``spread_m``.
+
+:func:`align_to_anchors` fits the least-squares similarity (Umeyama) that takes the survey's map
+frame to the site frame from two or more anchor lamps; :func:`pairwise_distance_errors` is the
+paper's frame-free metric.
+
+Conventions: see :mod:`app.positioning`. World (the robot's map frame) x east / y north / z up,
+metres; yaw counter-clockwise from +x, degrees. A sample's ``pose`` is ``(x, y, z, yaw_deg)`` of
+the *camera* (z = camera height), with optional ``pitch_deg`` / ``roll_deg`` (default 0: a level
+upward camera), so ``R_wc = Rz(yaw) @ Ry(pitch) @ Rx(roll)``. ``pose_cov`` (4, 4) is the
+covariance of ``(x, y, z, yaw_deg)`` in the units of the pose (m^2, m*deg, deg^2). Pixels
+``(u, v)`` are as the sensor sees them (distorted; ``CameraModel.dist`` is removed here); the
+"image centre" is the principal point ``(cx, cy)``. Sigmas are 1-sigma; ``spread_m`` is the
+horizontal 1-sigma radius ``sqrt(cov_xx + cov_yy)`` of a lamp position. Identities are strings:
+``"uid:<uid>"`` for ITF lamps and ``"fdma:<k>"`` for FDMA frequency clusters. Bad input raises
+``ValueError`` with a message naming the field (the API maps it to 422); a valid survey that
+yields nothing gives an empty map with ``warnings``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.positioning.camera import CameraModel
+from app.positioning.geometry import FloatArray
+
+__all__ = [
+    "CalibratedLamp",
+    "CalibrationConfig",
+    "Detection",
+    "DroppedLamp",
+    "FrequencyClusters",
+    "LampCandidate",
+    "RayFit",
+    "RefineResult",
+    "Similarity",
+    "SurveyResult",
+    "SurveySample",
+    "SurveyStats",
+    "align_to_anchors",
+    "average_positions",
+    "backproject_to_plane",
+    "calibrate_survey",
+    "cluster_frequencies",
+    "min_occurrence_filter",
+    "pairwise_distance_errors",
+    "refine_lamps",
+    "sigma_filter",
+    "spatial_filter",
+    "spectral_filter",
+    "triangulate_rays",
+]
+
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+
+# ------------------------------------------------------------------------------ input types
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(float(x))
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One lamp seen in one frame: an ITF ``uid`` or an FDMA ``frequency_hz``, at pixel (u, v).
+
+    At least one identity is required; when both are given the UID is the identity.
+    """
+
+    uid: str | None
+    frequency_hz: float | None
+    u: float
+    v: float
+
+    def __post_init__(self) -> None:
+        if self.uid is None and self.frequency_hz is None:
+            raise ValueError("detection needs a uid or a frequency_hz")
+        if self.uid is not None and (not isinstance(self.uid, str) or not self.uid.strip()):
+            raise ValueError(f"detection uid must be a non-empty string, got {self.uid!r}")
+        if self.frequency_hz is not None and not (
+            _finite(self.frequency_hz) and float(self.frequency_hz) > 0.0
+        ):
+            raise ValueError(
+                f"detection frequency_hz must be finite and positive, got {self.frequency_hz!r}"
+            )
+        if not (_finite(self.u) and _finite(self.v)):
+            raise ValueError(f"detection pixel (u, v) must be finite, got ({self.u!r}, {self.v!r})")
+
+
+@dataclass(frozen=True, eq=False)
+class SurveySample:
+    """One frame of the survey: time ``ts`` (s), camera ``pose`` (x, y, z, yaw_deg) in the map
+    frame, its covariance ``pose_cov`` (4, 4) or None (the config default is used), and the
+    frame's detections. ``pitch_deg`` / ``roll_deg``: camera tilt, default level."""
+
+    ts: float
+    pose: tuple[float, float, float, float]
+    pose_cov: FloatArray | None
+    detections: Sequence[Detection]
+    pitch_deg: float = 0.0
+    roll_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not _finite(self.ts):
+            raise ValueError(f"sample ts must be a finite number, got {self.ts!r}")
+        pose = tuple(self.pose)
+        if len(pose) != 4 or not all(_finite(p) for p in pose):
+            raise ValueError(
+                f"sample pose must be 4 finite numbers (x, y, z, yaw_deg), got {pose!r}"
+            )
+        object.__setattr__(self, "pose", tuple(float(p) for p in pose))
+        if not (_finite(self.pitch_deg) and _finite(self.roll_deg)):
+            raise ValueError("sample pitch_deg and roll_deg must be finite")
+        if abs(float(self.pitch_deg)) >= 80.0 or abs(float(self.roll_deg)) >= 80.0:
+            raise ValueError("sample pitch_deg / roll_deg must be within +-80 deg (upward camera)")
+        if self.pose_cov is not None:
+            try:
+                cov = np.asarray(self.pose_cov, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError("sample pose_cov must be a numeric 4x4 matrix") from None
+            if cov.shape != (4, 4) or not np.all(np.isfinite(cov)):
+                raise ValueError(
+                    f"sample pose_cov must be a finite 4x4 matrix, got shape {cov.shape}"
+                )
+            if not np.allclose(cov, cov.T, atol=1e-12 + 1e-9 * float(np.abs(cov).max())):
+                raise ValueError("sample pose_cov must be symmetric")
+            if float(np.linalg.eigvalsh(cov).min()) < -1e-12 * max(1.0, float(np.abs(cov).max())):
+                raise ValueError("sample pose_cov must be positive semi-definite")
+            object.__setattr__(self, "pose_cov", cov)
+        dets = tuple(self.detections)
+        for d in dets:
+            if not isinstance(d, Detection):
+                raise ValueError(f"sample detections must be Detection objects, got {type(d)!r}")
+        object.__setattr__(self, "detections", dets)
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Pipeline settings (defaults: background B with a high-resolution RPi-like camera).
+
+    ``lamp_height_m`` None estimates a common lamp plane; ``refine_radius_px`` None uses the same
+    detections for the refinement as for the filters (``center_radius_px``), a larger value lets
+    the refinement use more of the image. ``default_pose_sigma``: 1-sigma of (x, y, z in m,
+    yaw in deg) for samples without ``pose_cov``; ``tilt_sigma_deg``: unreported pitch/roll noise.
+    ``pose_correlation_s``: pose errors closer in time than this are treated as one (SLAM drift
+    is slowly varying), which widens the covariance of lamps seen in a single pass.
+    """
+
+    lamp_height_m: float | None = None
+    center_radius_px: float = 300.0
+    refine_radius_px: float | None = None
+    outlier_k: float = 2.0
+    outlier_robust: bool = True
+    outlier_floor_m: float = 0.03
+    min_observations: int = 2
+    min_spacing_m: float = 1.0
+    min_frequency_spacing_hz: float = 100.0
+    frequency_bandwidth_hz: float = 60.0
+    frequency_valley_ratio: float = 0.6
+    frequency_gate_hz: float = 400.0
+    pixel_sigma: float = 1.0
+    default_pose_sigma: tuple[float, float, float, float] = (0.02, 0.02, 0.01, 1.0)
+    tilt_sigma_deg: float = 0.2
+    pose_correlation_s: float = 5.0
+    refine: bool = True
+    refine_gate: float = 4.0
+    max_iterations: int = 15
+    min_ray_spread_deg: float = 3.0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first bad setting."""
+        positive = {
+            "center_radius_px": self.center_radius_px,
+            "outlier_k": self.outlier_k,
+            "min_spacing_m": self.min_spacing_m,
+            "frequency_bandwidth_hz": self.frequency_bandwidth_hz,
+            "frequency_gate_hz": self.frequency_gate_hz,
+            "pixel_sigma": self.pixel_sigma,
+            "pose_correlation_s": self.pose_correlation_s,
+            "refine_gate": self.refine_gate,
+            "min_ray_spread_deg": self.min_ray_spread_deg,
+        }
+        for name, value in positive.items():
+            if not (_finite(value) and float(value) > 0.0):
+                raise ValueError(f"config {name} must be finite and positive, got {value!r}")
+        for name, value in {
+            "outlier_floor_m": self.outlier_floor_m,
+            "min_frequency_spacing_hz": self.min_frequency_spacing_hz,
+            "tilt_sigma_deg": self.tilt_sigma_deg,
+        }.items():
+            if not (_finite(value) and float(value) >= 0.0):
+                raise ValueError(f"config {name} must be finite and >= 0, got {value!r}")
+        if self.lamp_height_m is not None and not _finite(self.lamp_height_m):
+            raise ValueError("config lamp_height_m must be finite or None")
+        if self.refine_radius_px is not None and not (
+            _finite(self.refine_radius_px) and self.refine_radius_px > 0
+        ):
+            raise ValueError("config refine_radius_px must be positive or None")
+        if not (isinstance(self.min_observations, int) and self.min_observations >= 1):
+            raise ValueError("config min_observations must be an integer >= 1")
+        if not 0.0 < self.frequency_valley_ratio < 1.0:
+            raise ValueError("config frequency_valley_ratio must be in (0, 1)")
+        sig = self.default_pose_sigma
+        if len(sig) != 4 or not all(_finite(s) and s >= 0 for s in sig):
+            raise ValueError("config default_pose_sigma must be 4 finite sigmas >= 0")
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            raise ValueError("config max_iterations must be an integer >= 1")
+
+
+# ------------------------------------------------------------------------------ output types
+
+
+class DroppedLamp(NamedTuple):
+    """An identity that did not make it into the map, and why."""
+
+    identity: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class CalibratedLamp:
+    """One lamp of the proposed map: ``position`` (3,), ``cov`` (3, 3) in m^2.
+
+    ``observations``: detections supporting the position; ``spread_m``: horizontal 1-sigma
+    radius ``sqrt(cov_xx + cov_yy)``; ``scatter_m``: RMS horizontal distance of the
+    back-projected central detections from the lamp (the raw spread the paper's filters see);
+    ``frequency_std_hz``: standard error of the FDMA frequency estimate.
+    """
+
+    uid: str | None
+    frequency_hz: float | None
+    position: FloatArray
+    observations: int
+    spread_m: float
+    cov: FloatArray
+    identity: str = ""
+    scatter_m: float = math.nan
+    frequency_std_hz: float | None = None
+
+
+@dataclass(frozen=True)
+class SurveyStats:
+    """Counters and fit quality of one :func:`calibrate_survey` run."""
+
+    samples: int
+    detections: int
+    central_detections: int
+    identities: int
+    lamps: int
+    height_m: float
+    height_estimated: bool
+    height_sigma_m: float
+    refined_detections: int = 0
+    gated_detections: int = 0
+    refine_iterations: int = 0
+    refine_rms_px: float = math.nan
+    refine_chi2_dof: float = math.nan
+
+
+@dataclass(frozen=True)
+class SurveyResult:
+    """The proposed lamp map, the identities left out (with reasons), stats and warnings."""
+
+    lamps: list[CalibratedLamp]
+    dropped: list[DroppedLamp]
+    stats: SurveyStats
+    warnings: list[str] = field(default_factory=list)
+
+    def positions(self) -> FloatArray:
+        """Lamp positions (K, 3)."""
+        if not self.lamps:
+            return np.zeros((0, 3))
+        return np.asarray(np.vstack([lamp.position for lamp in self.lamps]), dtype=np.float64)
+
+    def by_key(self) -> dict[str, FloatArray]:
+        """Positions keyed by UID, or by ``"f<Hz>"`` (rounded) for FDMA lamps."""
+        out: dict[str, FloatArray] = {}
+        for lamp in self.lamps:
+            key = lamp.uid if lamp.uid is not None else f"f{round(lamp.frequency_hz or 0.0)}"
+            out[key] = lamp.position
+        return out
+
+
+# ------------------------------------------------------------------------------ geometry helpers
+
+
+def _rotations(yaw_deg: FloatArray, pitch_deg: FloatArray, roll_deg: FloatArray) -> FloatArray:
+    """``R_wc = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` for (N,) angles in degrees -> (N, 3, 3)."""
+    y, p, r = np.radians(yaw_deg), np.radians(pitch_deg), np.radians(roll_deg)
+    cy, sy, cp, sp, cr, sr = np.cos(y), np.sin(y), np.cos(p), np.sin(p), np.cos(r), np.sin(r)
+    out = np.empty((len(y), 3, 3))
+    out[:, 0, 0] = cy * cp
+    out[:, 0, 1] = cy * sp * sr - sy * cr
+    out[:, 0, 2] = cy * sp * cr + sy * sr
+    out[:, 1, 0] = sy * cp
+    out[:, 1, 1] = sy * sp * sr + cy * cr
+    out[:, 1, 2] = sy * sp * cr - cy * sr
+    out[:, 2, 0] = -sp
+    out[:, 2, 1] = cp * sr
+    out[:, 2, 2] = cp * cr
+    return out
+
+
+def backproject_to_plane(
+    centres: FloatArray, directions: FloatArray, height_m: float
+) -> tuple[FloatArray, BoolArray]:
+    """Rays ``centres`` (N, 3) + s * ``directions`` (N, 3, world) meet ``z = height_m``.
+
+    Returns points (N, 3) and a mask (N,) of rays that reach the plane upwards (s > 0).
+    """
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    dz = d[:, 2]
+    ok = dz > 1e-6
+    s = np.where(ok, (height_m - c[:, 2]) / np.where(ok, dz, 1.0), np.nan)
+    ok &= s > 0
+    pts = c + s[:, None] * d
+    return np.asarray(pts, dtype=np.float64), np.asarray(ok, dtype=np.bool_)
+
+
+@dataclass(frozen=True)
+class RayFit:
+    """Least-squares closest point of a bundle of rays.
+
+    ``point`` (3,); ``cov`` (3, 3): covariance of the point for unit-variance perpendicular ray
+    error, scaled by the fit's residual variance; ``rms_m``: RMS perpendicular distance of the
+    inlier rays; ``spread_deg``: angular spread of the inlier rays (the triangulation baseline);
+    ``inliers`` (N,); ``ok``: enough rays and spread.
+    """
+
+    point: FloatArray
+    cov: FloatArray
+    rms_m: float
+    spread_deg: float
+    inliers: BoolArray
+    ok: bool
+
+
+def triangulate_rays(
+    origins: FloatArray,
+    directions: FloatArray,
+    *,
+    min_spread_deg: float = 3.0,
+    gate_m: float = 0.05,
+    iterations: int = 3,
+) -> RayFit:
+    """Closest point to the rays ``origins`` (N, 3) + s * ``directions`` (N, 3).
+
+    Minimises the sum of squared perpendicular distances (``sum (I - d d^T) (p - o) = 0``), with
+    a few rounds of rejecting rays farther than ``max(gate_m, 3 * median)`` from the point.
+    """
+    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    n = len(o)
+    inl = np.ones(n, dtype=np.bool_)
+    nan3 = np.full(3, np.nan)
+    if n < 2:
+        return RayFit(nan3, np.full((3, 3), np.nan), math.nan, 0.0, inl, False)
+    point = nan3
+    a = np.eye(3)
+    for _ in range(max(1, iterations)):
+        proj = np.eye(3)[None] - d[inl, :, None] * d[inl, None, :]
+        a = proj.sum(axis=0)
+        b = np.einsum("nij,nj->i", proj, o[inl])
+        if np.linalg.cond(a) > 1e12:
+            return RayFit(nan3, np.full((3, 3), np.nan), math.nan, 0.0, inl, False)
+        point = np.linalg.solve(a, b)
+        off = point - o
+        perp = off - np.einsum("ni,ni->n", off, d)[:, None] * d
+        dist = np.linalg.norm(perp, axis=1)
+        new = dist <= max(gate_m, 3.0 * float(np.median(dist[inl])))
+        if new.sum() < 2 or np.array_equal(new, inl):
+            break
+        inl = new
+    off = point - o[inl]
+    dist = np.linalg.norm(off - np.einsum("ni,ni->n", off, d[inl])[:, None] * d[inl], axis=1)
+    m = int(inl.sum())
+    mean_d = d[inl].mean(axis=0)
+    mean_d /= np.linalg.norm(mean_d)
+    spread = float(np.degrees(np.arccos(np.clip(d[inl] @ mean_d, -1.0, 1.0))).max()) * 2.0
+    rms = float(np.sqrt(np.mean(dist**2)))
+    var = float(np.sum(dist**2)) / max(1, 2 * m - 3)
+    cov = np.linalg.inv(a) * var
+    ok = m >= 2 and spread >= min_spread_deg
+    return RayFit(np.asarray(point), np.asarray(cov), rms, spread, inl, ok)
+
+
+# ------------------------------------------------------------------------------ identities
+
+
+@dataclass(frozen=True)
+class FrequencyClusters:
+    """Result of :func:`cluster_frequencies`: ``labels`` (N,) cluster index or -1 (trimmed as a
+    frequency outlier), ``centers`` (K,) Hz (mean of members), ``counts`` (K,), ``std_hz`` (K,)
+    standard deviation of the members."""
+
+    labels: IntArray
+    centers: FloatArray
+    counts: IntArray
+    std_hz: FloatArray
+
+
+def cluster_frequencies(
+    frequencies_hz: FloatArray,
+    *,
+    bandwidth_hz: float = 60.0,
+    valley_ratio: float = 0.6,
+    trim_sigma: float = 3.0,
+) -> FrequencyClusters:
+    """Cluster 1-D frequencies (N,) without knowing the number of lamps.
+
+    Kernel density (Gaussian, ``bandwidth_hz``) on a grid; each local maximum is a cluster,
+    bounded by the density minima between neighbours. Adjacent clusters whose valley is at
+    least ``valley_ratio`` of the lower peak are merged (noise bumps on one lamp's spread).
+    Members farther than ``trim_sigma`` standard deviations (robust, floor ``bandwidth_hz``)
+    from their cluster's median get label -1. Frequencies further apart than ``8 *
+    bandwidth_hz`` never share a cluster.
+    """
+    f = np.asarray(frequencies_hz, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(f)):
+        raise ValueError("frequencies must be finite")
+    if not bandwidth_hz > 0:
+        raise ValueError("bandwidth_hz must be positive")
+    n = len(f)
+    labels = np.full(n, -1, dtype=np.int64)
+    if n == 0:
+        return FrequencyClusters(labels, np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0))
+    order = np.argsort(f, kind="stable")
+    fs = f[order]
+    breaks = np.flatnonzero(np.diff(fs) > 8.0 * bandwidth_hz) + 1
+    bounds: list[tuple[float, float]] = []  # [lo, hi) frequency range of each cluster
+    for seg in np.split(fs, breaks):
+        step = bandwidth_hz / 5.0
+        grid = np.arange(seg[0] - 4 * bandwidth_hz, seg[-1] + 4 * bandwidth_hz + step, step)
+        if len(grid) * len(seg) <= 4_000_000:
+            dens = np.exp(-0.5 * ((grid[:, None] - seg[None, :]) / bandwidth_hz) ** 2).sum(axis=1)
+        else:
+            dens = _density_binned(grid, seg, bandwidth_hz)
+        interior = (dens[1:-1] > dens[:-2]) & (dens[1:-1] >= dens[2:])
+        peaks = [int(i) + 1 for i in np.flatnonzero(interior)]
+        if not peaks:
+            peaks = [int(np.argmax(dens))]
+        # valleys between consecutive peaks; merge while the shallowest valley is too shallow
+        while len(peaks) > 1:
+            ratios = []
+            for a, b in zip(peaks[:-1], peaks[1:], strict=True):
+                valley = float(dens[a : b + 1].min())
+                ratios.append(valley / min(float(dens[a]), float(dens[b])))
+            k = int(np.argmax(ratios))
+            if ratios[k] < valley_ratio:
+                break
+            a, b = peaks[k], peaks[k + 1]
+            peaks[k : k + 2] = [a if dens[a] >= dens[b] else b]
+        cuts = [float(seg[0]) - 1.0]
+        for a, b in zip(peaks[:-1], peaks[1:], strict=True):
+            cuts.append(float(grid[a + int(np.argmin(dens[a : b + 1]))]))
+        cuts.append(float(seg[-1]) + 1.0)
+        bounds += [(cuts[i], cuts[i + 1]) for i in range(len(cuts) - 1)]
+    centers, counts, stds = [], [], []
+    k = 0
+    for lo, hi in bounds:
+        members = np.flatnonzero((f >= lo) & (f < hi))
+        if members.size == 0:
+            continue
+        vals = f[members]
+        med = float(np.median(vals))
+        scale = max(bandwidth_hz, 1.4826 * float(np.median(np.abs(vals - med))))
+        keep = members[np.abs(vals - med) <= trim_sigma * scale]
+        if keep.size == 0:
+            continue
+        labels[keep] = k
+        centers.append(float(f[keep].mean()))
+        counts.append(int(keep.size))
+        stds.append(float(f[keep].std()))
+        k += 1
+    return FrequencyClusters(
+        labels, np.asarray(centers), np.asarray(counts, dtype=np.int64), np.asarray(stds)
+    )
+
+
+def _density_binned(grid: FloatArray, values: FloatArray, bandwidth: float) -> FloatArray:
+    """Gaussian KDE (on ``grid`` (G,), uniform) of many ``values`` via a histogram convolution."""
+    step = float(grid[1] - grid[0])
+    edges = np.concatenate([grid - step / 2, [grid[-1] + step / 2]])
+    hist, _ = np.histogram(values, bins=edges)
+    half = int(math.ceil(4 * bandwidth / step))
+    kern = np.exp(-0.5 * (np.arange(-half, half + 1) * step / bandwidth) ** 2)
+    return np.asarray(np.convolve(hist.astype(np.float64), kern, mode="same"), dtype=np.float64)
+
+
+# ------------------------------------------------------------------------------ the filters
+
+
+def sigma_filter(
+    points: FloatArray, k: float = 2.0, *, robust: bool = False, floor: float = 0.0
+) -> BoolArray:
+    """Keep-mask (N,) of ``points`` (N, D) within ``k`` standard deviations of the centre.
+
+    Per coordinate, as in background B: a point is dropped when any coordinate is more than
+    ``k * sigma`` from the mean. ``robust``: median and 1.4826 * MAD instead of mean and
+    standard deviation (one gross outlier cannot mask itself); ``floor``: sigma is never taken
+    below this (repeated frames from one stop have tiny spread). Fewer than 3 points: all kept.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1:
+        p = p[:, None]
+    if len(p) < 3:
+        return np.ones(len(p), dtype=np.bool_)
+    if robust:
+        centre = np.median(p, axis=0)
+        sigma = 1.4826 * np.median(np.abs(p - centre), axis=0)
+    else:
+        centre = p.mean(axis=0)
+        sigma = p.std(axis=0)
+    sigma = np.maximum(sigma, floor)
+    keep = np.all(np.abs(p - centre) <= k * sigma + 1e-12, axis=1)
+    return np.asarray(keep, dtype=np.bool_)
+
+
+def average_positions(points: FloatArray, weights: FloatArray | None = None) -> FloatArray:
+    """(Weighted) mean (D,) of ``points`` (N, D); ``weights`` (N,) non-negative."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0:
+        raise ValueError("cannot average zero points")
+    if weights is None:
+        return np.asarray(p.mean(axis=0), dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.shape != (len(p),) or np.any(w < 0) or not w.sum() > 0:
+        raise ValueError("weights must be (N,), non-negative, not all zero")
+    return np.asarray((w[:, None] * p).sum(axis=0) / w.sum(), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class LampCandidate:
+    """A lamp hypothesis between the filters: ``position`` (3,), ``observations`` (count),
+    ``members``: identities whose detections it holds (itself included)."""
+
+    identity: str
+    position: FloatArray
+    observations: int
+    uid: str | None = None
+    frequency_hz: float | None = None
+    members: tuple[str, ...] = ()
+
+    def all_members(self) -> tuple[str, ...]:
+        return self.members or (self.identity,)
+
+
+def min_occurrence_filter(
+    candidates: Sequence[LampCandidate], min_observations: int = 2
+) -> tuple[list[LampCandidate], list[DroppedLamp]]:
+    """Drop candidates seen fewer than ``min_observations`` times."""
+    kept, dropped = [], []
+    for c in candidates:
+        if c.observations >= min_observations:
+            kept.append(c)
+        else:
+            dropped.append(
+                DroppedLamp(c.identity, f"min_occurrences: {c.observations} < {min_observations}")
+            )
+    return kept, dropped
+
+
+def _merge(a: LampCandidate, b: LampCandidate) -> LampCandidate:
+    """Tie: the average of two candidates (position, frequency), observations summed."""
+    n = a.observations + b.observations
+    freq = a.frequency_hz
+    if a.frequency_hz is not None and b.frequency_hz is not None:
+        freq = 0.5 * (a.frequency_hz + b.frequency_hz)
+    return replace(
+        a,
+        position=np.asarray(0.5 * (a.position + b.position), dtype=np.float64),
+        observations=n,
+        frequency_hz=freq,
+        members=a.all_members() + b.all_members(),
+    )
+
+
+def _pair_filter(
+    candidates: Sequence[LampCandidate],
+    distance: FloatArray,
+    threshold: float,
+    name: str,
+    unit: str,
+) -> tuple[list[LampCandidate], list[DroppedLamp]]:
+    """Resolve the closest pair below ``threshold`` until none is left (``distance`` (K, K))."""
+    cands = list(candidates)
+    alive = list(range(len(cands)))
+    dist = np.array(distance, dtype=np.float64)
+    np.fill_diagonal(dist, np.inf)
+    dropped: list[DroppedLamp] = []
+    while len(alive) > 1:
+        sub = dist[np.ix_(alive, alive)]
+        flat = int(np.argmin(sub))
+        i, j = alive[flat // len(alive)], alive[flat % len(alive)]
+        dij = float(dist[i, j])
+        if not dij < threshold:
+            break
+        a, b = cands[i], cands[j]
+        if a.observations == b.observations:
+            first, second = (i, j) if a.identity <= b.identity else (j, i)
+            cands[first] = _merge(cands[first], cands[second])
+            alive.remove(second)
+            dropped.append(
+                DroppedLamp(
+                    cands[second].identity,
+                    f"{name}: tie with {cands[first].identity} at {dij:.3g} {unit}, averaged",
+                )
+            )
+            # distances of the merged candidate: mean of the two (refreshed by the caller's metric)
+            dist[first, :] = dist[:, first] = 0.5 * (dist[first, :] + dist[second, :])
+            dist[first, first] = np.inf
+        else:
+            win, lose = (i, j) if a.observations > b.observations else (j, i)
+            alive.remove(lose)
+            dropped.append(
+                DroppedLamp(
+                    cands[lose].identity,
+                    f"{name}: {dij:.3g} {unit} from {cands[win].identity} "
+                    f"({cands[lose].observations} < {cands[win].observations} observations)",
+                )
+            )
+    return [cands[i] for i in alive], dropped
+
+
+def spatial_filter(
+    candidates: Sequence[LampCandidate], min_spacing_m: float = 1.0
+) -> tuple[list[LampCandidate], list[DroppedLamp]]:
+    """Two candidates closer than ``min_spacing_m`` (horizontally): keep the one with more
+    observations; on a tie, average them."""
+    if not candidates:
+        return [], []
+    xy = np.vstack([c.position[:2] for c in candidates])
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    return _pair_filter(candidates, dist, min_spacing_m, "spatial", "m")
+
+
+def spectral_filter(
+    candidates: Sequence[LampCandidate], min_spacing_hz: float = 100.0
+) -> tuple[list[LampCandidate], list[DroppedLamp]]:
+    """FDMA candidates whose frequencies are closer than ``min_spacing_hz``: keep the more
+    observed; on a tie, average them. Candidates without a frequency pass unchanged."""
+    fdma = [c for c in candidates if c.frequency_hz is not None]
+    other = [c for c in candidates if c.frequency_hz is None]
+    if not fdma:
+        return list(candidates), []
+    f = np.array([c.frequency_hz for c in fdma], dtype=np.float64)
+    kept, dropped = _pair_filter(
+        fdma, np.abs(f[:, None] - f[None]), min_spacing_hz, "spectral", "Hz"
+    )
+    return other + kept, dropped
+
+
+# ------------------------------------------------------------------------------ refinement
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """Output of :func:`refine_lamps`: ``positions`` (K, 3), ``covs`` (K, 3, 3), ``inliers``
+    (M,), ``height_m`` / ``height_sigma_m`` (the common plane; sigma nan when fixed or per-lamp),
+    ``rms_px`` (pixel RMS of inlier residuals), ``chi2_dof``, ``iterations``."""
+
+    positions: FloatArray
+    covs: FloatArray
+    inliers: BoolArray
+    height_m: float
+    height_sigma_m: float
+    rms_px: float
+    chi2_dof: float
+    iterations: int
+
+
+def _camera_points(lamps: FloatArray, centres: FloatArray, rots: FloatArray) -> FloatArray:
+    """Lamp (M, 3) in the camera axes of detections with centres (M, 3), ``R_wc`` (M, 3, 3)."""
+    return np.asarray(np.einsum("mji,mj->mi", rots, lamps - centres), dtype=np.float64)
+
+
+def _pose_pixel_cov(
+    lamps: FloatArray,
+    centres: FloatArray,
+    angles: FloatArray,
+    pose_cov6: FloatArray,
+    fxy: tuple[float, float],
+) -> FloatArray:
+    """Pixel covariance (M, 2, 2) induced by the pose covariance (M, 6, 6) of
+    (x, y, z, yaw, pitch, roll [deg]) at detections with ``angles`` (M, 3) (yaw, pitch, roll)."""
+    m = len(lamps)
+    fx, fy = fxy
+
+    def proj(c: FloatArray, ang: FloatArray) -> FloatArray:
+        pc = _camera_points(lamps, c, _rotations(ang[:, 0], ang[:, 1], ang[:, 2]))
+        return np.column_stack([fx * pc[:, 0] / pc[:, 2], fy * pc[:, 1] / pc[:, 2]])
+
+    base = proj(centres, angles)
+    jac = np.empty((m, 2, 6))
+    for k in range(6):
+        c, ang = centres.copy(), angles.copy()
+        eps = 1e-4 if k < 3 else 1e-3
+        if k < 3:
+            c[:, k] += eps
+        else:
+            ang[:, k - 3] += eps
+        jac[:, :, k] = (proj(c, ang) - base) / eps
+    return np.asarray(np.einsum("mik,mkl,mjl->mij", jac, pose_cov6, jac), dtype=np.float64)
+
+
+def refine_lamps(
+    initial: FloatArray,
+    lamp_index: IntArray,
+    centres: FloatArray,
+    angles_deg: FloatArray,
+    xn: FloatArray,
+    camera: CameraModel,
+    *,
+    pose_cov6: FloatArray,
+    pixel_sigma: float = 1.0,
+    height: Literal["fixed", "common", "per_lamp"] = "fixed",
+    gate: float = 4.0,
+    max_iterations: int = 15,
+    ts: FloatArray | None = None,
+    correlation_s: float = 5.0,
+) -> RefineResult:
+    """Joint weighted least squares of lamp positions from their detections' reprojection error.
+
+    ``initial`` (K, 3) lamps; detection m (M of them) sees lamp ``lamp_index[m]`` at undistorted
+    normalised coordinates ``xn`` (M, 2) from a camera at ``centres`` (M, 3) with ``angles_deg``
+    (M, 3) = (yaw, pitch, roll). Residuals are in pixels (``fx``, ``fy`` times the normalised
+    error); each detection's covariance is ``pixel_sigma^2 I`` plus ``pose_cov6`` (M, 6, 6) of
+    (x, y, z, yaw, pitch, roll [deg]) projected to the image. ``height``: z of every lamp fixed,
+    one common lamp plane, or free per lamp. Detections whose whitened residual exceeds ``gate``
+    are dropped (iteratively). Covariances are ``(J^T W J)^-1`` scaled by ``max(1, chi2/dof)``
+    and, when ``ts`` (M,) is given, by ``n / n_eff`` with ``n_eff`` the number of distinct
+    ``correlation_s`` time windows among a lamp's detections (correlated SLAM drift).
+    """
+    lamps = np.array(initial, dtype=np.float64).reshape(-1, 3)
+    k_lamps = len(lamps)
+    idx = np.asarray(lamp_index, dtype=np.int64)
+    m = len(idx)
+    rots = _rotations(angles_deg[:, 0], angles_deg[:, 1], angles_deg[:, 2])
+    fx, fy = camera.fx, camera.fy
+    scale = np.array([fx, fy])
+    inl = np.ones(m, dtype=np.bool_)
+    npar = 2 * k_lamps + (1 if height == "common" else k_lamps if height == "per_lamp" else 0)
+    h_common = float(np.mean(lamps[:, 2])) if k_lamps else math.nan
+    if height == "common":
+        lamps[:, 2] = h_common
+    cinv = np.zeros((m, 2, 2))
+    it = 0
+    hmat = np.eye(max(npar, 1))
+    chi2 = 0.0
+
+    def param_index(j: IntArray) -> IntArray:
+        """Column index (M, 3) of x, y, z of lamps ``j``; -1 for a fixed z."""
+        cols = np.empty((len(j), 3), dtype=np.int64)
+        cols[:, 0] = 2 * j
+        cols[:, 1] = 2 * j + 1
+        if height == "common":
+            cols[:, 2] = 2 * k_lamps
+        elif height == "per_lamp":
+            cols[:, 2] = 2 * k_lamps + j
+        else:
+            cols[:, 2] = -1
+        return cols
+
+    cols = param_index(idx)
+    for it in range(1, max_iterations + 1):
+        # weights from the current lamp estimate (pose covariance projected to the image)
+        cov = _pose_pixel_cov(lamps[idx], centres, angles_deg, pose_cov6, (fx, fy))
+        cov[:, 0, 0] += pixel_sigma**2
+        cov[:, 1, 1] += pixel_sigma**2
+        det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+        cinv[:, 0, 0] = cov[:, 1, 1] / det
+        cinv[:, 1, 1] = cov[:, 0, 0] / det
+        cinv[:, 0, 1] = cinv[:, 1, 0] = -cov[:, 0, 1] / det
+        pc = _camera_points(lamps[idx], centres, rots)
+        z = pc[:, 2]
+        bad_z = z <= 1e-6
+        zs = np.where(bad_z, 1.0, z)
+        res = (pc[:, :2] / zs[:, None] - xn) * scale  # (M, 2) pixels
+        chi = np.einsum("mi,mij,mj->m", res, cinv, res)
+        new_inl = (chi <= gate**2) & ~bad_z
+        # keep every lamp alive with at least one detection (its best one)
+        if it > 1:
+            inl = new_inl
+        w = inl.astype(np.float64)
+        # d(res)/d(lamp) = scale * dpi/dpc @ R^T
+        dpi = np.zeros((m, 2, 3))
+        dpi[:, 0, 0] = 1.0 / zs
+        dpi[:, 1, 1] = 1.0 / zs
+        dpi[:, 0, 2] = -pc[:, 0] / zs**2
+        dpi[:, 1, 2] = -pc[:, 1] / zs**2
+        jl = scale[None, :, None] * np.einsum("mik,mjk->mij", dpi, rots)  # (M, 2, 3)
+        jtw = np.einsum("mai,mab->mib", jl, cinv) * w[:, None, None]  # (M, 3, 2)
+        hblk = np.einsum("mib,mbj->mij", jtw, jl)  # (M, 3, 3)
+        gblk = np.einsum("mib,mb->mi", jtw, res)  # (M, 3)
+        hmat = np.zeros((npar, npar))
+        gvec = np.zeros(npar)
+        for a in range(3):
+            ca = cols[:, a]
+            va = ca >= 0
+            np.add.at(gvec, ca[va], gblk[va, a])
+            for b in range(3):
+                cb = cols[:, b]
+                vb = va & (cb >= 0)
+                np.add.at(hmat, (ca[vb], cb[vb]), hblk[vb, a, b])
+        chi2 = float((chi * w).sum())
+        # unobserved parameters (no inlier) stay put
+        diag = np.diag(hmat).copy()
+        dead = diag <= 0
+        hmat[dead, dead] = 1.0
+        try:
+            step = -np.linalg.solve(hmat + 1e-12 * np.eye(npar) * max(1.0, diag.max()), gvec)
+        except np.linalg.LinAlgError:
+            step = np.zeros(npar)
+        lamps[:, 0] += step[0 : 2 * k_lamps : 2]
+        lamps[:, 1] += step[1 : 2 * k_lamps : 2]
+        if height == "common":
+            lamps[:, 2] += step[2 * k_lamps]
+        elif height == "per_lamp":
+            lamps[:, 2] += step[2 * k_lamps :]
+        if float(np.abs(step).max(initial=0.0)) < 1e-7 and it > 2:
+            break
+    dof = max(1, 2 * int(inl.sum()) - npar)
+    chi2_dof = chi2 / dof
+    try:
+        cov_all = np.linalg.inv(hmat) * max(1.0, chi2_dof)
+    except np.linalg.LinAlgError:
+        cov_all = np.full((npar, npar), np.nan)
+    covs = np.zeros((k_lamps, 3, 3))
+    for j in range(k_lamps):
+        c = param_index(np.array([j]))[0]
+        use = [a for a in range(3) if c[a] >= 0]
+        sel = c[use]
+        covs[j][np.ix_(use, use)] = cov_all[np.ix_(sel, sel)]
+        if ts is not None:
+            mine = inl & (idx == j)
+            n = int(mine.sum())
+            n_eff = len(np.unique(np.floor(np.asarray(ts)[mine] / correlation_s))) if n else 1
+            covs[j] *= max(1.0, n / max(1, n_eff))
+    pc = _camera_points(lamps[idx], centres, rots)
+    res = (pc[:, :2] / np.where(pc[:, 2] > 1e-6, pc[:, 2], 1.0)[:, None] - xn) * scale
+    rms = float(np.sqrt(np.mean(np.sum(res[inl] ** 2, axis=1)))) if inl.any() else math.nan
+    h_sig = math.sqrt(float(cov_all[-1, -1])) if height == "common" else math.nan
+    h_out = float(lamps[0, 2]) if height == "common" and k_lamps else math.nan
+    return RefineResult(lamps, covs, inl, h_out, h_sig, rms, chi2_dof, it)
+
+
+# ------------------------------------------------------------------------------ the pipeline
+
+
+@dataclass(frozen=True)
+class _Obs:
+    """Flattened detections (M of them)."""
+
+    sample: IntArray  # (M,)
+    ts: FloatArray  # (M,)
+    centres: FloatArray  # (M, 3)
+    angles: FloatArray  # (M, 3) yaw, pitch, roll deg
+    xn: FloatArray  # (M, 2) undistorted normalised
+    dirs: FloatArray  # (M, 3) unit rays in world
+    radius_px: FloatArray  # (M,)
+    uid: list[str | None]
+    freq: FloatArray  # (M,) nan for ITF
+    pose_cov6: FloatArray  # (M, 6, 6)
+
+
+def _flatten(
+    samples: Sequence[SurveySample], camera: CameraModel, config: CalibrationConfig
+) -> _Obs:
+    sig = np.asarray(config.default_pose_sigma, dtype=np.float64)
+    default_cov = np.diag(sig**2)
+    s_idx, ts, uvs, uid, freq = [], [], [], [], []
+    for i, s in enumerate(samples):
+        for d in s.detections:
+            s_idx.append(i)
+            ts.append(float(s.ts))
+            uvs.append((float(d.u), float(d.v)))
+            uid.append(d.uid)
+            freq.append(math.nan if d.frequency_hz is None else float(d.frequency_hz))
+    m = len(s_idx)
+    si = np.asarray(s_idx, dtype=np.int64)
+    poses = np.array([s.pose for s in samples], dtype=np.float64).reshape(-1, 4)
+    tilts = np.array([(s.pitch_deg, s.roll_deg) for s in samples], dtype=np.float64).reshape(-1, 2)
+    covs6 = np.zeros((len(samples), 6, 6))
+    for i, s in enumerate(samples):
+        covs6[i, :4, :4] = default_cov if s.pose_cov is None else s.pose_cov
+        covs6[i, 4, 4] = covs6[i, 5, 5] = config.tilt_sigma_deg**2
+    uv = np.asarray(uvs, dtype=np.float64).reshape(-1, 2)
+    xn = camera.normalized(uv) if m else np.zeros((0, 2))
+    angles = np.column_stack([poses[si, 3], tilts[si, 0], tilts[si, 1]]) if m else np.zeros((0, 3))
+    rots = _rotations(angles[:, 0], angles[:, 1], angles[:, 2])
+    rays = np.column_stack([xn, np.ones(m)])
+    dirs = np.einsum("mij,mj->mi", rots, rays)
+    dirs /= np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    radius = np.hypot(uv[:, 0] - camera.cx, uv[:, 1] - camera.cy)
+    return _Obs(
+        si,
+        np.asarray(ts, dtype=np.float64),
+        poses[si, :3] if m else np.zeros((0, 3)),
+        angles,
+        xn,
+        dirs,
+        radius,
+        uid,
+        np.asarray(freq, dtype=np.float64),
+        covs6[si] if m else np.zeros((0, 6, 6)),
+    )
+
+
+def _validate_camera(camera: CameraModel) -> None:
+    vals = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy)
+    if not all(_finite(v) for v in vals) or camera.fx <= 0 or camera.fy <= 0:
+        raise ValueError("camera must have finite positive focal lengths and a finite centre")
+    if camera.width <= 0 or camera.height <= 0:
+        raise ValueError("camera width and height must be positive")
+
+
+def _identity_labels(obs: _Obs, config: CalibrationConfig) -> tuple[list[str], FrequencyClusters]:
+    """Identity string per detection ('' for trimmed frequency outliers)."""
+    ident = [f"uid:{u}" if u is not None else "" for u in obs.uid]
+    fd = np.flatnonzero(np.array([u is None for u in obs.uid], dtype=np.bool_))
+    clusters = cluster_frequencies(
+        obs.freq[fd],
+        bandwidth_hz=config.frequency_bandwidth_hz,
+        valley_ratio=config.frequency_valley_ratio,
+    )
+    for m, lab in zip(fd, clusters.labels, strict=True):
+        if lab >= 0:
+            ident[int(m)] = f"fdma:{int(lab)}"
+    return ident, clusters
+
+
+def calibrate_survey(
+    samples: Sequence[SurveySample],
+    camera: CameraModel,
+    config: CalibrationConfig | None = None,
+) -> SurveyResult:
+    """Lamp map from survey ``samples`` seen with ``camera`` (see the module docstring).
+
+    Raises ``ValueError`` for bad input (no samples, bad config or camera, lamp plane not above
+    the cameras, height not estimable); a survey without usable detections gives an empty map
+    with a warning.
+    """
+    cfg = config or CalibrationConfig()
+    cfg.validate()
+    _validate_camera(camera)
+    if not samples:
+        raise ValueError("survey has no samples")
+    for i, s in enumerate(samples):
+        if not isinstance(s, SurveySample):
+            raise ValueError(f"samples[{i}] must be a SurveySample, got {type(s)!r}")
+    obs = _flatten(samples, camera, cfg)
+    warnings: list[str] = []
+    m = len(obs.sample)
+    cam_z = np.array([s.pose[2] for s in samples])
+    if cfg.lamp_height_m is not None and not cfg.lamp_height_m > float(cam_z.max()):
+        raise ValueError(
+            f"lamp_height_m {cfg.lamp_height_m} must be above every camera "
+            f"(max camera z {float(cam_z.max()):.3f} m)"
+        )
+
+    def empty(msg: str, height: float, estimated: bool, central: int = 0) -> SurveyResult:
+        warnings.append(msg)
+        stats = SurveyStats(len(samples), m, central, 0, 0, height, estimated, math.nan)
+        return SurveyResult([], dropped, stats, warnings)
+
+    dropped: list[DroppedLamp] = []
+    if m == 0:
+        return empty("survey has no detections", cfg.lamp_height_m or math.nan, False)
+    ident, clusters = _identity_labels(obs, cfg)
+    ids = np.array(ident, dtype=object)
+    upward = obs.dirs[:, 2] > 0.05
+
+    # 1. lamp height
+    estimated = cfg.lamp_height_m is None
+    if cfg.lamp_height_m is not None:
+        height = float(cfg.lamp_height_m)
+    else:
+        zs, ws = [], []
+        for name in sorted(set(ident) - {""}):
+            sel = (ids == name) & upward
+            if sel.sum() < 3:
+                continue
+            fit = triangulate_rays(
+                obs.centres[sel], obs.dirs[sel], min_spread_deg=cfg.min_ray_spread_deg
+            )
+            if fit.ok and np.isfinite(fit.cov[2, 2]) and fit.point[2] > float(cam_z.max()):
+                zs.append(float(fit.point[2]))
+                ws.append(1.0 / max(float(fit.cov[2, 2]), 1e-8))
+        if not zs:
+            raise ValueError(
+                "lamp height cannot be estimated: no lamp was seen from poses far enough apart "
+                f"(ray spread >= {cfg.min_ray_spread_deg} deg); give lamp_height_m"
+            )
+        order = np.argsort(zs)
+        cw = np.cumsum(np.asarray(ws)[order])
+        height = float(np.asarray(zs)[order][int(np.searchsorted(cw, 0.5 * cw[-1]))])
+        if not height > float(cam_z.max()):
+            raise ValueError("estimated lamp plane is not above the cameras; give lamp_height_m")
+
+    # 2. back-projection of the central detections
+    pts, reach = backproject_to_plane(obs.centres, obs.dirs, height)
+    central = reach & upward & (obs.radius_px <= cfg.center_radius_px) & (ids != "")
+    n_central = int(central.sum())
+    if n_central == 0:
+        return empty(
+            f"no detection within {cfg.center_radius_px:g} px of the image centre",
+            height,
+            estimated,
+        )
+
+    # 3. filters: outliers, averaging, minimum occurrences, spatial, spectral
+    cands: list[LampCandidate] = []
+    inlier_sets: dict[str, IntArray] = {}
+    freq_of = {f"fdma:{k}": float(c) for k, c in enumerate(clusters.centers)}
+    for name in sorted(set(ids[central].tolist())):
+        sel = np.flatnonzero(central & (ids == name))
+        keep = sigma_filter(
+            pts[sel, :2], cfg.outlier_k, robust=cfg.outlier_robust, floor=cfg.outlier_floor_m
+        )
+        inlier_sets[name] = sel[keep]
+        pos = average_positions(pts[sel[keep]])
+        uid = name[4:] if name.startswith("uid:") else None
+        cands.append(LampCandidate(name, pos, int(keep.sum()), uid, freq_of.get(name), (name,)))
+    cands, drop = min_occurrence_filter(cands, cfg.min_observations)
+    dropped += drop
+    cands, drop = spatial_filter(cands, cfg.min_spacing_m)
+    dropped += drop
+    cands, drop = spectral_filter(cands, cfg.min_frequency_spacing_hz)
+    dropped += drop
+    if not cands:
+        return empty("no lamp survived the filters", height, estimated, n_central)
+
+    # 4. joint refinement
+    k_lamps = len(cands)
+    init = np.vstack([c.position for c in cands])
+    init[:, 2] = height
+    lamp_of = np.full(m, -1, dtype=np.int64)
+    if cfg.refine_radius_px is None:
+        for j, c in enumerate(cands):
+            for name in c.all_members():
+                lamp_of[inlier_sets[name]] = j
+    else:
+        wide = reach & upward & (obs.radius_px <= cfg.refine_radius_px) & (ids != "")
+        member_of = {name: j for j, c in enumerate(cands) for name in c.all_members()}
+        for mi in np.flatnonzero(wide):
+            j = member_of.get(str(ids[mi]), -1)
+            if j >= 0 and np.hypot(*(pts[mi, :2] - init[j, :2])) <= 0.5 * cfg.min_spacing_m:
+                lamp_of[mi] = j
+        for j, c in enumerate(cands):  # the central inliers always take part
+            for name in c.all_members():
+                lamp_of[inlier_sets[name]] = j
+    used = np.flatnonzero(lamp_of >= 0)
+    height_sigma = math.nan
+    rr: RefineResult | None = None
+    if cfg.refine:
+        rr = refine_lamps(
+            init,
+            lamp_of[used],
+            obs.centres[used],
+            obs.angles[used],
+            obs.xn[used],
+            camera,
+            pose_cov6=obs.pose_cov6[used],
+            pixel_sigma=cfg.pixel_sigma,
+            height="common" if estimated else "fixed",
+            gate=cfg.refine_gate,
+            max_iterations=cfg.max_iterations,
+            ts=obs.ts[used],
+            correlation_s=cfg.pose_correlation_s,
+        )
+        positions, covs, inl = rr.positions, rr.covs, rr.inliers
+        if estimated:
+            height, height_sigma = rr.height_m, rr.height_sigma_m
+    else:
+        positions, inl = init, np.ones(len(used), dtype=np.bool_)
+        covs = np.zeros((k_lamps, 3, 3))
+        for j in range(k_lamps):
+            sel = used[lamp_of[used] == j]
+            spread = pts[sel, :2].std(axis=0) if len(sel) > 1 else np.full(2, np.nan)
+            covs[j, 0, 0], covs[j, 1, 1] = spread**2 / max(1, len(sel))
+    lamps: list[CalibratedLamp] = []
+    for j, c in enumerate(cands):
+        mine = used[(lamp_of[used] == j) & inl]
+        central_mine = np.concatenate([inlier_sets[n] for n in c.all_members()])
+        bp, _ = backproject_to_plane(obs.centres[central_mine], obs.dirs[central_mine], height)
+        scatter = float(np.sqrt(np.mean(np.sum((bp[:, :2] - positions[j, :2]) ** 2, axis=1))))
+        freq_hz, freq_std = None, None
+        if c.frequency_hz is not None:
+            labs = [int(n[5:]) for n in c.all_members() if n.startswith("fdma:")]
+            cnt = clusters.counts[labs]
+            freq_hz = float(np.sum(clusters.centers[labs] * cnt) / cnt.sum())
+            pooled = float(np.sqrt(np.sum(clusters.std_hz[labs] ** 2 * cnt) / cnt.sum()))
+            freq_std = pooled / math.sqrt(float(cnt.sum()))
+        cov = np.asarray(covs[j], dtype=np.float64)
+        lamps.append(
+            CalibratedLamp(
+                uid=c.uid,
+                frequency_hz=freq_hz,
+                position=np.asarray(positions[j], dtype=np.float64),
+                observations=int(len(mine)),
+                spread_m=float(math.sqrt(max(0.0, cov[0, 0] + cov[1, 1]))),
+                cov=cov,
+                identity=c.identity,
+                scatter_m=scatter,
+                frequency_std_hz=freq_std,
+            )
+        )
+    lamps.sort(key=lambda lamp: (lamp.uid or "", lamp.frequency_hz or 0.0))
+    stats = SurveyStats(
+        samples=len(samples),
+        detections=m,
+        central_detections=n_central,
+        identities=len(set(ident) - {""}),
+        lamps=len(lamps),
+        height_m=height,
+        height_estimated=estimated,
+        height_sigma_m=height_sigma,
+        refined_detections=int(len(used)),
+        gated_detections=int((~inl).sum()),
+        refine_iterations=rr.iterations if rr else 0,
+        refine_rms_px=rr.rms_px if rr else math.nan,
+        refine_chi2_dof=rr.chi2_dof if rr else math.nan,
+    )
+    return SurveyResult(lamps, dropped, stats, warnings)
+
+
+# ------------------------------------------------------------------------------ anchors, metric
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``p_site = scale * rotation @ p_map + translation``; ``rotation`` (3, 3) (a yaw only in
+    "2d" mode), ``translation`` (3,); ``rms_m`` over the anchors, ``residuals_m`` per anchor."""
+
+    scale: float
+    rotation: FloatArray
+    translation: FloatArray
+    rms_m: float
+    mode: Literal["2d", "3d"]
+    residuals_m: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def yaw_deg(self) -> float:
+        return float(np.degrees(np.arctan2(self.rotation[1, 0], self.rotation[0, 0])))
+
+    def apply(self, points: FloatArray) -> FloatArray:
+        """Map-frame points (N, 3) -> site frame (N, 3)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return np.asarray(self.scale * p @ self.rotation.T + self.translation, dtype=np.float64)
+
+    def apply_to_result(self, result: SurveyResult) -> SurveyResult:
+        """The whole map (positions and covariances) in the site frame."""
+        r, s = self.rotation, self.scale
+        lamps = [
+            replace(
+                lamp,
+                position=self.apply(lamp.position)[0],
+                cov=np.asarray(s * s * r @ lamp.cov @ r.T, dtype=np.float64),
+                spread_m=lamp.spread_m * s,
+            )
+            for lamp in result.lamps
+        ]
+        return replace(result, lamps=lamps)
+
+
+def align_to_anchors(
+    estimated: Mapping[str, FloatArray],
+    known: Mapping[str, FloatArray],
+    *,
+    mode: Literal["auto", "2d", "3d"] = "auto",
+    with_scale: bool = True,
+) -> Similarity:
+    """Least-squares similarity (Umeyama) taking ``estimated`` (map frame) onto ``known`` (site)
+    positions (3,) of the anchors they share (keys present in both; at least 2).
+
+    "2d": scale and yaw fitted on xy (``z -> scale * z + tz``); "3d": full rotation (needs 3
+    non-collinear anchors); "auto": 3d from 3 non-collinear anchors, else 2d.
+    """
+    keys = sorted(set(estimated) & set(known))
+    if len(keys) < 2:
+        raise ValueError(f"need at least 2 anchors present in both maps, got {len(keys)}")
+    try:
+        p = np.vstack([np.asarray(estimated[k], dtype=np.float64).reshape(3) for k in keys])
+        q = np.vstack([np.asarray(known[k], dtype=np.float64).reshape(3) for k in keys])
+    except ValueError:
+        raise ValueError("anchor positions must be 3-vectors") from None
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        raise ValueError("anchor positions must be finite")
+    pc = p - p.mean(axis=0)
+    if float(np.linalg.norm(pc[:, :2], axis=1).max()) < 1e-6:
+        raise ValueError("anchors coincide horizontally: the alignment is undetermined")
+    sv = np.linalg.svd(pc, compute_uv=False)
+    collinear = len(keys) < 3 or sv[1] < 1e-3 * sv[0]
+    if mode == "3d" and collinear:
+        raise ValueError("a 3-D alignment needs at least 3 non-collinear anchors")
+    use: Literal["2d", "3d"] = "3d" if mode == "3d" or (mode == "auto" and not collinear) else "2d"
+    dims = 3 if use == "3d" else 2
+    a, b = p[:, :dims], q[:, :dims]
+    mu_a, mu_b = a.mean(axis=0), b.mean(axis=0)
+    ac, bc = a - mu_a, b - mu_b
+    sigma = bc.T @ ac / len(keys)
+    u, s, vt = np.linalg.svd(sigma)
+    d = np.ones(dims)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[-1] = -1.0
+    rot = u @ np.diag(d) @ vt
+    var_a = float(np.mean(np.sum(ac**2, axis=1)))
+    scale = float(np.sum(s * d) / var_a) if with_scale else 1.0
+    r3 = np.eye(3)
+    r3[:dims, :dims] = rot
+    t = np.zeros(3)
+    t[:dims] = mu_b - scale * rot @ mu_a
+    if dims == 2:
+        t[2] = float(np.mean(q[:, 2] - scale * p[:, 2]))
+    sim = Similarity(scale, r3, t, 0.0, use)
+    res = np.linalg.norm(sim.apply(p) - q, axis=1)
+    return replace(
+        sim,
+        rms_m=float(np.sqrt(np.mean(res**2))),
+        residuals_m={k: float(r) for k, r in zip(keys, res, strict=True)},
+    )
+
+
+def pairwise_distance_errors(
+    true_positions: FloatArray, estimated_positions: FloatArray, *, dims: int = 3
+) -> FloatArray:
+    """``|d_true_ij - d_est_ij|`` (N (N - 1) / 2,) over all pairs i < j of matched lamps
+    (row i of both (N, 3) arrays is the same lamp); ``dims`` 2 uses xy distances only."""
+    t = np.asarray(true_positions, dtype=np.float64).reshape(-1, 3)[:, :dims]
+    e = np.asarray(estimated_positions, dtype=np.float64).reshape(-1, 3)[:, :dims]
+    if t.shape != e.shape:
+        raise ValueError(f"true and estimated positions differ in shape: {t.shape} vs {e.shape}")
+    if dims not in (2, 3):
+        raise ValueError("dims must be 2 or 3")
+    i, j = np.triu_indices(len(t), k=1)
+    dt = np.linalg.norm(t[i] - t[j], axis=1)
+    de = np.linalg.norm(e[i] - e[j], axis=1)
+    return np.asarray(np.abs(dt - de), dtype=np.float64)

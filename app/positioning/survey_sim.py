@@ -1,0 +1,429 @@
+"""Pure survey simulator for lamp-map calibration (background B, issue 5).
+
+A robot with an upward camera drives a *stop-and-go* route (frames only while standing at stops
+along boustrophedon lanes) or a *zig-zag* route (continuous diagonal legs, frames at a fixed rate
+while moving) under a known lamp map (ITF UIDs or FDMA frequencies). Its SLAM pose carries a
+slowly varying error (Ornstein-Uhlenbeck drift, like a LIDAR SLAM: about 2 cm and 1 deg) plus a
+small per-frame jitter; while moving, a pose/image synchronisation error and motion blur add to
+it. Detections get pixel noise, FDMA frequency noise (~100 Hz), occasional wrong identities,
+missed lamps and spurious blobs. The output is a list of
+:class:`~app.positioning.calibration.SurveySample` and the ground truth.
+
+Conventions: see :mod:`app.positioning`. World x east / y north / z up, metres; yaw
+counter-clockwise from +x in degrees. The robot's *map frame* (the frame its reported poses and
+the calibrated map live in) is the world frame moved by ``map_from_world = (dx, dy, dyaw_deg)``
+(default identity): ``p_map = Rz(dyaw) @ p_world + (dx, dy, 0)``. Reported poses are the camera
+``(x, y, z, yaw_deg)`` in the map frame; ``pose_sigma_m`` is the horizontal RMS
+(``sqrt(sx^2 + sy^2)``) of the drift; all sigmas are 1-sigma. Randomness comes from ``rng``
+(a Generator, a seed or None).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.positioning.calibration import Detection, SurveyResult, SurveySample
+from app.positioning.camera import CameraModel
+from app.positioning.geometry import FloatArray, Pose, rot_z
+from app.positioning.render import RngLike, as_rng
+
+__all__ = [
+    "PAPER_FREQUENCIES_HZ",
+    "Route",
+    "SimLamp",
+    "SimulatedSurvey",
+    "SurveyNoise",
+    "match_lamps",
+    "paper_fdma_lamps",
+    "rpi_camera",
+    "simulate_survey",
+    "stop_and_go_route",
+    "warehouse_itf_lamps",
+    "zigzag_route",
+]
+
+#: The four FDMA lamps of background B.
+PAPER_FREQUENCIES_HZ = (1570.0, 2030.0, 2870.0, 4920.0)
+
+
+@dataclass(frozen=True)
+class SimLamp:
+    """A ground-truth lamp: ``position`` (3,) in world metres, an ITF ``uid`` or FDMA
+    ``frequency_hz``."""
+
+    position: FloatArray
+    uid: str | None = None
+    frequency_hz: float | None = None
+
+    @property
+    def key(self) -> str:
+        return self.uid if self.uid is not None else f"f{round(self.frequency_hz or 0.0)}"
+
+
+def paper_fdma_lamps(height_m: float = 1.5) -> list[SimLamp]:
+    """Background B: 4 FDMA lamps (1.57, 2.03, 2.87, 4.92 kHz) about 1.4 m apart at 1.5 m."""
+    xy = [(0.0, 0.0), (1.45, 0.10), (0.15, 1.35), (1.55, 1.50)]
+    return [
+        SimLamp(np.array([x, y, height_m]), frequency_hz=f)
+        for (x, y), f in zip(xy, PAPER_FREQUENCIES_HZ, strict=True)
+    ]
+
+
+def warehouse_itf_lamps(
+    nx: int = 8, ny: int = 5, spacing_m: float = 2.5, height_m: float = 4.0, first_uid: int = 1001
+) -> list[SimLamp]:
+    """An ``nx`` x ``ny`` grid of ITF lamps (UIDs from ``first_uid``), origin at the first lamp."""
+    return [
+        SimLamp(
+            np.array([i * spacing_m, j * spacing_m, height_m]), uid=f"{first_uid + j * nx + i:04d}"
+        )
+        for j in range(ny)
+        for i in range(nx)
+    ]
+
+
+def rpi_camera() -> CameraModel:
+    """RPi camera v2-like: 3280 x 2464, 3.04 mm lens on 1.12 um pixels (62 x 49 deg), mild
+    barrel distortion."""
+    return CameraModel(
+        width=3280,
+        height=2464,
+        fx=2714.0,
+        fy=2714.0,
+        cx=1639.5,
+        cy=1231.5,
+        dist=(0.02, -0.01, 0.0, 0.0, 0.0),
+    )
+
+
+@dataclass(frozen=True)
+class Route:
+    """Frame times ``t`` (N,) s, camera ``xy`` (N, 2) and heading ``yaw_deg`` (N,) in the world,
+    velocity ``vel`` (N, 2) m/s (zero at stops), and the route ``kind``."""
+
+    t: FloatArray
+    xy: FloatArray
+    yaw_deg: FloatArray
+    vel: FloatArray
+    kind: str
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def _polyline(waypoints: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Segment start points (S, 2) and cumulative arc length at each waypoint (S + 1,)."""
+    seg = np.diff(waypoints, axis=0)
+    return waypoints, np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+
+
+def _at_arclength(
+    waypoints: FloatArray, cum: FloatArray, s: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Points (N, 2) and unit directions (N, 2) at arc lengths ``s`` (N,)."""
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2)
+    seg = waypoints[k + 1] - waypoints[k]
+    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-12)
+    direction = seg / length[:, None]
+    frac = (s - cum[k])[:, None]
+    return waypoints[k] + frac * direction, direction
+
+
+def _check_bounds(bounds: tuple[float, float, float, float], spacing: float) -> None:
+    xmin, ymin, xmax, ymax = bounds
+    if not (xmax > xmin and ymax > ymin):
+        raise ValueError("bounds must be (xmin, ymin, xmax, ymax) with xmax > xmin, ymax > ymin")
+    if not spacing > 0:
+        raise ValueError("lane spacing must be positive")
+
+
+def stop_and_go_route(
+    bounds: tuple[float, float, float, float],
+    lane_spacing_m: float = 0.2,
+    stop_spacing_m: float = 0.1,
+    *,
+    frames_per_stop: int = 3,
+    frame_interval_s: float = 0.1,
+    speed_mps: float = 0.3,
+    settle_s: float = 0.5,
+) -> Route:
+    """Boustrophedon lanes along x, ``lane_spacing_m`` apart; the robot stops every
+    ``stop_spacing_m``, settles, and takes ``frames_per_stop`` frames standing still."""
+    _check_bounds(bounds, lane_spacing_m)
+    xmin, ymin, xmax, ymax = bounds
+    ys = np.arange(ymin, ymax + 1e-9, lane_spacing_m)
+    xs = np.arange(xmin, xmax + 1e-9, stop_spacing_m)
+    t, pts, yaws = [], [], []
+    now = 0.0
+    last: FloatArray | None = None
+    for lane, y in enumerate(ys):
+        order = xs if lane % 2 == 0 else xs[::-1]
+        yaw = 0.0 if lane % 2 == 0 else 180.0
+        for x in order:
+            p = np.array([x, y])
+            if last is not None:
+                now += float(np.linalg.norm(p - last)) / speed_mps + settle_s
+            for _ in range(frames_per_stop):
+                t.append(now)
+                pts.append(p)
+                yaws.append(yaw)
+                now += frame_interval_s
+            last = p
+    n = len(t)
+    return Route(np.asarray(t), np.vstack(pts), np.asarray(yaws), np.zeros((n, 2)), "stop_and_go")
+
+
+def zigzag_route(
+    bounds: tuple[float, float, float, float],
+    lane_spacing_m: float = 0.2,
+    *,
+    speed_mps: float = 0.3,
+    frame_rate_hz: float = 10.0,
+) -> Route:
+    """Continuous zig-zag: diagonal legs between ``ymin`` and ``ymax``, advancing
+    ``lane_spacing_m / 2`` in x per leg (so neighbouring legs are at most ``lane_spacing_m``
+    apart), at ``speed_mps``, frames at ``frame_rate_hz`` while moving."""
+    _check_bounds(bounds, lane_spacing_m)
+    xmin, ymin, xmax, ymax = bounds
+    half = 0.5 * lane_spacing_m
+    xs = np.arange(xmin, xmax + half, half)
+    wps = np.column_stack([xs, np.where(np.arange(len(xs)) % 2 == 0, ymin, ymax)])
+    wps, cum = _polyline(wps)
+    s = np.arange(0.0, cum[-1], speed_mps / frame_rate_hz)
+    xy, direction = _at_arclength(wps, cum, s)
+    yaw = np.degrees(np.arctan2(direction[:, 1], direction[:, 0]))
+    return Route(s / speed_mps, xy, yaw, direction * speed_mps, "zigzag")
+
+
+@dataclass(frozen=True)
+class SurveyNoise:
+    """Noise model. Drift: OU with stationary horizontal RMS ``pose_sigma_m`` and yaw std
+    ``yaw_sigma_deg``, correlation time ``drift_tau_s``; white ``jitter_m`` / ``jitter_yaw_deg``
+    per frame; reported camera height noise ``height_sigma_m``; unreported true tilt
+    ``tilt_sigma_deg`` per frame. While moving: pose/image sync error ``latency_sigma_s`` and
+    blur ``blur_px_per_mps``. Detections: ``pixel_sigma``, ``frequency_sigma_hz``, detection
+    probability ``detect_prob``, wrong identity ``misdetect_prob``, ``spurious_per_frame``
+    (Poisson mean), border margin ``edge_margin_px``, ``max_range_m`` (None: unlimited).
+    ``report_cov``: samples carry the drift covariance (else None)."""
+
+    pose_sigma_m: float = 0.02
+    yaw_sigma_deg: float = 1.0
+    drift_tau_s: float = 10.0
+    jitter_m: float = 0.003
+    jitter_yaw_deg: float = 0.1
+    height_sigma_m: float = 0.003
+    tilt_sigma_deg: float = 0.1
+    latency_sigma_s: float = 0.02
+    blur_px_per_mps: float = 10.0
+    pixel_sigma: float = 0.7
+    frequency_sigma_hz: float = 100.0
+    detect_prob: float = 0.97
+    misdetect_prob: float = 0.02
+    spurious_per_frame: float = 0.01
+    edge_margin_px: float = 40.0
+    max_range_m: float | None = None
+    report_cov: bool = True
+
+
+@dataclass(frozen=True)
+class SimulatedSurvey:
+    """Samples and truth: ``lamps`` in the world, ``lamps_map`` the same lamps in the robot's map
+    frame, ``true_poses`` (N, 6) world (x, y, z, yaw, pitch, roll), ``reported_poses`` (N, 4)
+    map frame (x, y, z, yaw)."""
+
+    samples: list[SurveySample]
+    lamps: list[SimLamp]
+    lamps_map: list[SimLamp]
+    true_poses: FloatArray
+    reported_poses: FloatArray
+    camera: CameraModel
+    route: Route
+    map_from_world: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    meta: dict[str, float] = field(default_factory=dict)
+
+
+def _ou(t: FloatArray, sigma: float, tau: float, rng: np.random.Generator) -> FloatArray:
+    """Stationary Ornstein-Uhlenbeck samples (N,) at times ``t`` (N,) sorted."""
+    out = np.empty(len(t))
+    if len(t) == 0:
+        return out
+    out[0] = rng.normal(0.0, sigma)
+    dt = np.diff(t)
+    a = np.exp(-np.maximum(dt, 0.0) / tau)
+    noise = rng.normal(0.0, 1.0, len(dt)) * sigma * np.sqrt(1.0 - a**2)
+    for k in range(1, len(t)):
+        out[k] = a[k - 1] * out[k - 1] + noise[k - 1]
+    return out
+
+
+def simulate_survey(
+    lamps: Sequence[SimLamp],
+    camera: CameraModel,
+    route: Route,
+    *,
+    camera_height_m: float = 0.2,
+    noise: SurveyNoise | None = None,
+    map_from_world: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    rng: RngLike = None,
+) -> SimulatedSurvey:
+    """Drive ``route`` under ``lamps`` with ``camera`` at ``camera_height_m``; see the module."""
+    nz = noise or SurveyNoise()
+    gen = as_rng(rng)
+    if not lamps:
+        raise ValueError("no lamps to survey")
+    world = np.vstack([lamp.position for lamp in lamps])
+    if not float(world[:, 2].min()) > camera_height_m:
+        raise ValueError("lamps must be above the camera")
+    n = len(route)
+    t = route.t
+    ax_sigma = nz.pose_sigma_m / math.sqrt(2.0)
+    err = np.column_stack(
+        [
+            _ou(t, ax_sigma, nz.drift_tau_s, gen),
+            _ou(t, ax_sigma, nz.drift_tau_s, gen),
+            _ou(t, nz.yaw_sigma_deg, nz.drift_tau_s, gen),
+        ]
+    )
+    err[:, :2] += gen.normal(0.0, nz.jitter_m, (n, 2))
+    err[:, 2] += gen.normal(0.0, nz.jitter_yaw_deg, n)
+    speed = np.linalg.norm(route.vel, axis=1)
+    moving = speed > 1e-9
+    lat = gen.normal(0.0, nz.latency_sigma_s, n) * moving
+    err[:, :2] += route.vel * lat[:, None]
+    tilt = gen.normal(0.0, nz.tilt_sigma_deg, (n, 2))
+    z_rep = camera_height_m + gen.normal(0.0, nz.height_sigma_m, n)
+
+    dx, dy, dyaw = map_from_world
+    r_mw = rot_z(math.radians(dyaw))[:2, :2]
+    rep_xy_world = route.xy + err[:, :2]
+    rep_xy = rep_xy_world @ r_mw.T + np.array([dx, dy])
+    rep_yaw = (route.yaw_deg + err[:, 2] + dyaw + 180.0) % 360.0 - 180.0
+    cov: FloatArray | None = None
+    if nz.report_cov:
+        var_xy = ax_sigma**2 + nz.jitter_m**2
+        cov = np.diag(
+            [var_xy, var_xy, nz.height_sigma_m**2, nz.yaw_sigma_deg**2 + nz.jitter_yaw_deg**2]
+        )
+
+    is_itf = lamps[0].uid is not None
+    samples: list[SurveySample] = []
+    true_poses = np.column_stack([route.xy, np.full(n, camera_height_m), route.yaw_deg, tilt])
+    # Lens distortion polynomials fold far off-axis points back into the image: only points
+    # inside the (undistorted) field of view are projected.
+    border = np.array(
+        [
+            [-0.5, -0.5],
+            [camera.width - 0.5, -0.5],
+            [-0.5, camera.height - 0.5],
+            [camera.width - 0.5, camera.height - 0.5],
+            [camera.cx, -0.5],
+            [-0.5, camera.cy],
+            [camera.cx, camera.height - 0.5],
+            [camera.width - 0.5, camera.cy],
+        ]
+    )
+    fov = np.abs(camera.normalized(border)).max(axis=0) * 1.05
+    for k in range(n):
+        pose = Pose.from_ypr(
+            float(route.xy[k, 0]),
+            float(route.xy[k, 1]),
+            camera_height_m,
+            float(route.yaw_deg[k]),
+            float(tilt[k, 0]),
+            float(tilt[k, 1]),
+        )
+        p_c = pose.world_to_camera(world)
+        front = p_c[:, 2] > 1e-6
+        in_fov = np.all(
+            np.abs(p_c[:, :2]) <= fov * np.where(front, p_c[:, 2], 0.0)[:, None], axis=1
+        )
+        uv, _ = camera.project(world, pose)
+        vis = front & in_fov & camera.in_image(uv, margin_px=nz.edge_margin_px)
+        if nz.max_range_m is not None:
+            vis &= np.linalg.norm(world - pose.position, axis=1) <= nz.max_range_m
+        vis &= gen.random(len(world)) < nz.detect_prob
+        sig_px = math.hypot(nz.pixel_sigma, nz.blur_px_per_mps * float(speed[k]))
+        dets: list[Detection] = []
+        for i in np.flatnonzero(vis):
+            u, v = uv[i] + gen.normal(0.0, sig_px, 2)
+            lamp = lamps[int(i)]
+            wrong = gen.random() < nz.misdetect_prob
+            dets.append(_detection(lamp.uid, lamp.frequency_hz, float(u), float(v), wrong, nz, gen))
+        for _ in range(int(gen.poisson(nz.spurious_per_frame))):
+            u = float(gen.uniform(0, camera.width - 1))
+            v = float(gen.uniform(0, camera.height - 1))
+            dets.append(
+                _detection("0000" if is_itf else None, None if is_itf else 1.0, u, v, True, nz, gen)
+            )
+        samples.append(
+            SurveySample(
+                ts=float(t[k]),
+                pose=(float(rep_xy[k, 0]), float(rep_xy[k, 1]), float(z_rep[k]), float(rep_yaw[k])),
+                pose_cov=cov,
+                detections=dets,
+            )
+        )
+    lamps_map = [
+        SimLamp(
+            np.concatenate([lamp.position[:2] @ r_mw.T + np.array([dx, dy]), lamp.position[2:]]),
+            lamp.uid,
+            lamp.frequency_hz,
+        )
+        for lamp in lamps
+    ]
+    reported = np.column_stack([rep_xy, z_rep, rep_yaw])
+    return SimulatedSurvey(
+        samples, list(lamps), lamps_map, true_poses, reported, camera, route, map_from_world
+    )
+
+
+def _detection(
+    uid: str | None,
+    freq: float | None,
+    u: float,
+    v: float,
+    wrong: bool,
+    nz: SurveyNoise,
+    gen: np.random.Generator,
+) -> Detection:
+    if uid is not None:
+        return Detection(f"{int(gen.integers(0, 10000)):04d}" if wrong else uid, None, u, v)
+    assert freq is not None
+    f = (
+        float(gen.uniform(1000.0, 6000.0))
+        if wrong
+        else freq + float(gen.normal(0.0, nz.frequency_sigma_hz))
+    )
+    return Detection(None, max(f, 1.0), u, v)
+
+
+def match_lamps(
+    result: SurveyResult, truth: Sequence[SimLamp], *, max_frequency_error_hz: float = 300.0
+) -> list[tuple[int, int]]:
+    """Pairs (truth index, result index): same UID, or for FDMA the closest frequencies
+    (greedy, each used once, within ``max_frequency_error_hz``)."""
+    pairs: list[tuple[int, int]] = []
+    by_uid = {lamp.uid: j for j, lamp in enumerate(result.lamps) if lamp.uid is not None}
+    cand: list[tuple[float, int, int]] = []
+    for i, t in enumerate(truth):
+        if t.uid is not None:
+            if t.uid in by_uid:
+                pairs.append((i, by_uid[t.uid]))
+        elif t.frequency_hz is not None:
+            for j, lamp in enumerate(result.lamps):
+                if lamp.frequency_hz is not None:
+                    err = abs(lamp.frequency_hz - t.frequency_hz)
+                    if err <= max_frequency_error_hz:
+                        cand.append((err, i, j))
+    used_t: set[int] = set()
+    used_e: set[int] = set()
+    for _, i, j in sorted(cand):
+        if i not in used_t and j not in used_e:
+            pairs.append((i, j))
+            used_t.add(i)
+            used_e.add(j)
+    return sorted(pairs)

@@ -1,0 +1,337 @@
+"""Lamp-map calibration from a robot survey (issue 5): pipeline, filters, anchors, simulator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from app.positioning import survey_sim as ss
+from app.positioning.calibration import (
+    CalibrationConfig,
+    Detection,
+    LampCandidate,
+    SurveySample,
+    align_to_anchors,
+    average_positions,
+    calibrate_survey,
+    cluster_frequencies,
+    min_occurrence_filter,
+    pairwise_distance_errors,
+    sigma_filter,
+    spatial_filter,
+    spectral_filter,
+    triangulate_rays,
+)
+from app.positioning.camera import CameraModel
+from app.positioning.geometry import Pose, rot_z
+
+CAM = ss.rpi_camera()
+PAPER_BOUNDS = (-0.3, -0.3, 1.85, 1.8)
+
+
+def _cand(name: str, xy: tuple[float, float], n: int, f: float | None = None) -> LampCandidate:
+    return LampCandidate(name, np.array([xy[0], xy[1], 2.0]), n, frequency_hz=f, members=(name,))
+
+
+def _matched(result, truth):  # type: ignore[no-untyped-def]
+    pairs = ss.match_lamps(result, truth)
+    t = np.array([truth[i].position for i, _ in pairs])
+    e = np.array([result.lamps[j].position for _, j in pairs])
+    return pairs, t, e
+
+
+# ------------------------------------------------------------------------------ pipeline
+
+
+@pytest.mark.parametrize("route_kind", ["stop_and_go", "zigzag"])
+def test_paper_fdma_survey_recovers_four_lamps(route_kind: str) -> None:
+    lamps = ss.paper_fdma_lamps()
+    if route_kind == "stop_and_go":
+        route = ss.stop_and_go_route(PAPER_BOUNDS, 0.2, 0.1)
+    else:
+        route = ss.zigzag_route(PAPER_BOUNDS, 0.2)
+    survey = ss.simulate_survey(lamps, CAM, route, camera_height_m=0.2, rng=1)
+    res = calibrate_survey(survey.samples, CAM, CalibrationConfig(lamp_height_m=1.5))
+    assert len(res.lamps) == 4
+    pairs, t, e = _matched(res, survey.lamps_map)
+    assert len(pairs) == 4
+    assert np.linalg.norm(t[:, :2] - e[:, :2], axis=1).max() < 0.06
+    assert pairwise_distance_errors(t, e, dims=2).mean() < 0.03
+    for i, j in pairs:
+        freq = res.lamps[j].frequency_hz
+        assert freq is not None and abs(freq - lamps[i].frequency_hz) < 40.0  # type: ignore[operator]
+        assert res.lamps[j].observations >= 2
+        assert 0.0 < res.lamps[j].spread_m < 0.1
+        assert res.lamps[j].cov.shape == (3, 3)
+    # misdetected / spurious frequencies were found and dropped, each with a reason
+    assert all(d.reason for d in res.dropped)
+
+
+def test_itf_grid_with_estimated_height_and_wide_refinement() -> None:
+    lamps = ss.warehouse_itf_lamps(nx=3, ny=2, spacing_m=2.5, height_m=4.0)
+    route = ss.stop_and_go_route((-0.5, -0.5, 5.5, 3.0), 0.5, 0.25)
+    survey = ss.simulate_survey(lamps, CAM, route, camera_height_m=0.5, rng=3)
+    for radius in (None, 1500.0):
+        res = calibrate_survey(survey.samples, CAM, CalibrationConfig(refine_radius_px=radius))
+        assert [lamp.uid for lamp in res.lamps] == [lamp.uid for lamp in lamps]
+        assert res.stats.height_estimated
+        # centre-only rays give a short triangulation baseline; the wide refinement a long one
+        tol = 0.1 if radius is None else 0.03
+        assert abs(res.stats.height_m - 4.0) < tol
+        assert res.stats.height_sigma_m < tol
+        _, t, e = _matched(res, survey.lamps_map)
+        assert np.linalg.norm(t[:, :2] - e[:, :2], axis=1).max() < 0.06
+        assert np.all(np.abs(e[:, 2] - 4.0) < tol)
+    # misdecoded UIDs (random, seen once) are dropped by the minimum-occurrence filter
+    assert any(d.reason.startswith("min_occurrences") for d in res.dropped)
+
+
+def test_refinement_weights_detections_by_pose_covariance() -> None:
+    """Half the samples have a 20 cm pose error but say so in pose_cov: they barely count."""
+    cam = CameraModel(width=1000, height=1000, fx=800.0, fy=800.0, cx=499.5, cy=499.5)
+    lamp = np.array([[0.3, -0.2, 2.0]])
+    rng = np.random.default_rng(0)
+    samples = []
+    for k in range(40):
+        x, y = rng.uniform(-0.1, 0.1, 2) + lamp[0, :2]
+        uv, _ = cam.project(lamp, Pose.from_ypr(x, y, 0.2, 30.0))
+        bad = k % 2 == 1
+        rx, ry = (x + 0.2, y) if bad else (x, y)
+        sig = 0.3 if bad else 0.005
+        cov = np.diag([sig**2, sig**2, 1e-6, 0.01])
+        samples.append(
+            SurveySample(k * 0.1 * 60, (rx, ry, 0.2, 30.0), cov, [Detection("0042", None, *uv[0])])
+        )
+    cfg = CalibrationConfig(lamp_height_m=2.0, outlier_floor_m=0.5)
+    res = calibrate_survey(samples, cam, cfg)
+    assert len(res.lamps) == 1
+    assert np.linalg.norm(res.lamps[0].position[:2] - lamp[0, :2]) < 0.01
+    plain = calibrate_survey(samples, cam, CalibrationConfig(lamp_height_m=2.0, refine=False))
+    assert np.linalg.norm(plain.lamps[0].position[:2] - lamp[0, :2]) > 0.05
+
+
+def test_anchor_alignment_of_a_survey_in_a_shifted_map_frame() -> None:
+    lamps = ss.paper_fdma_lamps()
+    route = ss.stop_and_go_route(PAPER_BOUNDS, 0.2, 0.1)
+    survey = ss.simulate_survey(
+        lamps, CAM, route, camera_height_m=0.2, map_from_world=(3.0, -1.0, 40.0), rng=5
+    )
+    res = calibrate_survey(survey.samples, CAM, CalibrationConfig(lamp_height_m=1.5))
+    est = res.by_key()
+    known = {lamp.key: lamp.position for lamp in lamps}
+    # frequencies are estimates: key the estimate by the nearest true frequency
+    est = {
+        min(known, key=lambda k: abs(float(k[1:]) - float(key[1:]))): p for key, p in est.items()
+    }
+    sim = align_to_anchors({k: est[k] for k in ("f1570", "f4920")}, known)
+    assert sim.mode == "2d"
+    assert abs(sim.yaw_deg + 40.0) < 2.0
+    world = sim.apply_to_result(res)
+    pairs, t, e = _matched(world, lamps)
+    assert len(pairs) == 4
+    assert np.linalg.norm(t - e, axis=1).max() < 0.08
+
+
+# ------------------------------------------------------------------------------ the filters
+
+
+def test_sigma_filter_paper_rule_robust_and_floor() -> None:
+    rng = np.random.default_rng(0)
+    pts = np.vstack([rng.normal(0.0, 0.01, (30, 2)), [[0.5, 0.0]]])
+    keep = sigma_filter(pts, 2.0)
+    assert not keep[-1] and keep[:-1].mean() > 0.8
+    # a gross outlier among few points masks itself with mean/std but not with median/MAD
+    few = np.array([[0.0, 0.0], [0.01, 0.0], [-0.01, 0.0], [0.0, 0.01], [5.0, 5.0]])
+    assert sigma_filter(few, 2.0).all()
+    assert not sigma_filter(few, 2.0, robust=True)[-1]
+    # identical repeated frames: the floor keeps a point 2 cm away
+    stop = np.array([[0.0, 0.0]] * 6 + [[0.02, 0.0]])
+    assert not sigma_filter(stop, 2.0, robust=True)[-1]
+    assert sigma_filter(stop, 2.0, robust=True, floor=0.03).all()
+    assert sigma_filter(np.array([[0.0, 0.0], [9.0, 9.0]])).all()  # < 3 points: all kept
+
+
+def test_average_positions() -> None:
+    pts = np.array([[0.0, 0.0, 2.0], [1.0, 2.0, 2.0]])
+    assert_allclose(average_positions(pts), [0.5, 1.0, 2.0])
+    assert_allclose(average_positions(pts, np.array([3.0, 1.0])), [0.25, 0.5, 2.0])
+    with pytest.raises(ValueError, match="zero points"):
+        average_positions(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="weights"):
+        average_positions(pts, np.array([-1.0, 1.0]))
+
+
+def test_min_occurrence_filter() -> None:
+    kept, dropped = min_occurrence_filter([_cand("a", (0, 0), 1), _cand("b", (3, 0), 2)], 2)
+    assert [c.identity for c in kept] == ["b"]
+    assert dropped[0].identity == "a" and "1 < 2" in dropped[0].reason
+
+
+def test_spatial_filter_keeps_more_observed_and_averages_ties() -> None:
+    cands = [
+        _cand("a", (0.0, 0.0), 10),
+        _cand("b", (0.4, 0.0), 3),  # misdecoded twin of a
+        _cand("c", (5.0, 0.0), 4),
+        _cand("d", (5.0, 0.6), 4),  # tie with c
+        _cand("e", (9.0, 0.0), 1),
+    ]
+    kept, dropped = spatial_filter(cands, 1.0)
+    by_id = {c.identity: c for c in kept}
+    assert set(by_id) == {"a", "c", "e"}
+    assert_allclose(by_id["a"].position[:2], [0.0, 0.0])
+    assert_allclose(by_id["c"].position[:2], [5.0, 0.3])
+    assert by_id["c"].observations == 8 and set(by_id["c"].members) == {"c", "d"}
+    reasons = {d.identity: d.reason for d in dropped}
+    assert reasons["b"].startswith("spatial") and "3 < 10" in reasons["b"]
+    assert "averaged" in reasons["d"]
+
+
+def test_spectral_filter_only_looks_at_fdma() -> None:
+    cands = [
+        _cand("f1", (0.0, 0.0), 9, 2030.0),
+        _cand("f2", (3.0, 0.0), 2, 2090.0),  # within 100 Hz of f1: fewer observations
+        _cand("f3", (6.0, 0.0), 5, 2870.0),
+        _cand("f4", (9.0, 0.0), 5, 2930.0),  # tie with f3
+        _cand("uid", (12.0, 0.0), 1),
+    ]
+    kept, dropped = spectral_filter(cands, 100.0)
+    by_id = {c.identity: c for c in kept}
+    assert set(by_id) == {"f1", "f3", "uid"}
+    assert by_id["f3"].frequency_hz == pytest.approx(2900.0)
+    assert {d.identity for d in dropped} == {"f2", "f4"}
+
+
+def test_cluster_frequencies_unknown_count() -> None:
+    rng = np.random.default_rng(2)
+    true = np.array([1570.0, 2030.0, 2870.0, 4920.0, 3400.0, 5600.0])
+    f = np.concatenate([t + rng.normal(0.0, 100.0, 60) for t in true])
+    f = np.concatenate([f, [9000.0, 12000.0]])  # stray misdetections
+    cl = cluster_frequencies(f)
+    big = cl.counts >= 10
+    assert big.sum() == len(true)
+    assert_allclose(np.sort(cl.centers[big]), np.sort(true), atol=40.0)
+    assert cl.labels.shape == f.shape
+    one = cluster_frequencies(np.array([2000.0, 2010.0, 1990.0]))
+    assert len(one.centers) == 1 and one.counts[0] == 3
+    assert len(cluster_frequencies(np.zeros(0)).centers) == 0
+    with pytest.raises(ValueError, match="finite"):
+        cluster_frequencies(np.array([1.0, math.nan]))
+
+
+def test_triangulate_rays_and_degenerate_bundle() -> None:
+    rng = np.random.default_rng(4)
+    target = np.array([1.0, 2.0, 3.0])
+    origins = np.column_stack([rng.uniform(-0.5, 2.5, (20, 2)), np.full(20, 0.3)])
+    dirs = target - origins + rng.normal(0.0, 0.002, (20, 3))
+    dirs[3] += [0.5, 0.0, 0.0]  # one wrong ray
+    fit = triangulate_rays(origins, dirs)
+    assert fit.ok and not fit.inliers[3]
+    assert_allclose(fit.point, target, atol=0.01)
+    same = triangulate_rays(np.zeros((5, 3)), np.tile([0.0, 0.1, 1.0], (5, 1)))
+    assert not same.ok
+
+
+# ------------------------------------------------------------------------------ anchors, metric
+
+
+def test_align_to_anchors_recovers_a_known_similarity() -> None:
+    rng = np.random.default_rng(7)
+    pts = np.column_stack([rng.uniform(0, 10, (6, 2)), rng.uniform(3.5, 4.5, 6)])
+    r = rot_z(math.radians(25.0))
+    t = np.array([2.0, -3.0, 0.1])
+    site = 1.03 * pts @ r.T + t
+    est = {str(i): p for i, p in enumerate(pts)}
+    known = {str(i): p for i, p in enumerate(site)}
+    sim = align_to_anchors(est, known)
+    assert sim.mode == "3d"
+    assert sim.scale == pytest.approx(1.03, abs=1e-9)
+    assert_allclose(sim.rotation, r, atol=1e-9)
+    assert sim.rms_m < 1e-9
+    two = align_to_anchors({k: est[k] for k in "01"}, known)
+    assert two.mode == "2d" and two.yaw_deg == pytest.approx(25.0, abs=1e-6)
+    assert_allclose(two.apply(pts[:2, :]), site[:2], atol=1e-9)
+    rigid = align_to_anchors(est, known, mode="2d", with_scale=False)
+    assert rigid.scale == 1.0 and rigid.rms_m > 0.01
+    with pytest.raises(ValueError, match="at least 2 anchors"):
+        align_to_anchors({"0": pts[0]}, known)
+    with pytest.raises(ValueError, match="coincide"):
+        align_to_anchors({"a": pts[0], "b": pts[0]}, {"a": site[0], "b": site[1]})
+    with pytest.raises(ValueError, match="non-collinear"):
+        align_to_anchors({k: est[k] for k in "01"}, known, mode="3d")
+
+
+def test_pairwise_distance_errors_are_frame_free() -> None:
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 5, (5, 3))
+    moved = pts @ rot_z(1.0).T + np.array([1.0, 2.0, 3.0])
+    errs = pairwise_distance_errors(pts, moved)
+    assert errs.shape == (10,) and errs.max() < 1e-12
+    bumped = pts.copy()
+    bumped[0, 0] += 0.1
+    assert pairwise_distance_errors(pts, bumped, dims=2).max() == pytest.approx(0.1, abs=0.1)
+    with pytest.raises(ValueError, match="shape"):
+        pairwise_distance_errors(pts, pts[:3])
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+def test_bad_samples_raise_clear_value_errors() -> None:
+    with pytest.raises(ValueError, match="uid or a frequency_hz"):
+        Detection(None, None, 1.0, 2.0)
+    with pytest.raises(ValueError, match="pixel"):
+        Detection("1234", None, math.nan, 2.0)
+    with pytest.raises(ValueError, match="frequency_hz"):
+        Detection(None, -5.0, 1.0, 2.0)
+    with pytest.raises(ValueError, match="4 finite numbers"):
+        SurveySample(0.0, (1.0, 2.0, 0.2), None, [])  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="4x4"):
+        SurveySample(0.0, (1.0, 2.0, 0.2, 0.0), np.eye(3), [])
+    with pytest.raises(ValueError, match="symmetric"):
+        SurveySample(0.0, (1.0, 2.0, 0.2, 0.0), np.triu(np.ones((4, 4))), [])
+    with pytest.raises(ValueError, match="semi-definite"):
+        SurveySample(0.0, (1.0, 2.0, 0.2, 0.0), -np.eye(4), [])
+    with pytest.raises(ValueError, match="ts"):
+        SurveySample(math.inf, (1.0, 2.0, 0.2, 0.0), None, [])
+
+
+def test_bad_surveys_and_configs() -> None:
+    det = [Detection("1234", None, CAM.cx, CAM.cy)]
+    one = [SurveySample(0.0, (0.0, 0.0, 0.2, 0.0), None, det)]
+    with pytest.raises(ValueError, match="no samples"):
+        calibrate_survey([], CAM)
+    with pytest.raises(ValueError, match="above every camera"):
+        calibrate_survey(one, CAM, CalibrationConfig(lamp_height_m=0.1))
+    with pytest.raises(ValueError, match="lamp height cannot be estimated"):
+        calibrate_survey(one * 3, CAM)
+    with pytest.raises(ValueError, match="center_radius_px"):
+        calibrate_survey(one, CAM, CalibrationConfig(center_radius_px=-1.0))
+    with pytest.raises(ValueError, match="min_observations"):
+        calibrate_survey(one, CAM, CalibrationConfig(min_observations=0))
+    empty = calibrate_survey(
+        [SurveySample(0.0, (0.0, 0.0, 0.2, 0.0), None, [])], CAM, CalibrationConfig(lamp_height_m=2)
+    )
+    assert empty.lamps == [] and "no detections" in empty.warnings[0]
+    edge = [SurveySample(0.0, (0.0, 0.0, 0.2, 0.0), None, [Detection("1234", None, 5.0, 5.0)])]
+    far = calibrate_survey(edge * 3, CAM, CalibrationConfig(lamp_height_m=2.0))
+    assert far.lamps == [] and "image centre" in far.warnings[0]
+    single = calibrate_survey(one, CAM, CalibrationConfig(lamp_height_m=2.0))
+    assert single.lamps == [] and single.dropped[0].reason.startswith("min_occurrences")
+
+
+def test_simulator_inputs_and_truth() -> None:
+    route = ss.zigzag_route(PAPER_BOUNDS, 0.2)
+    assert len(route) > 100 and np.all(np.diff(route.t) > 0)
+    with pytest.raises(ValueError, match="bounds"):
+        ss.stop_and_go_route((1.0, 0.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="above the camera"):
+        ss.simulate_survey(ss.paper_fdma_lamps(0.1), CAM, route, camera_height_m=0.2)
+    a = ss.simulate_survey(ss.paper_fdma_lamps(), CAM, route, rng=9)
+    b = ss.simulate_survey(ss.paper_fdma_lamps(), CAM, route, rng=9)
+    assert a.samples[50].detections == b.samples[50].detections
+    assert np.array_equal(a.reported_poses, b.reported_poses)
+    err = np.linalg.norm(a.reported_poses[:, :2] - a.true_poses[:, :2], axis=1)
+    assert 0.005 < float(np.sqrt(np.mean(err**2))) < 0.06  # ~2 cm SLAM-like drift
