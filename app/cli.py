@@ -25,7 +25,11 @@ db_cli = typer.Typer(help="Database migrations (Alembic).", no_args_is_help=True
 lamps_cli = typer.Typer(
     help="Lamp registry import and export (direct database access).", no_args_is_help=True
 )
+simulate_cli = typer.Typer(
+    help="Simulators: write synthetic data with ground truth.", no_args_is_help=True
+)
 cli.add_typer(db_cli, name="db")
+cli.add_typer(simulate_cli, name="simulate")
 cli.add_typer(lamps_cli, name="lamps")
 
 
@@ -154,6 +158,7 @@ def demo(
     robots: Annotated[int, typer.Option(help="Robots in the fleet")] = 4,
     people: Annotated[int, typer.Option(help="Walking people with phones")] = 3,
     duration: Annotated[float | None, typer.Option(help="Stop after N seconds")] = None,
+    event_camera: Annotated[bool, typer.Option(help="Add a simulated event camera")] = True,
 ) -> None:
     """Start the server with a public dashboard and a simulated fleet posting at 10 Hz."""
     _logging()
@@ -170,6 +175,7 @@ def demo(
             f"admin token: {settings.admin_token if settings.env == 'development' else '***'})\n"
             "  Press Ctrl-C to stop.\n"
         )
+        from app.sim.event_agent import run_event_agent
         from app.sim.fleet import run_fleet
 
         stop = asyncio.Event()
@@ -178,14 +184,23 @@ def demo(
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
-            await run_fleet(
-                base,
-                settings.admin_token,
-                robots=robots,
-                people=people,
-                duration_s=duration,
-                stop_event=stop,
+            extra = (
+                [asyncio.create_task(run_event_agent(base, settings.admin_token, stop))]
+                if event_camera
+                else []
             )
+            try:
+                await run_fleet(
+                    base,
+                    settings.admin_token,
+                    robots=robots,
+                    people=people,
+                    duration_s=duration,
+                    stop_event=stop,
+                )
+            finally:
+                stop.set()
+                await asyncio.gather(*extra)
 
         asyncio.run(main())
     finally:
@@ -194,6 +209,72 @@ def demo(
             server.wait(10)
         except subprocess.TimeoutExpired:
             server.kill()
+
+
+@simulate_cli.command("events")
+def simulate_events_cmd(
+    out: Annotated[Path, typer.Argument(help="Output file: .npz, or packed records otherwise")],
+    duration: Annotated[float, typer.Option(help="Seconds of events")] = 0.5,
+    seed: Annotated[int, typer.Option(help="Random seed")] = 0,
+    noise_hz: Annotated[float, typer.Option(help="Background events per pixel per second")] = 1.0,
+) -> None:
+    """Events of six LEDs (background E layout, 300..1500 Hz, duty 10..90 %) seen by a moving
+    DAVIS-346-like sensor; ground truth goes to OUT.json beside the file."""
+    import json
+
+    import numpy as np
+
+    from app.positioning.event_sim import davis346_camera, simulate_events
+    from app.positioning.events import pack_events
+    from app.sim.event_agent import LED_DUTIES, event_lamps, loop_pose
+
+    if duration <= 0 or duration > 60:
+        raise typer.BadParameter("duration must be in (0, 60] seconds")
+    cam = davis346_camera()
+    lamps = event_lamps()
+    leds = [
+        ((lp["x"], lp["y"], lp["z"]), lp["frequency_hz"], d)
+        for lp, d in zip(lamps, LED_DUTIES, strict=True)
+    ]
+    batch = simulate_events(
+        leds,
+        cam,
+        loop_pose,
+        duration,
+        rng=np.random.default_rng(seed),
+        noise_rate_hz_per_pixel=noise_hz,
+    )
+    if out.suffix == ".npz":
+        np.savez_compressed(out, t=batch["t"], x=batch["x"], y=batch["y"], p=batch["p"])
+    else:
+        out.write_bytes(pack_events(batch))
+    truth = {
+        "camera": {
+            "width": cam.width,
+            "height": cam.height,
+            "fx": cam.fx,
+            "fy": cam.fy,
+            "cx": cam.cx,
+            "cy": cam.cy,
+        },
+        "lamps": lamps,
+        "duties": LED_DUTIES,
+        "duration_s": duration,
+        "events": int(len(batch)),
+        "trajectory": [
+            {
+                "t_s": t,
+                "x": p.position[0],
+                "y": p.position[1],
+                "z": p.position[2],
+                "yaw_deg": p.ypr()[0],
+            }
+            for t in np.linspace(0, duration, 11)
+            for p in [loop_pose(float(t))]
+        ],
+    }
+    out.with_suffix(out.suffix + ".json").write_text(json.dumps(truth, indent=1))
+    typer.echo(f"{len(batch)} events -> {out} (truth: {out}.json)")
 
 
 def _wait_healthy(base: str, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:

@@ -5,19 +5,31 @@ Web code calls this; this module calls the pure algorithms in ``app.positioning`
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections import Counter
+from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
 import numpy as np
 from anyio import to_thread
 
-from app.core.metrics import BUS_PUBLISH_FAILURES, OBSERVATIONS, SOLVE_SECONDS
+from app.core.metrics import BUS_PUBLISH_FAILURES, DECODE_SECONDS, OBSERVATIONS, SOLVE_SECONDS
+from app.positioning.events import (
+    choose_position,
+    detect_leds,
+    match_frequencies,
+    pairwise_position,
+)
+from app.positioning.geometry import rotation_from_ypr, tilt_from_gravity, ypr_from_rotation
+from app.positioning.gmphd import GmPhdFilter
 from app.positioning.solvers import PoseSolution, solve_pose, validate_pose
 from app.schemas.agent import PoseOut
 from app.schemas.observation import ObservationIn, ObservationOut, Validation
 from app.services.errors import Invalid, NotFound
+from app.services.eventsio import parse_event_upload
 from app.state import AgentInfo, AppState, LampInfo, pose_message
 
 
@@ -93,7 +105,20 @@ def _finite_or(value: float, default: float) -> float:
     return value if math.isfinite(value) else default
 
 
-async def process_observation(state: AppState, agent_id: int, obs: ObservationIn) -> ObservationOut:
+@dataclass(frozen=True)
+class Fix:
+    """One accepted position fix of an agent, from any source (lamps, frames, events)."""
+
+    ts: datetime
+    pose: PoseOut
+    accuracy_m: float
+    method: str
+    lamps_used: int
+    residual_px: float
+    floor: str | None
+
+
+async def resolve_agent(state: AppState, agent_id: int) -> AgentInfo:
     # Cache hits stay on the event loop; only database reloads go to a worker thread.
     agent = state.registry.cached_agent(agent_id)
     if agent is None:
@@ -102,61 +127,264 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
         raise NotFound(f"agent {agent_id} not found")
     if not state.registry.lamps_loaded():
         await to_thread.run_sync(state.registry.lamps)
+    return agent
+
+
+def reject(state: AppState, reason: str | None, message: str, **extra: Any) -> Invalid:
+    state.stats["rejected"] += 1
+    OBSERVATIONS.labels("rejected", reason or "").inc()
+    return Invalid(message, reason=reason, **extra)
+
+
+async def publish_fix(state: AppState, agent: AgentInfo, fix: Fix) -> int | None:
+    """Stream the fix to every replica's clients and queue it for the pose history."""
+    ts = fix.ts.timestamp()
+    message = pose_message(
+        agent.id,
+        agent.name,
+        agent.kind,
+        fix.floor,
+        fix.pose.model_dump(),
+        fix.accuracy_m,
+        fix.method,
+        ts,
+    )
+    seq = await state.bus.publish("pose", message, ts=ts)
+    if seq is None:
+        BUS_PUBLISH_FAILURES.inc()
+    state.history.add(
+        {
+            "agent_id": agent.id,
+            "ts": fix.ts,
+            "floor": fix.floor,
+            **fix.pose.model_dump(),
+            "accuracy_m": fix.accuracy_m,
+            "method": fix.method,
+            "lamps_used": fix.lamps_used,
+            "residual_px": fix.residual_px,
+        }
+    )
+    state.stats["accepted"] += 1
+    OBSERVATIONS.labels("accepted", "").inc()
+    return seq
+
+
+def fix_from_solution(solution: PoseSolution, ts: datetime, floor: str | None) -> Fix:
+    return Fix(
+        ts=ts,
+        pose=_pose_out(solution),
+        accuracy_m=_finite_or(solution.accuracy_m, 0.0),
+        method=solution.method,
+        lamps_used=solution.lamps_used,
+        residual_px=_finite_or(solution.residual_px, 0.0),
+        floor=floor,
+    )
+
+
+async def process_observation(state: AppState, agent_id: int, obs: ObservationIn) -> ObservationOut:
+    agent = await resolve_agent(state, agent_id)
     # A pose solve takes well under a millisecond; a thread hop would cost more.
     t0 = time.perf_counter()
     solution, used, unknown = _solve(state, agent, obs)
     SOLVE_SECONDS.labels(solution.method or "none").observe(time.perf_counter() - t0)
     if not solution.ok:
-        state.stats["rejected"] += 1
-        OBSERVATIONS.labels("rejected", solution.reason.value if solution.reason else "").inc()
-        raise Invalid(
+        raise reject(
+            state,
+            solution.reason.value if solution.reason else None,
             solution.message,
-            reason=solution.reason.value if solution.reason else None,
             unknown_uids=unknown,
             lamps_matched=len(used),
         )
-    pose = _pose_out(solution)
-    accuracy = _finite_or(solution.accuracy_m, 0.0)
-    residual = _finite_or(solution.residual_px, 0.0)
-    floor = used[0].floor if used else agent.floor
-    ts = obs.ts.timestamp()
-    message = pose_message(
-        agent.id, agent.name, agent.kind, floor, pose.model_dump(), accuracy, solution.method, ts
-    )
-    seq = await state.bus.publish("pose", message, ts=ts)
-    if seq is None:
-        BUS_PUBLISH_FAILURES.inc()
-    state.history.add(_history_record(agent.id, obs, floor, pose, accuracy, solution, residual))
-    state.stats["accepted"] += 1
-    OBSERVATIONS.labels("accepted", "").inc()
+    fix = fix_from_solution(solution, obs.ts, used[0].floor if used else agent.floor)
+    seq = await publish_fix(state, agent, fix)
     return ObservationOut(
-        pose=pose,
-        accuracy_m=accuracy,
-        method=solution.method,
-        lamps_used=solution.lamps_used,
-        residual_px=residual,
+        pose=fix.pose,
+        accuracy_m=fix.accuracy_m,
+        method=fix.method,
+        lamps_used=fix.lamps_used,
+        residual_px=fix.residual_px,
         unknown_uids=unknown,
         seq=seq,
         validation=_validation(solution, obs),
     )
 
 
-def _history_record(
-    agent_id: int,
-    obs: ObservationIn,
-    floor: str | None,
-    pose: PoseOut,
-    accuracy: float,
-    solution: PoseSolution,
-    residual: float,
+# --- event cameras ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EventMeta:
+    ts: datetime
+    gravity_cam: list[float] | None
+    heading_deg: float | None
+
+
+EVENT_WINDOW_US = 10_000  # GM-PHD tracking step: 10 ms of events
+
+
+def _track_leds(tracker: GmPhdFilter, batch: Any, camera: Any, freqs: list[float]) -> list[Any]:
+    """Step the agent's GM-PHD filter over the batch in 10 ms windows; current tracks."""
+    if len(batch) == 0:
+        return []
+    t = batch["t"]
+    edges = np.arange(int(t[0]), int(t[-1]) + EVENT_WINDOW_US, EVENT_WINDOW_US)
+    cuts = np.searchsorted(t, edges)
+    tracks: list[Any] = []
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        window = batch[a:b]
+        dets = (
+            detect_leds(window, width=camera.width, height=camera.height, frequencies=freqs or None)
+            if len(window)
+            else []
+        )
+        centres = np.array([d.center for d in dets], dtype=np.float64).reshape(-1, 2)
+        tracks = tracker.step(centres, EVENT_WINDOW_US / 1e6, [d.frequency_hz for d in dets])
+    return tracks
+
+
+def _locate_events(
+    state: AppState, agent: AgentInfo, body: bytes, meta: EventMeta
 ) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    batch, fmt = parse_event_upload(body, state.settings.events_max_count)
+    cam = agent.camera
+    lamps = [lp for lp in state.registry.lamps().values() if lp.frequency_hz]
+    freqs = [float(lp.frequency_hz) for lp in lamps if lp.frequency_hz]
+    try:
+        dets = detect_leds(batch, width=cam.width, height=cam.height, frequencies=freqs or None)
+    except ValueError as exc:
+        raise Invalid(str(exc), reason="invalid_input") from exc
+    tracker = state.event_trackers.setdefault(agent.id, GmPhdFilter())
+    tracks = _track_leds(tracker, batch, cam, freqs)
+    matches = match_frequencies(dets, freqs) if freqs else [None] * len(dets)
+    leds = []
+    used: list[tuple[LampInfo, np.ndarray]] = []
+    for det, idx in zip(dets, matches, strict=True):
+        lamp = lamps[idx] if idx is not None else None
+        label = next(
+            (
+                tr.label
+                for tr in tracks
+                if abs(tr.tag - det.frequency_hz) <= 0.02 * det.frequency_hz
+            ),
+            None,
+        )
+        leds.append(
+            {
+                "frequency_hz": det.frequency_hz,
+                "center": det.center.tolist(),
+                "pixel_count": det.pixel_count,
+                "confidence": det.confidence,
+                "uid": lamp.uid if lamp else None,
+                "track": label,
+            }
+        )
+        if lamp is not None:
+            used.append((lamp, det.center))
     return {
-        "agent_id": agent_id,
-        "ts": obs.ts,
-        "floor": floor,
-        **pose.model_dump(),
-        "accuracy_m": accuracy,
-        "method": solution.method,
-        "lamps_used": solution.lamps_used,
-        "residual_px": residual,
+        "format": fmt,
+        "events": int(len(batch)),
+        "leds": leds,
+        "used": used,
+        "elapsed_ms": (time.perf_counter() - t0) * 1e3,
+    }
+
+
+def _event_fix(
+    used: list[tuple[LampInfo, np.ndarray]],
+    agent: AgentInfo,
+    meta: EventMeta,
+) -> tuple[Fix | None, dict[str, Any]]:
+    world = np.array([lp.position for lp, _ in used], dtype=np.float64).reshape(-1, 3)
+    pixels = np.array([c for _, c in used], dtype=np.float64).reshape(-1, 2)
+    gravity = np.array(meta.gravity_cam) if meta.gravity_cam is not None else None
+    solution = solve_pose(
+        world,
+        pixels,
+        agent.camera,
+        gravity_cam=gravity,
+        heading_deg=meta.heading_deg,
+        camera_height_m=agent.height_m,
+    )
+    pairwise = None
+    pair_error = None
+    try:
+        pairwise = pairwise_position(
+            world, pixels, agent.camera, gravity, heading_deg=meta.heading_deg
+        )
+    except ValueError as exc:
+        pair_error = str(exc)
+    candidates = {
+        "pnp": {
+            "ok": solution.ok,
+            "method": solution.method,
+            "accuracy_m": _finite_or(solution.accuracy_m, -1.0),
+            "message": solution.message,
+        },
+        "pairwise": None
+        if pairwise is None
+        else {
+            "position": pairwise.position.tolist(),
+            "accuracy_m": pairwise.accuracy_m,
+            "spread_m": pairwise.spread_m,
+        },
+        "pairwise_error": pair_error,
+    }
+    choice = choose_position(pairwise, solution)
+    floor = used[0][0].floor if used else agent.floor
+    if choice is None:
+        return None, candidates | {
+            "reason": solution.reason.value if solution.reason else None,
+            "message": solution.message,
+        }
+    if choice.method != "pairwise":
+        return fix_from_solution(solution, meta.ts, floor), candidates | {"choice": choice.reason}
+    assert pairwise is not None
+    r_lc = tilt_from_gravity(gravity) if gravity is not None else np.eye(3)
+    yaw, pitch, roll = ypr_from_rotation(rotation_from_ypr(pairwise.heading_deg) @ r_lc)
+    x, y, z = (float(c) for c in pairwise.position)
+    pose = PoseOut(x=x, y=y, z=z, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll)
+    fix = Fix(
+        ts=meta.ts,
+        pose=pose,
+        accuracy_m=choice.accuracy_m,
+        method="event_pairwise",
+        lamps_used=len(used),
+        residual_px=0.0,
+        floor=floor,
+    )
+    return fix, candidates | {"choice": choice.reason}
+
+
+async def process_events(
+    state: AppState, agent_id: int, body: bytes, meta: EventMeta
+) -> dict[str, Any]:
+    agent = await resolve_agent(state, agent_id)
+    if agent.kind != "event_camera":
+        raise Invalid(
+            f"agent {agent_id} is a {agent.kind!r}, not an event_camera", reason="wrong_agent_kind"
+        )
+    lock = state.event_locks.setdefault(agent.id, asyncio.Lock())
+    async with lock:
+        found = await to_thread.run_sync(
+            _locate_events, state, agent, body, meta, limiter=state.cpu_limiter
+        )
+        DECODE_SECONDS.observe(found["elapsed_ms"] / 1e3)
+        fix, candidates = _event_fix(found.pop("used"), agent, meta)
+    if fix is None:
+        raise reject(
+            state,
+            candidates.get("reason") or "too_few_lamps",
+            candidates.get("message") or "no pose from the LEDs seen",
+            leds=found["leds"],
+            events=found["events"],
+        )
+    seq = await publish_fix(state, agent, fix)
+    return found | {
+        "pose": fix.pose.model_dump(),
+        "accuracy_m": fix.accuracy_m,
+        "method": fix.method,
+        "lamps_used": fix.lamps_used,
+        "seq": seq,
+        "candidates": candidates,
     }

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from anyio import CapacityLimiter
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -129,11 +130,16 @@ class AppState:
     loop: asyncio.AbstractEventLoop | None = None
     latest: dict[int, dict[str, Any]] = field(default_factory=dict)
     stats: dict[str, int] = field(default_factory=lambda: {"accepted": 0, "rejected": 0})
+    # CPU-heavy work (image and event decoding) runs in worker threads, at most this many at once.
+    cpu_limiter: CapacityLimiter = field(default_factory=lambda: CapacityLimiter(2))
+    event_trackers: dict[int, Any] = field(default_factory=dict)
+    event_locks: dict[int, asyncio.Lock] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.settings.redis_url:
-            self.bus = RedisBus(self.settings.redis_url, self.apply_message,
-                                prefix=self.settings.redis_prefix)
+            self.bus = RedisBus(
+                self.settings.redis_url, self.apply_message, prefix=self.settings.redis_prefix
+            )
         else:
             self.bus = LocalBus(self.apply_message, lambda: self.hub.seq)
 
@@ -155,6 +161,7 @@ class AppState:
         elif kind == "agent_removed":
             agent_id = message["data"]["agent_id"]
             self.latest.pop(agent_id, None)
+            self.event_trackers.pop(agent_id, None)
             self.registry.invalidate_agent(agent_id)
             self.verifier.invalidate()
         elif kind == "agent_changed":

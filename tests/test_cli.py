@@ -89,3 +89,20 @@ def test_serve_migrates_then_answers(tmp_path: Path) -> None:
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_simulate_events_writes_a_loadable_batch_and_truth(tmp_path: Path) -> None:
+    from app.positioning.events import load_npz, unpack_events
+
+    out = tmp_path / "ev.npz"
+    r = CliRunner().invoke(cli, ["simulate", "events", str(out), "--duration", "0.05"])
+    assert r.exit_code == 0, r.output
+    batch = load_npz(out.read_bytes())
+    truth = json.loads((tmp_path / "ev.npz.json").read_text())
+    assert len(batch) == truth["events"] > 1000 and len(truth["lamps"]) == 6
+    packed = tmp_path / "ev.bin"
+    assert CliRunner().invoke(cli, ["simulate", "events", str(packed), "--duration", "0.02"]
+                              ).exit_code == 0
+    assert len(unpack_events(packed.read_bytes())) > 100
+    bad = CliRunner().invoke(cli, ["simulate", "events", str(packed), "--duration", "0"])
+    assert bad.exit_code != 0

@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     # Default camera height (m) per agent kind for single-lamp fixes when the agent has none.
     phone_height_m: float = 1.3
     token_cache_s: float = Field(default=5.0, ge=0)
+    # Event-camera uploads: bytes per request and events per batch.
+    events_max_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
+    events_max_count: int = Field(default=5_000_000, ge=1000)
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

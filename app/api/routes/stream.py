@@ -58,12 +58,16 @@ async def positions(websocket: WebSocket) -> None:
             await receiver
 
 
-async def _pump(websocket: WebSocket, state: AppState, sub: Subscriber,
-                receiver: asyncio.Task[None]) -> None:
+async def _pump(
+    websocket: WebSocket, state: AppState, sub: Subscriber, receiver: asyncio.Task[None]
+) -> None:
     while True:
         getter = asyncio.ensure_future(sub.queue.get())
-        done, _ = await asyncio.wait({getter, receiver}, timeout=state.settings.ws_heartbeat_s,
-                                     return_when=asyncio.FIRST_COMPLETED)
+        done, _ = await asyncio.wait(
+            {getter, receiver},
+            timeout=state.settings.ws_heartbeat_s,
+            return_when=asyncio.FIRST_COMPLETED,
+        )
         if receiver in done:
             getter.cancel()
             return
@@ -76,8 +80,10 @@ async def _pump(websocket: WebSocket, state: AppState, sub: Subscriber,
             getter.cancel()
             batch = [state.hub.heartbeat()]
         if sub.overflowed.is_set():
-            await websocket.close(code=status.WS_1013_TRY_AGAIN_LATER,
-                                  reason="client too slow; reconnect for a fresh snapshot")
+            await websocket.close(
+                code=status.WS_1013_TRY_AGAIN_LATER,
+                reason="client too slow; reconnect for a fresh snapshot",
+            )
             return
         for text in batch:
             await websocket.send_text(text)
