@@ -277,6 +277,46 @@ def simulate_events_cmd(
     typer.echo(f"{len(batch)} events -> {out} (truth: {out}.json)")
 
 
+@simulate_cli.command("survey")
+def simulate_survey_cmd(
+    url: Annotated[str, typer.Option(help="Server base URL")] = "http://127.0.0.1:8000",
+    admin_token: Annotated[
+        str | None, typer.Option(help="Admin token (default VLP_ADMIN_TOKEN)")
+    ] = None,
+    scene: Annotated[
+        str, typer.Option(help="paper-b (4 FDMA lamps) or warehouse (40 ITF)")
+    ] = "paper-b",
+    route: Annotated[str, typer.Option(help="stop-and-go or zigzag")] = "stop-and-go",
+    seed: Annotated[int, typer.Option(help="Random seed")] = 0,
+    solve: Annotated[bool, typer.Option(help="Solve the survey after posting")] = True,
+) -> None:
+    """Drive a simulated survey robot against a running server (posts like a real robot) and
+    print the proposed map as JSON."""
+    import json
+
+    from app.sim.survey_drive import drive_survey
+
+    if scene not in ("paper-b", "warehouse") or route not in ("stop-and-go", "zigzag"):
+        raise typer.BadParameter("scene: paper-b|warehouse, route: stop-and-go|zigzag")
+    _logging()
+    try:
+        result = drive_survey(
+            url,
+            admin_token or get_settings().admin_token,
+            scene=scene,  # type: ignore[arg-type]
+            route=route,
+            seed=seed,
+            solve=solve,
+        )  # type: ignore[arg-type]
+    except httpx.HTTPStatusError as exc:
+        typer.echo(f"error: {exc.response.status_code} {exc.response.text}", err=True)
+        raise typer.Exit(1) from exc
+    except httpx.HTTPError as exc:
+        typer.echo(f"error: cannot reach {url}: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(json.dumps(result, indent=1))
+
+
 def _wait_healthy(base: str, server: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -17,7 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
-from app.api.routes import agents, audit, events, ingest, lamps, misc, stream
+from app.api.routes import agents, audit, events, ingest, lamps, misc, stream, surveys
 from app.core.config import Settings, get_settings
 from app.core.logging import RequestIdMiddleware
 from app.core.metrics import bind_live_source
@@ -75,7 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
 
-    for module in (misc, lamps, agents, audit, stream, ingest, events):
+    for module in (misc, lamps, agents, audit, stream, ingest, events, surveys):
         app.include_router(module.router)
     Instrumentator(excluded_handlers=["/metrics", "/healthz"]).instrument(app).expose(
         app, include_in_schema=False

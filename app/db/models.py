@@ -162,3 +162,36 @@ class AuditEntry(Base):
     target: Mapped[str] = mapped_column(String(64))
     before: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     after: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class Survey(Base):
+    """A calibration drive of one robot: samples in, a proposed lamp map out."""
+
+    __tablename__ = "surveys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    agent_id: Mapped[int | None] = mapped_column(
+        ForeignKey("agents.id", ondelete="SET NULL"), nullable=True, index=True
+    )
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    floor: Mapped[str] = mapped_column(String(64), default="0")
+    config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    created_by: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    solved_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    applied_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    applied_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+
+
+class SurveySampleRow(Base):
+    """One posted frame of a survey: camera pose in the robot's map frame and detections."""
+
+    __tablename__ = "survey_samples"
+    __table_args__ = (Index("ix_survey_samples_survey_ts", "survey_id", "ts"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    survey_id: Mapped[int] = mapped_column(ForeignKey("surveys.id", ondelete="CASCADE"))
+    ts: Mapped[float] = mapped_column(Float)
+    pose: Mapped[dict[str, Any]] = mapped_column(JSON)
+    detections: Mapped[list[dict[str, Any]]] = mapped_column(JSON)

@@ -14,7 +14,10 @@ from app.core.config import Settings
 from app.db.migrate import downgrade, upgrade
 from app.db.models import Base
 
-TABLES = {"sites", "floors", "lamps", "agents", "api_tokens", "poses", "audit_log"}
+TABLES = {
+    "sites", "floors", "lamps", "agents", "api_tokens", "poses", "audit_log", "surveys",
+    "survey_samples",
+}
 
 
 @pytest.fixture

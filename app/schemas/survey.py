@@ -1,0 +1,116 @@
+"""Survey (lamp-map calibration) schemas. Metres, degrees, pixels, Hz."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field, model_validator
+
+from app.schemas.common import INPUT, Finite
+
+
+class SurveyCreate(BaseModel):
+    model_config = INPUT
+
+    agent_id: int
+    floor: str = Field(default="0", pattern=r"^[A-Za-z0-9_.\- ]{1,64}$")
+    lamp_height_m: Finite | None = Field(default=None, gt=-100, lt=100,
+                                         description="Known lamp height; estimated when null")
+    center_radius_px: Finite = Field(default=300.0, gt=0, le=20000,
+                                     description="Only detections this close to the centre")
+    refine_radius_px: Finite | None = Field(default=None, gt=0, le=20000)
+    min_observations: int = Field(default=2, ge=1, le=10000)
+    min_spacing_m: Finite = Field(default=1.0, ge=0, le=100)
+    min_frequency_spacing_hz: Finite = Field(default=100.0, ge=0, le=1e5)
+
+
+class SurveyPose(BaseModel):
+    model_config = INPUT
+
+    x: Finite
+    y: Finite
+    z: Finite = Field(description="Camera height in the map frame")
+    yaw_deg: Finite
+    pitch_deg: Finite = 0.0
+    roll_deg: Finite = 0.0
+    cov: list[list[Finite]] | None = Field(default=None,
+                                           description="4x4 over (x, y, z, yaw_deg)")
+
+    @model_validator(mode="after")
+    def _cov_shape(self) -> SurveyPose:
+        if self.cov is not None and (len(self.cov) != 4 or any(len(r) != 4 for r in self.cov)):
+            raise ValueError("cov must be a 4x4 matrix over (x, y, z, yaw_deg)")
+        return self
+
+
+class SurveyDetection(BaseModel):
+    model_config = INPUT
+
+    uid: str | None = Field(default=None, min_length=1, max_length=32)
+    frequency_hz: Finite | None = Field(default=None, gt=0, le=1e6)
+    u: Finite
+    v: Finite
+
+    @model_validator(mode="after")
+    def _identity(self) -> SurveyDetection:
+        if self.uid is None and self.frequency_hz is None:
+            raise ValueError("a detection needs a uid or a frequency_hz")
+        return self
+
+
+class SurveySampleIn(BaseModel):
+    model_config = INPUT
+
+    ts: Finite = Field(ge=0)
+    pose: SurveyPose
+    detections: list[SurveyDetection] = Field(max_length=512)
+
+
+class SurveySamplesIn(BaseModel):
+    model_config = INPUT
+
+    samples: list[SurveySampleIn] = Field(min_length=1, max_length=5000)
+
+
+class ProposedLamp(BaseModel):
+    key: str
+    uid: str | None
+    frequency_hz: float | None
+    x: float
+    y: float
+    z: float
+    observations: int
+    spread_m: float
+    registry_uid: str | None = None
+    registry_delta_m: float | None = None
+
+
+class SurveyRead(BaseModel):
+    id: int
+    agent_id: int | None
+    status: Literal["open", "solved", "applied"]
+    floor: str
+    config: dict[str, Any]
+    samples: int
+    created_at: datetime
+    created_by: str
+    solved_at: datetime | None
+    applied_at: datetime | None
+    applied_by: str | None
+    lamps: list[ProposedLamp] | None = None
+    dropped: list[dict[str, str]] | None = None
+    stats: dict[str, Any] | None = None
+    warnings: list[str] | None = None
+    alignment: dict[str, Any] | None = None
+
+
+class SurveyApply(BaseModel):
+    model_config = INPUT
+
+    anchors: list[str] | None = Field(
+        default=None, description="UIDs of >= 2 registry lamps whose known positions fix the "
+        "site frame (least-squares similarity); none: the robot's map frame is the site frame")
+    accept: list[str] | None = Field(default=None,
+                                     description="Keys of proposed lamps to write; default all")
+    with_scale: bool = True

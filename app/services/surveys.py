@@ -1,0 +1,252 @@
+"""Calibration surveys: collect a robot's samples, solve the lamp map, apply it atomically."""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.db.models import Lamp, Survey, SurveySampleRow
+from app.positioning.calibration import (
+    CalibrationConfig,
+    Detection,
+    SurveyResult,
+    SurveySample,
+    align_to_anchors,
+    calibrate_survey,
+)
+from app.schemas.lamp import LampCreate
+from app.schemas.survey import ProposedLamp, SurveyApply, SurveyCreate, SurveyRead, SurveySampleIn
+from app.services.agents import get_agent
+from app.services.errors import Conflict, Invalid, NotFound
+from app.services.lamps import MIN_LAMP_SPACING_M, audit, ensure_floor, lamp_record
+from app.state import camera_from_spec
+
+CONFIG_FIELDS = ("lamp_height_m", "center_radius_px", "refine_radius_px", "min_observations",
+                 "min_spacing_m", "min_frequency_spacing_hz")
+FREQUENCY_MATCH = 0.05  # an FDMA lamp matches a registry lamp within 5 % of its frequency
+
+
+def create_survey(session: Session, data: SurveyCreate, actor: str) -> Survey:
+    agent = get_agent(session, data.agent_id)
+    if agent.kind != "robot":
+        raise Invalid(f"agent {agent.id} is a {agent.kind!r}; surveys are driven by robots")
+    config = data.model_dump(include=set(CONFIG_FIELDS)) | {"camera": agent.camera}
+    survey = Survey(agent_id=agent.id, floor=data.floor, config=config, created_by=actor)
+    session.add(survey)
+    session.commit()
+    return survey
+
+
+def get_survey(session: Session, survey_id: int) -> Survey:
+    survey = session.get(Survey, survey_id)
+    if survey is None:
+        raise NotFound(f"survey {survey_id} not found")
+    return survey
+
+
+def list_surveys(session: Session) -> list[Survey]:
+    return list(session.scalars(select(Survey).order_by(Survey.id.desc())))
+
+
+def add_samples(session: Session, survey: Survey, samples: list[SurveySampleIn]) -> int:
+    """Store samples (all or none); a solved survey goes back to open. Returns the total."""
+    if survey.status == "applied":
+        raise Conflict(f"survey {survey.id} was applied; open a new one")
+    for i, sample in enumerate(samples):
+        try:
+            _to_sample(sample.model_dump())
+        except ValueError as exc:
+            raise Invalid(f"samples[{i}]: {exc}", index=i) from exc
+    session.add_all(SurveySampleRow(
+        survey_id=survey.id, ts=s.ts, pose=s.pose.model_dump(),
+        detections=[d.model_dump() for d in s.detections]) for s in samples)
+    if survey.status == "solved":
+        survey.status, survey.result = "open", None
+    session.commit()
+    return sample_count(session, survey.id)
+
+
+def sample_count(session: Session, survey_id: int) -> int:
+    return session.scalar(select(func.count(SurveySampleRow.id))
+                          .where(SurveySampleRow.survey_id == survey_id)) or 0
+
+
+def _to_sample(row: dict[str, Any]) -> SurveySample:
+    pose = row["pose"]
+    cov = np.array(pose["cov"], dtype=np.float64) if pose.get("cov") is not None else None
+    return SurveySample(
+        ts=float(row["ts"]), pose=(pose["x"], pose["y"], pose["z"], pose["yaw_deg"]),
+        pose_cov=cov, pitch_deg=pose.get("pitch_deg", 0.0), roll_deg=pose.get("roll_deg", 0.0),
+        detections=[Detection(d.get("uid"), d.get("frequency_hz"), d["u"], d["v"])
+                    for d in row["detections"]])
+
+
+def solve_survey(session: Session, survey: Survey) -> Survey:
+    """Run the pipeline over every stored sample and keep the proposed map."""
+    if survey.status == "applied":
+        raise Conflict(f"survey {survey.id} was already applied")
+    rows = session.scalars(select(SurveySampleRow).where(SurveySampleRow.survey_id == survey.id)
+                           .order_by(SurveySampleRow.ts, SurveySampleRow.id))
+    samples = [_to_sample({"ts": r.ts, "pose": r.pose, "detections": r.detections})
+               for r in rows]
+    if not samples:
+        raise Invalid("the survey has no samples yet")
+    cfg = survey.config
+    config = CalibrationConfig(**{k: cfg[k] for k in CONFIG_FIELDS if cfg.get(k) is not None})
+    try:
+        result = calibrate_survey(samples, camera_from_spec(cfg["camera"]), config)
+    except ValueError as exc:
+        raise Invalid(f"survey cannot be solved: {exc}") from exc
+    survey.result = _result_json(result)
+    survey.status, survey.solved_at = "solved", datetime.now(UTC)
+    session.commit()
+    return survey
+
+
+def _key(uid: str | None, frequency_hz: float | None) -> str:
+    return uid if uid is not None else f"f{round(frequency_hz or 0.0)}"
+
+
+def _result_json(result: SurveyResult) -> dict[str, Any]:
+    stats = {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None)
+             for k, v in result.stats.__dict__.items()}
+    return {
+        "lamps": [{
+            "key": _key(lp.uid, lp.frequency_hz), "uid": lp.uid, "frequency_hz": lp.frequency_hz,
+            "x": float(lp.position[0]), "y": float(lp.position[1]), "z": float(lp.position[2]),
+            "observations": lp.observations, "spread_m": float(lp.spread_m),
+        } for lp in result.lamps],
+        "dropped": [{"identity": d.identity, "reason": d.reason} for d in result.dropped],
+        "stats": stats,
+        "warnings": list(result.warnings),
+    }
+
+
+def _registry_match(session: Session, lamp: dict[str, Any], floor: str) -> Lamp | None:
+    if lamp["uid"] is not None:
+        return session.scalar(select(Lamp).where(Lamp.uid == lamp["uid"]))
+    freq = float(lamp["frequency_hz"])
+    best = None
+    for cand in session.scalars(select(Lamp).where(Lamp.frequency_hz.is_not(None),
+                                                   Lamp.floor == floor)):
+        err = abs(float(cand.frequency_hz or 0.0) - freq) / freq
+        if err <= FREQUENCY_MATCH and (best is None or err < best[0]):
+            best = (err, cand)
+    return best[1] if best else None
+
+
+def survey_read(session: Session, survey: Survey) -> SurveyRead:
+    out = SurveyRead(
+        id=survey.id, agent_id=survey.agent_id, status=survey.status,  # type: ignore[arg-type]
+        floor=survey.floor, config={k: v for k, v in survey.config.items() if k != "camera"},
+        samples=sample_count(session, survey.id), created_at=survey.created_at,
+        created_by=survey.created_by, solved_at=survey.solved_at, applied_at=survey.applied_at,
+        applied_by=survey.applied_by)
+    if survey.result is None:
+        return out
+    lamps = []
+    for lamp in survey.result["lamps"]:
+        match = _registry_match(session, lamp, survey.floor)
+        delta = None if match is None else math.dist(
+            (lamp["x"], lamp["y"], lamp["z"]), (match.x, match.y, match.z))
+        lamps.append(ProposedLamp(**lamp, registry_uid=match.uid if match else None,
+                                  registry_delta_m=delta))
+    out.lamps = lamps
+    out.dropped = survey.result["dropped"]
+    out.stats = survey.result["stats"]
+    out.warnings = survey.result["warnings"]
+    out.alignment = survey.result.get("alignment")
+    return out
+
+
+def apply_survey(session: Session, survey: Survey, body: SurveyApply, actor: str
+                 ) -> dict[str, Any]:
+    """Write the accepted lamps into the registry in one transaction, audited."""
+    if survey.status != "solved" or survey.result is None:
+        raise Conflict(f"survey {survey.id} is {survey.status}: solve it before applying")
+    proposed = {lp["key"]: lp for lp in survey.result["lamps"]}
+    keys = body.accept if body.accept is not None else list(proposed)
+    unknown = [k for k in keys if k not in proposed]
+    if unknown:
+        raise Invalid(f"unknown proposed lamps {unknown}; known: {sorted(proposed)}")
+    positions = {k: np.array([proposed[k][c] for c in "xyz"]) for k in keys}
+    alignment = _align(session, proposed, body) if body.anchors else None
+    if alignment is not None:
+        positions = {k: alignment.apply(p.reshape(1, 3))[0] for k, p in positions.items()}
+    written = []
+    try:
+        ensure_floor(session, survey.floor)
+        for key in keys:
+            written.append(_write_lamp(session, survey, proposed[key], positions[key], actor))
+        session.flush()
+        _check_spacing(session, survey.floor)
+        survey.status, survey.applied_at, survey.applied_by = "applied", datetime.now(UTC), actor
+        if alignment is not None:
+            survey.result = survey.result | {"alignment": _alignment_json(alignment)}
+        session.commit()
+    except IntegrityError as exc:
+        session.rollback()
+        raise Conflict("applying the survey conflicts with the registry; nothing changed") from exc
+    except BaseException:
+        session.rollback()
+        raise
+    return {"applied": written, "alignment": _alignment_json(alignment) if alignment else None}
+
+
+def _align(session: Session, proposed: dict[str, dict[str, Any]], body: SurveyApply) -> Any:
+    anchors = body.anchors or []
+    missing = [a for a in anchors if a not in proposed]
+    if missing:
+        raise Invalid(f"anchors {missing} are not in the proposed map")
+    known = {}
+    for uid in anchors:
+        lamp = session.scalar(select(Lamp).where(Lamp.uid == uid))
+        if lamp is None:
+            raise Invalid(f"anchor {uid!r} is not in the registry")
+        known[uid] = np.array([lamp.x, lamp.y, lamp.z])
+    estimated = {uid: np.array([proposed[uid][c] for c in "xyz"]) for uid in anchors}
+    try:
+        return align_to_anchors(estimated, known, with_scale=body.with_scale)
+    except ValueError as exc:
+        raise Invalid(f"cannot align to the anchors: {exc}") from exc
+
+
+def _alignment_json(sim: Any) -> dict[str, Any]:
+    return {"scale": sim.scale, "yaw_deg": sim.yaw_deg, "translation": sim.translation.tolist(),
+            "rms_m": sim.rms_m, "mode": sim.mode, "residuals_m": sim.residuals_m}
+
+
+def _write_lamp(session: Session, survey: Survey, lamp: dict[str, Any], pos: np.ndarray,
+                actor: str) -> dict[str, Any]:
+    current = _registry_match(session, lamp, survey.floor)
+    x, y, z = (float(c) for c in pos)
+    if current is None:
+        uid = lamp["uid"] or f"F{round(lamp['frequency_hz'])}"
+        data = LampCreate(uid=uid, x=x, y=y, z=z, frequency_hz=lamp["frequency_hz"],
+                          floor=survey.floor)
+        session.add(Lamp(**data.model_dump()))
+        audit(session, actor, "survey.apply", uid, None, data.model_dump())
+        return {"uid": uid, "action": "created"}
+    before = lamp_record(current)
+    current.x, current.y, current.z, current.floor = x, y, z, survey.floor
+    audit(session, actor, "survey.apply", current.uid, before, lamp_record(current))
+    return {"uid": current.uid, "action": "updated",
+            "moved_m": math.dist((before["x"], before["y"], before["z"]), (x, y, z))}
+
+
+def _check_spacing(session: Session, floor: str) -> None:
+    lamps = list(session.scalars(select(Lamp).where(Lamp.floor == floor)))
+    pts = np.array([[lp.x, lp.y, lp.z] for lp in lamps]).reshape(-1, 3)
+    if len(pts) < 2:
+        return
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2) + np.eye(len(pts)) * 1e9
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    if d[i, j] < MIN_LAMP_SPACING_M:
+        raise Conflict(f"lamps {lamps[i].uid!r} and {lamps[j].uid!r} would be "
+                       f"{d[i, j] * 100:.1f} cm apart; nothing changed")

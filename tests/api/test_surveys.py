@@ -1,0 +1,138 @@
+"""Surveys end to end: samples in, proposed map, atomic audited apply with anchors."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.positioning.survey_sim import (
+    paper_fdma_lamps,
+    rpi_camera,
+    simulate_survey,
+    stop_and_go_route,
+    warehouse_itf_lamps,
+)
+from tests.conftest import ADMIN_HEADERS, create_agent, create_lamps
+
+H = ADMIN_HEADERS
+CAM = rpi_camera()
+CAMERA = {"width": CAM.width, "height": CAM.height, "fx": CAM.fx, "fy": CAM.fy, "cx": CAM.cx,
+          "cy": CAM.cy, "dist": list(CAM.dist)}
+
+
+def _sample_json(sample: Any) -> dict[str, Any]:
+    x, y, z, yaw = sample.pose
+    pose: dict[str, Any] = {"x": x, "y": y, "z": z, "yaw_deg": yaw}
+    if sample.pose_cov is not None:
+        pose["cov"] = np.asarray(sample.pose_cov).tolist()
+    return {"ts": sample.ts, "pose": pose, "detections": [
+        {k: v for k, v in (("uid", d.uid), ("frequency_hz", d.frequency_hz), ("u", d.u),
+                           ("v", d.v)) if v is not None} for d in sample.detections]}
+
+
+def _drive(client: TestClient, lamps: list[Any], bounds: tuple[float, ...], floor: str,
+           **create: Any) -> tuple[int, Any, dict[str, str]]:
+    agent_id, headers = create_agent(client, "surveyor", camera=CAMERA)
+    sim = simulate_survey(lamps, CAM, stop_and_go_route(bounds), rng=1)
+    r = client.post("/api/v1/surveys", json={"agent_id": agent_id, "floor": floor, **create},
+                    headers=H)
+    assert r.status_code == 201, r.text
+    survey_id = r.json()["id"]
+    body = [_sample_json(s) for s in sim.samples]
+    for i in range(0, len(body), 400):
+        r = client.post(f"/api/v1/surveys/{survey_id}/samples",
+                        json={"samples": body[i:i + 400]}, headers=headers)
+        assert r.status_code == 200, r.text
+    return survey_id, sim, headers
+
+
+def test_fdma_survey_recovers_the_lamps_and_applies(client: TestClient) -> None:
+    survey_id, sim, _ = _drive(client, paper_fdma_lamps(), (-0.3, -0.3, 1.9, 1.8), "B",
+                               lamp_height_m=1.5)
+    r = client.post(f"/api/v1/surveys/{survey_id}/solve", headers=H)
+    assert r.status_code == 200, r.text
+    proposed = r.json()
+    assert proposed["status"] == "solved" and len(proposed["lamps"]) == 4
+    truth = {round(lp.frequency_hz): lp.position for lp in sim.lamps_map}
+    for lamp in proposed["lamps"]:
+        f = min(truth, key=lambda t: abs(t - lamp["frequency_hz"]))
+        assert abs(f - lamp["frequency_hz"]) < 30
+        assert np.hypot(lamp["x"] - truth[f][0], lamp["y"] - truth[f][1]) < 0.05
+    r = client.post(f"/api/v1/surveys/{survey_id}/apply", json={}, headers=H)
+    assert r.status_code == 200, r.text
+    assert {a["action"] for a in r.json()["applied"]} == {"created"}
+    lamps = client.get("/api/v1/lamps?floor=B", headers=H).json()
+    assert len(lamps) == 4 and all(lp["frequency_hz"] for lp in lamps)
+    audit = client.get("/api/v1/audit?action=survey.apply", headers=H).json()
+    assert len(audit) == 4 and all(e["before"] is None for e in audit)
+    assert client.post(f"/api/v1/surveys/{survey_id}/apply", json={}, headers=H).status_code \
+        == 409
+
+
+def test_itf_survey_aligned_to_anchor_lamps(client: TestClient) -> None:
+    lamps = warehouse_itf_lamps(nx=3, ny=2, spacing_m=1.5, height_m=2.5)
+    registry = [{"uid": lp.uid, "x": float(lp.position[0]) + 10.0,
+                 "y": float(lp.position[1]) + 5.0, "z": 2.5, "floor": "W"} for lp in lamps]
+    create_lamps(client, registry[:2])  # only the anchors are known
+    survey_id, _, _ = _drive(client, lamps, (-0.5, -0.5, 3.5, 2.0), "W", lamp_height_m=2.5)
+    solved = client.post(f"/api/v1/surveys/{survey_id}/solve", headers=H).json()
+    assert len(solved["lamps"]) == 6
+    assert {lp["registry_uid"] for lp in solved["lamps"]} >= {"1001", "1002"}
+    r = client.post(f"/api/v1/surveys/{survey_id}/apply",
+                    json={"anchors": ["1001", "1002"]}, headers=H)
+    assert r.status_code == 200, r.text
+    assert r.json()["alignment"]["rms_m"] < 0.05
+    got = {lp["uid"]: lp for lp in client.get("/api/v1/lamps?floor=W", headers=H).json()}
+    assert len(got) == 6
+    for want in registry:
+        assert np.hypot(got[want["uid"]]["x"] - want["x"], got[want["uid"]]["y"] - want["y"]) \
+            < 0.05
+
+
+def test_apply_is_atomic_when_a_lamp_would_collide(client: TestClient) -> None:
+    lamps = warehouse_itf_lamps(nx=2, ny=1, spacing_m=1.5, height_m=2.5)
+    survey_id, _, _ = _drive(client, lamps, (-0.5, -0.5, 2.0, 0.5), "W", lamp_height_m=2.5)
+    client.post(f"/api/v1/surveys/{survey_id}/solve", headers=H)
+    proposed = client.get(f"/api/v1/surveys/{survey_id}", headers=H).json()["lamps"]
+    second = next(lp for lp in proposed if lp["uid"] == "1002")
+    create_lamps(client, [{"uid": "0500", "x": second["x"] + 0.01, "y": second["y"],
+                           "z": second["z"], "floor": "W"}])
+    before = client.get("/api/v1/lamps/export?format=json", headers=H).json()
+    r = client.post(f"/api/v1/surveys/{survey_id}/apply", json={}, headers=H)
+    assert r.status_code == 409 and "nothing changed" in r.text
+    assert client.get("/api/v1/lamps/export?format=json", headers=H).json() == before
+    assert client.get("/api/v1/audit?action=survey.apply", headers=H).json() == []
+
+
+@pytest.mark.parametrize("sample", [
+    {"ts": 1, "pose": {"x": 0, "y": 0, "z": 0.2}, "detections": []},
+    {"ts": 1, "pose": {"x": 0, "y": 0, "z": 0.2, "yaw_deg": 0}, "detections": [{"u": 1, "v": 2}]},
+    {"ts": 1, "pose": {"x": "NaN", "y": 0, "z": 0.2, "yaw_deg": 0}, "detections": []},
+    {"ts": 1, "pose": {"x": 0, "y": 0, "z": 0.2, "yaw_deg": 0, "cov": [[1]]}, "detections": []},
+    {"samples": []},
+])
+def test_bad_samples_are_422(client: TestClient, sample: dict[str, Any]) -> None:
+    agent_id, headers = create_agent(client, "r", camera=CAMERA)
+    survey_id = client.post("/api/v1/surveys", json={"agent_id": agent_id}, headers=H).json()["id"]
+    r = client.post(f"/api/v1/surveys/{survey_id}/samples", json=sample, headers=headers)
+    assert r.status_code == 422
+
+
+def test_survey_rules(client: TestClient) -> None:
+    phone_id, _ = create_agent(client, "p", kind="phone", camera=CAMERA)
+    assert client.post("/api/v1/surveys", json={"agent_id": phone_id}, headers=H).status_code \
+        == 422
+    assert client.post("/api/v1/surveys", json={"agent_id": 999}, headers=H).status_code == 404
+    robot_id, robot = create_agent(client, "r", camera=CAMERA)
+    _, other = create_agent(client, "r2", camera=CAMERA)
+    survey_id = client.post("/api/v1/surveys", json={"agent_id": robot_id}, headers=H).json()["id"]
+    sample = {"ts": 1, "pose": {"x": 0, "y": 0, "z": 0.2, "yaw_deg": 0}, "detections": []}
+    assert client.post(f"/api/v1/surveys/{survey_id}/samples", json=sample,
+                       headers=other).status_code == 403
+    assert client.post(f"/api/v1/surveys/{survey_id}/solve", headers=robot).status_code == 403
+    assert client.post(f"/api/v1/surveys/{survey_id}/solve", headers=H).status_code == 422
+    assert client.post(f"/api/v1/surveys/{survey_id}/apply", json={}, headers=H).status_code \
+        == 409
