@@ -34,15 +34,16 @@ Conventions:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from app.positioning.itf import DecodeResult, decode_linear
-from app.positioning.roi import LampRegion, ellipse_chord
+from app.positioning.roi import LampRegion
 
 FloatArray = NDArray[np.float64]
 ImageArray = NDArray[Any]
@@ -54,13 +55,16 @@ class DecodeContext:
 
     ``row_time_us`` of this image (needed for FDMA and to report ``unit_us``);
     ``frequencies_hz`` the FDMA candidates; ``uids`` the registry's UIDs (None = any);
-    ``unit_us_range`` allowed ITF unit (spec: 10..1000 us).
+    ``unit_us_range`` allowed ITF unit (spec: 10..1000 us); ``unit_us`` the registry's unit per
+    UID (missing: 100 us); ``exposure_us`` the line exposure if known.
     """
 
     row_time_us: float | None = None
     frequencies_hz: tuple[float, ...] = ()
     uids: frozenset[str] | None = None
     unit_us_range: tuple[float, float] = (10.0, 1000.0)
+    unit_us: Mapping[str, float] | None = None
+    exposure_us: float | None = None
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,42 @@ class StripeProfile:
     widths: FloatArray
 
 
+def _chords(ell: tuple[float, float, float, float, float], rows: FloatArray) -> tuple[
+    FloatArray, FloatArray, NDArray[np.bool_]
+]:
+    """Vectorised :func:`app.positioning.roi.ellipse_chord` on image rows ``rows`` (n,):
+    chord ends ``lo`` (n,), ``hi`` (n,) in u and a mask (n,) of rows the ellipse crosses."""
+    cu, cv, a, b, th = ell
+    d = rows - cv
+    c, s = np.cos(th), np.sin(th)
+    qa = c * c / (a * a) + s * s / (b * b)
+    qb = 2.0 * d * c * s * (1.0 / (a * a) - 1.0 / (b * b))
+    qc = d * d * (s * s / (a * a) + c * c / (b * b)) - 1.0
+    disc = qb * qb - 4.0 * qa * qc
+    ok = disc >= 0
+    r = np.sqrt(np.where(ok, disc, 0.0))
+    return cu + (-qb - r) / (2 * qa), cu + (-qb + r) / (2 * qa), ok
+
+
+def _row_means(
+    img: NDArray[Any], rows: NDArray[np.intp], c0: NDArray[np.intp], c1: NDArray[np.intp]
+) -> FloatArray:
+    """Mean of ``img[r, c0:c1 + 1]`` for each row (vectorised with a row-wise integral)."""
+    if rows.size == 0:
+        return np.zeros(0)
+    lo, hi = int(c0.min()), int(c1.max()) + 1
+    block = np.ascontiguousarray(img[rows[0] : rows[-1] + 1, lo:hi])
+    if block.dtype == np.uint8:
+        integ = np.asarray(cv2.integral(block), dtype=np.float64)  # (h + 1, w + 1)
+    else:
+        integ = np.zeros((block.shape[0] + 1, block.shape[1] + 1))
+        integ[1:, 1:] = np.cumsum(np.cumsum(block.astype(np.float64), axis=0), axis=1)
+    ri = rows - rows[0]
+    a, b = c0 - lo, c1 + 1 - lo
+    tot = (integ[ri + 1, b] - integ[ri, b]) - (integ[ri + 1, a] - integ[ri, a])
+    return np.asarray(tot / (c1 - c0 + 1), dtype=np.float64)
+
+
 def stripe_profile(
     image: ImageArray, region: LampRegion, *, chord_fraction: float = 0.6, margin: float = 0.92
 ) -> StripeProfile:
@@ -112,15 +152,14 @@ def stripe_profile(
     used.
     """
     img = np.asarray(image)
+    if img.ndim == 3:
+        img = np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
     if region.stripes_along == "cols":
         img = img.T
     n_lines, n_cols = img.shape
     x, y, w, h = region.bbox
     if region.stripes_along == "cols":
         x, y, w, h = y, x, h, w
-    lines: list[float] = []
-    vals: list[float] = []
-    widths: list[float] = []
     if region.ellipse is not None:
         cu, cv, a, b, th = region.ellipse
         ell = (cu, cv, a * margin, b * margin, th)
@@ -128,29 +167,28 @@ def stripe_profile(
             # in the transposed frame u and v swap: mirror the ellipse across the diagonal
             ell = (cv, cu, a * margin, b * margin, np.pi / 2.0 - th)
         ext = float(max(a, b))
-        centre_line = ell[1]
-        lo_line = max(int(np.floor(centre_line - ext)), 0)
-        hi_line = min(int(np.ceil(centre_line + ext)), n_lines - 1)
-        for r in range(lo_line, hi_line + 1):
-            ch = ellipse_chord(ell, float(r), "rows")
-            if ch is None:
-                continue
-            mid, half = 0.5 * (ch[0] + ch[1]), 0.5 * (ch[1] - ch[0]) * chord_fraction
-            c0 = max(int(np.ceil(mid - half)), 0)
-            c1 = min(int(np.floor(mid + half)), n_cols - 1)
-            if c1 < c0:
-                continue
-            lines.append(float(r))
-            vals.append(float(img[r, c0 : c1 + 1].mean()))
-            widths.append(float(c1 - c0 + 1))
+        lo_line = max(int(np.floor(ell[1] - ext)), 0)
+        hi_line = min(int(np.ceil(ell[1] + ext)), n_lines - 1)
+        rows = np.arange(lo_line, hi_line + 1, dtype=np.intp)
+        lo, hi, ok = _chords(ell, rows.astype(np.float64))
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * chord_fraction
+        c0 = np.maximum(np.ceil(mid - half), 0)
+        c1 = np.minimum(np.floor(mid + half), n_cols - 1)
+        ok &= c1 >= c0
+        rows, c0i, c1i = rows[ok], c0[ok].astype(np.intp), c1[ok].astype(np.intp)
     else:
-        mid, half = x + 0.5 * (w - 1), 0.5 * w * chord_fraction
-        c0, c1 = max(int(np.ceil(mid - half)), 0), min(int(np.floor(mid + half)), n_cols - 1)
-        for r in range(y, y + h):
-            lines.append(float(r))
-            vals.append(float(img[r, c0 : c1 + 1].mean()))
-            widths.append(float(c1 - c0 + 1))
-    return StripeProfile(np.array(lines), np.array(vals), np.array(widths))
+        mid_b, half_b = x + 0.5 * (w - 1), 0.5 * w * chord_fraction
+        c0s = max(int(np.ceil(mid_b - half_b)), 0)
+        c1s = min(int(np.floor(mid_b + half_b)), n_cols - 1)
+        rows = np.arange(max(y, 0), min(y + h, n_lines), dtype=np.intp)
+        if c1s < c0s:
+            rows = rows[:0]
+        c0i = np.full(rows.size, c0s, dtype=np.intp)
+        c1i = np.full(rows.size, c1s, dtype=np.intp)
+    vals = _row_means(img, rows, c0i, c1i)
+    return StripeProfile(
+        rows.astype(np.float64), vals, (c1i - c0i + 1).astype(np.float64)
+    )
 
 
 def fdma_profile(
@@ -464,3 +502,157 @@ def decode_regions(
             continue
         out.append(chain.decode(image, reg, ctx))
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Whole image in, lamps out: the entry point of the server and the CLI
+
+
+@dataclass(frozen=True)
+class RegistryLamp:
+    """What decoding may know of a registered lamp: its ITF ``uid`` or FDMA ``frequency_hz``
+    and its ITF unit ``unit_us`` (tau, microseconds)."""
+
+    uid: str | None
+    frequency_hz: float | None = None
+    unit_us: float = 100.0
+
+
+@dataclass(frozen=True)
+class DecodedLamp:
+    """One lamp found in an image.
+
+    ``uid`` / ``frequency_hz`` the identity (both None when no decoder succeeded);
+    ``center`` ``(u, v)`` the sub-pixel disc centre; ``bbox`` ``(x, y, w, h)``; ``confidence``
+    in [0, 1]; ``method`` the decoder that won, or why there is no identity
+    (``"undecoded"``, ``"too-small"``); ``reversed`` whether the code was read backwards
+    (None for FDMA / undecoded); ``cut_by_border`` the lamp is cut by the image border (its
+    centre is less reliable).
+    """
+
+    uid: str | None
+    frequency_hz: float | None
+    center: tuple[float, float]
+    bbox: tuple[int, int, int, int]
+    confidence: float
+    method: str
+    reversed: bool | None
+    cut_by_border: bool
+
+
+@dataclass(frozen=True)
+class FrameDecode:
+    """All lamps of one image; ``elapsed_ms`` the whole call, ``roi_ms`` its detection part."""
+
+    lamps: list[DecodedLamp]
+    elapsed_ms: float
+    roi_ms: float
+
+
+def _cnn_decoder() -> Decoder | None:
+    """The learned decoder, if its module and model file are installed."""
+    try:
+        from app.positioning.cnn_decoder import CnnDecoder  # type: ignore[import-not-found,unused-ignore]
+    except ImportError:
+        return None
+    try:
+        if not CnnDecoder.available():
+            return None
+        dec: Decoder = CnnDecoder()
+    except Exception:  # noqa: BLE001 - a broken optional model must not break decoding
+        return None
+    return dec
+
+
+def image_decoders(*, registry: bool) -> list[Decoder]:
+    """The default chain of :func:`decode_image`, in the order tried: classical ITF, the CNN
+    (if installed), the registry-constrained decoder (with a registry), FDMA."""
+    from app.positioning.registry_decoder import RegistryDecoder
+
+    chain: list[Decoder] = [ITFDecoder()]
+    cnn = _cnn_decoder()
+    if cnn is not None:
+        chain.append(cnn)
+    if registry:
+        chain.append(RegistryDecoder())
+    chain.append(FDMADecoder())
+    return chain
+
+
+def decode_image(
+    image: ImageArray,
+    *,
+    row_time_us: float | None,
+    registry: Sequence[RegistryLamp] | None = None,
+    allow_registry: bool = True,
+    decoders: Sequence[Decoder] | None = None,
+    max_lamps: int = 64,
+    exposure_us: float | None = None,
+) -> FrameDecode:
+    """Detect and decode every lamp of ``image`` (H, W) uint8 grey or (H, W, 3) BGR.
+
+    ``row_time_us``: time between successive sensor lines of *this* image (None if unknown:
+    ITF codes still decode, being self-clocked, but FDMA lamps cannot be identified and are
+    reported undecoded). ``registry``: the candidate lamps; used (registry-constrained ITF
+    decoding, FDMA frequency matching, and a classical result outside the registry rejected)
+    only with ``allow_registry``; otherwise decoding is blind. ``decoders``: tried in the
+    given order, first success wins (default :func:`image_decoders`). Stripes may run along
+    rows or columns. At most ``max_lamps`` regions (the largest) are decoded; lamps too small
+    to hold stripes are reported with ``method="too-small"``.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    from app.positioning.roi import detect_regions
+
+    img = np.asarray(image)
+    if img.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        img = np.asarray(cv2.cvtColor(img, code))
+    if img.ndim != 2:
+        raise ValueError("image must be (H, W) or (H, W, 3)")
+    if img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    regions = detect_regions(img)
+    t_roi = time.perf_counter()
+    use_reg = registry is not None and allow_registry
+    ctx = DecodeContext(row_time_us=row_time_us, exposure_us=exposure_us)
+    if use_reg and registry is not None:
+        uids = frozenset(r.uid for r in registry if r.uid is not None)
+        ctx = DecodeContext(
+            row_time_us=row_time_us,
+            frequencies_hz=tuple(
+                sorted({float(r.frequency_hz) for r in registry if r.frequency_hz is not None})
+            ),
+            uids=uids,
+            unit_us={r.uid: float(r.unit_us) for r in registry if r.uid is not None},
+            exposure_us=exposure_us,
+        )
+    chain = list(decoders) if decoders is not None else image_decoders(registry=use_reg)
+    order = sorted(regions, key=lambda r: -(r.bbox[2] * r.bbox[3]))[: max(int(max_lamps), 0)]
+    lamps: list[DecodedLamp] = []
+    for reg in order:
+        res: LampDecode | None = None
+        method = "too-small" if reg.too_small else "undecoded"
+        if not reg.too_small:
+            for dec in chain:
+                res = dec.decode(img, reg, ctx)
+                if res is not None:
+                    break
+        if res is None and row_time_us is None and not reg.too_small:
+            method = "undecoded (no row time: FDMA cannot be identified)"
+        lamps.append(
+            DecodedLamp(
+                uid=res.uid if res is not None else None,
+                frequency_hz=res.frequency_hz if res is not None else None,
+                center=reg.center,
+                bbox=reg.bbox,
+                confidence=float(res.confidence) if res is not None else 0.0,
+                method=res.decoder if res is not None else method,
+                reversed=(res.reversed if res.kind == "itf" else None) if res else None,
+                cut_by_border=reg.cut_by_border,
+            )
+        )
+    lamps.sort(key=lambda d: (d.center[1], d.center[0]))
+    t1 = time.perf_counter()
+    return FrameDecode(lamps=lamps, elapsed_ms=(t1 - t0) * 1e3, roi_ms=(t_roi - t0) * 1e3)

@@ -100,19 +100,29 @@ def image_levels(
 ) -> tuple[float, float, float]:
     """(background, peak, threshold) grey levels from a ``stride`` sample of the image.
 
-    Background = median of the samples (lamps are bright only part of the time and cover a
-    minority of the pixels); noise = 1.4826 MAD of the samples below the median; peak = maximum
-    of the samples (of the full image if fewer than 1000 samples: lamps may cover few pixels);
-    threshold = background + max(threshold_fraction (peak - background), 12, 8 noise). If the
-    peak is less than ``min_contrast`` above the background there are no lamps: the threshold
-    is set above the image maximum.
+    Background = 10th percentile of the samples (a lamp may fill most of a crop, so not the
+    median); noise from the spread of the dark tail ((p10 - p1) / 1.05, Gaussian); peak =
+    maximum of the samples (of the full image if fewer than 1000 samples: lamps may cover few
+    pixels); threshold = background + max(threshold_fraction (peak - background), 12,
+    8 noise). If the peak is less than ``min_contrast`` above the background there are no
+    lamps: the threshold is set above the image maximum. uint8 images use a histogram (fast).
     """
     img = np.asarray(image)
-    sample = img[::stride, ::stride].astype(np.float32)
-    bg = float(np.median(sample))
-    below = sample[sample <= bg]  # lamps only add light: take the noise from the dark side
-    noise = 1.4826 * float(np.median(bg - below)) if below.size else 0.0
-    peak = float(sample.max()) if sample.size >= 1000 else float(img.max())
+    sample = img[::stride, ::stride]
+    if sample.dtype == np.uint8:
+        hist = np.bincount(sample.ravel(), minlength=256)
+        cum = np.cumsum(hist)
+        total = int(cum[-1])
+        p1, p10 = (float(np.searchsorted(cum, q * total)) for q in (0.01, 0.10))
+        peak = float(np.flatnonzero(hist)[-1])
+    else:
+        f = sample.astype(np.float32)
+        p1, p10 = (float(v) for v in np.percentile(f, [1.0, 10.0]))
+        peak = float(f.max())
+    if sample.size < 1000:
+        peak = float(img.max())
+    bg = p10
+    noise = (p10 - p1) / 1.05
     if peak - bg < min_contrast:
         return bg, peak, float(img.max()) + 1.0
     thr = bg + max(threshold_fraction * (peak - bg), 12.0, 8.0 * noise)
@@ -128,20 +138,28 @@ def _jittered(n: int, stride: int) -> NDArray[np.intp]:
     return np.asarray(np.clip(stride * i + off, 0, max(n - 2, 0)), dtype=np.intp)
 
 
-def stripe_axis(image: ImageArray, threshold: float, stride: int = 9) -> StripeAxis:
+def stripe_axis(
+    image: ImageArray, threshold: float, stride: int = 9, max_points: int = 4000
+) -> StripeAxis:
     """Which image axis the stripes run along: compare grey-level steps to the next row and to
-    the next column at bright, non-periodically sampled pixels."""
+    the next column at (up to ``max_points``) bright pixels of a non-periodic ``stride``
+    sample."""
     img = np.asarray(image)
-    s = max(stride // 3, 1)
-    rows = _jittered(img.shape[0], s)
-    cols = _jittered(img.shape[1], s)
-    base = img[np.ix_(rows, cols)].astype(np.float32)
-    dv = np.abs(img[np.ix_(rows + 1, cols)] - base)
-    du = np.abs(img[np.ix_(rows, cols + 1)] - base)
-    bright = base > threshold
-    if not np.any(bright):
+    h, w = img.shape[:2]
+    rows = _jittered(h, stride)
+    cols = _jittered(w, stride)
+    base = img[np.ix_(rows, cols)]
+    ri, ci = np.nonzero(base > threshold)
+    if ri.size == 0:
         return "rows"
-    return "rows" if float(dv[bright].sum()) >= float(du[bright].sum()) else "cols"
+    if ri.size > max_points:
+        keep = np.linspace(0, ri.size - 1, max_points).astype(np.intp)
+        ri, ci = ri[keep], ci[keep]
+    r, c = rows[ri], cols[ci]
+    v0 = img[r, c].astype(np.float32)
+    dv = np.abs(img[r + 1, c].astype(np.float32) - v0)
+    du = np.abs(img[r, c + 1].astype(np.float32) - v0)
+    return "rows" if float(dv.sum()) >= float(du.sum()) else "cols"
 
 
 def _groups(flags: NDArray[np.bool_], gap: int) -> list[tuple[int, int]]:
@@ -179,44 +197,62 @@ def _xy_cut(mask: NDArray[np.bool_], box: Box, ratio: float, depth: int = 0) -> 
     return result
 
 
-def _refine(img: NDArray[Any], thr: float, box_px: Box) -> Box:
-    """Exact half-open pixel box from a sampled one, stepping one pixel at a time."""
+def _refine(img: NDArray[Any], thr: float, box_px: Box, step: int = 9) -> Box:
+    """Exact half-open pixel box of the bright pixels from a sampled one: one full-resolution
+    look at the box widened by ``step`` on every side (widened again, on a side whose outer
+    line is still bright)."""
     h, w = img.shape
     r0, r1, c0, c1 = box_px
-    r0, r1 = max(r0, 0), min(r1, h)
-    c0, c1 = max(c0, 0), min(c1, w)
-    for _ in range(2):  # rows depend on columns and vice versa: two passes settle it
-        # left / right: step outwards while the next column still holds bright pixels
-        while c0 > 0 and np.any(img[r0:r1, c0 - 1] > thr):
-            c0 -= 1
-        while c1 < w and np.any(img[r0:r1, c1] > thr):
-            c1 += 1
-        while c1 - c0 > 1 and not np.any(img[r0:r1, c0] > thr):
-            c0 += 1
-        while c1 - c0 > 1 and not np.any(img[r0:r1, c1 - 1] > thr):
-            c1 -= 1
-        while r0 > 0 and np.any(img[r0 - 1, c0:c1] > thr):
-            r0 -= 1
-        while r1 < h and np.any(img[r1, c0:c1] > thr):
-            r1 += 1
-        while r1 - r0 > 1 and not np.any(img[r0, c0:c1] > thr):
-            r0 += 1
-        while r1 - r0 > 1 and not np.any(img[r1 - 1, c0:c1] > thr):
-            r1 -= 1
-    return r0, r1, c0, c1
+    pad = [max(int(step), 1)] * 4  # top, bottom, left, right
+    for _ in range(8):
+        ra, rb = max(r0 - pad[0], 0), min(r1 + pad[1], h)
+        ca, cb = max(c0 - pad[2], 0), min(c1 + pad[3], w)
+        bright = img[ra:rb, ca:cb] > thr
+        rows: NDArray[np.bool_] = np.asarray(bright.any(axis=1))
+        cols: NDArray[np.bool_] = np.asarray(bright.any(axis=0))
+        if not rows.any():
+            return r0, r1, c0, c1
+        grow = False
+        for i, (edge, limit) in enumerate(
+            ((rows[0], ra > 0), (rows[-1], rb < h), (cols[0], ca > 0), (cols[-1], cb < w))
+        ):
+            if edge and limit:
+                pad[i] *= 2
+                grow = True
+        if not grow:
+            break
+    nr0 = ra + int(np.argmax(rows))
+    nr1 = rb - int(np.argmax(rows[::-1]))
+    nc0 = ca + int(np.argmax(cols))
+    nc1 = cb - int(np.argmax(cols[::-1]))
+    return nr0, nr1, nc0, nc1
 
 
-def _edge_points(img: NDArray[Any], box: Box, thr: float, bg: float) -> NDArray[np.float32]:
+def _edge_points(
+    img: NDArray[Any], box: Box, thr: float, bg: float, max_lines: int | None = None
+) -> NDArray[np.float32]:
     """Sub-pixel disc outline points (N, 2) as (col, row): both ends of each bright row's run.
 
     In each row whose maximum exceeds ``thr``, the run above half its level (between ``bg`` and
     the row maximum) is found, and its ends are interpolated linearly to the half-level
-    crossing. Ends at the image border give no point.
+    crossing. Ends at the image border give no point. With ``max_lines``, only that many
+    bright rows (spread evenly; bright = the box's central column above ``thr``) are used.
     """
     r0, r1, c0, c1 = box
     w = img.shape[1]
     lo, hi = max(c0 - 2, 0), min(c1 + 2, w)
-    block = np.asarray(img[r0:r1, lo:hi], dtype=np.float32)
+    if max_lines is not None and r1 - r0 > max_lines:
+        centre = img[r0:r1, (c0 + c1) // 2]
+        bright = np.flatnonzero(centre > thr)
+        if bright.size > max_lines:
+            bright = bright[np.linspace(0, bright.size - 1, max_lines).astype(np.intp)]
+        if bright.size < 4:
+            bright = np.linspace(0, r1 - r0 - 1, min(max_lines, r1 - r0)).astype(np.intp)
+        sel = r0 + bright
+        block = np.asarray(img[sel, lo:hi], dtype=np.float32)
+    else:
+        sel = np.arange(r0, r1)
+        block = np.asarray(img[r0:r1, lo:hi], dtype=np.float32)
     if block.shape[1] < 5:
         return np.zeros((0, 2), dtype=np.float32)
     level = block.max(axis=1)
@@ -237,7 +273,10 @@ def _edge_points(img: NDArray[Any], box: Box, thr: float, bg: float) -> NDArray[
         den = np.where(a - b > 1e-6, a - b, np.inf)
         frac = np.clip((a - half[good]) / den, 0.0, 1.0)
         u = lo + j + step * frac
-        pts.append(np.column_stack([u, r0 + r]).astype(np.float32))
+        out = np.empty((r.size, 2), dtype=np.float32)
+        out[:, 0] = u
+        out[:, 1] = sel[r]
+        pts.append(out)
     return np.concatenate(pts, axis=0)
 
 
@@ -248,11 +287,12 @@ def _measure(
     bg: float,
     axis: StripeAxis,
     min_diameter_px: float,
+    max_lines: int | None = None,
 ) -> LampRegion:
     """LampRegion (in original image coordinates) for a working-frame box."""
     h, w = img.shape
     r0, r1, c0, c1 = box
-    pts = _edge_points(img, box, thr, bg)
+    pts = _edge_points(img, box, thr, bg, max_lines)
     ellipse: Ellipse | None = None
     if len(pts) >= 8:
         (ecx, ecy), (ew, eh), ang = cv2.fitEllipse(pts)
@@ -299,6 +339,16 @@ def _measure(
     )
 
 
+def _grey(image: ImageArray) -> ImageArray:
+    """(H, W) grey from (H, W) or (H, W, 3) BGR."""
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        grey: NDArray[np.uint8] = np.asarray(cv2.cvtColor(np.asarray(img, np.uint8), code))
+        return grey
+    return image
+
+
 def _working(image: ImageArray, axis: StripeAxis) -> NDArray[Any]:
     """The image as a row-stripe view (a transpose for ``"cols"``, no copy)."""
     img = np.asarray(image)
@@ -316,14 +366,20 @@ def detect_regions(
     min_diameter_px: float = 16.0,
     min_bright_px: int = 2,
     threshold_fraction: float = 0.3,
+    edge_lines: int | None = 48,
 ) -> list[LampRegion]:
     """Sampling-based lamp detection; returns regions sorted by (v, u) of their centres.
 
-    ``image`` (H, W). ``threshold`` / ``stripes_along`` default to :func:`image_levels` and
-    :func:`stripe_axis`. Candidates with fewer than ``min_bright_px`` bright samples are noise.
+    ``image`` (H, W) (or (H, W, 3) BGR). ``threshold`` / ``stripes_along`` default to
+    :func:`image_levels` and :func:`stripe_axis`. Candidates with fewer than ``min_bright_px``
+    bright samples are noise. The disc centre is fitted to the outline points of at most
+    ``edge_lines`` bright lines per lamp (None: every line).
     """
+    image = _grey(image)
     bg, _, thr_auto = image_levels(image, stride, threshold_fraction=threshold_fraction)
     thr = thr_auto if threshold is None else float(threshold)
+    if thr > 255 and np.asarray(image).dtype == np.uint8:
+        return []
     axis = stripes_along or stripe_axis(image, thr, stride)
     img = _working(image, axis)
     s_c = max(stride, 1)  # along the stripes
@@ -335,11 +391,13 @@ def detect_regions(
     for r0, r1, c0, c1 in boxes:
         if int(mask[r0:r1, c0:c1].sum()) < min_bright_px:
             continue
-        px = _refine(img, thr, (r0 * s_r, (r1 - 1) * s_r + 1, c0 * s_c, (c1 - 1) * s_c + 1))
+        px = _refine(
+            img, thr, (r0 * s_r, (r1 - 1) * s_r + 1, c0 * s_c, (c1 - 1) * s_c + 1), s_c
+        )
         if px in seen:
             continue
         seen.append(px)
-        regions.append(_measure(img, px, thr, bg, axis, min_diameter_px))
+        regions.append(_measure(img, px, thr, bg, axis, min_diameter_px, edge_lines))
     return sorted(regions, key=lambda r: (r.center[1], r.center[0]))
 
 
@@ -381,6 +439,7 @@ def detect_regions_reference(
 ) -> list[LampRegion]:
     """Full-resolution detector: threshold, opening against speckle, connected components,
     stripe pieces merged across dark stripes. Same output as :func:`detect_regions`."""
+    image = _grey(image)
     bg, _, thr_auto = image_levels(image, threshold_fraction=threshold_fraction)
     thr = thr_auto if threshold is None else float(threshold)
     axis = stripes_along or stripe_axis(image, thr)

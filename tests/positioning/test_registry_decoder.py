@@ -1,0 +1,85 @@
+"""Tests for the registry-constrained (matched-filter) ITF decoder."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.positioning.decode import DecodeContext, stripe_profile
+from app.positioning.itf import encode_uid
+from app.positioning.registry_decoder import (
+    RegistryDecoder,
+    _all_tau_levels,
+    estimate_frame_period,
+)
+from app.positioning.render import render_crop
+from app.positioning.roi import detect_regions
+
+REG = sorted({f"{int(x):04d}" for x in np.random.default_rng(7).choice(10000, 100, replace=False)})
+
+
+def test_tau_table_matches_codec() -> None:
+    table = _all_tau_levels()
+    for uid in ("0000", "1234", "9999", "0427", "5081"):
+        row: list[float] = []
+        for on, w in encode_uid(uid):
+            row += [1.0 if on else 0.0] * w
+        assert np.array_equal(table[int(uid)], row)
+
+
+def _crop(uid: str, seed: int, **kw: object):  # type: ignore[no-untyped-def]
+    crop = render_crop(uid, size=480, diameter_px=360, narrow_rows=4.0, rng=seed, **kw)
+    reg = max(detect_regions(crop.image), key=lambda r: r.bbox[2] * r.bbox[3])
+    return crop, reg
+
+
+def test_blurred_crops_pick_the_right_uid() -> None:
+    dec = RegistryDecoder()
+    cases = [
+        {"motion_blur_px": 30.0, "motion_angle_deg": 45.0},
+        {"motion_blur_px": 25.0, "motion_angle_deg": 90.0},
+        {"defocus_px": 10.0},
+        {"motion_blur_px": 30.0, "motion_angle_deg": 0.0, "rotate90": True},
+        {"readout_reversed": True, "motion_blur_px": 20.0, "motion_angle_deg": 45.0},
+    ]
+    for i, kw in enumerate(cases):
+        uid = REG[7 * i + 3]
+        crop, reg = _crop(uid, i, **kw)
+        ctx = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG), exposure_us=25.0)
+        res = dec.decode(crop.image, reg, ctx)
+        assert res is not None and res.uid == uid, (kw, res)
+        assert res.reversed == bool(kw.get("readout_reversed", False))
+        assert 0.0 < res.confidence <= 1.0
+
+
+def test_true_uid_missing_gives_no_answer() -> None:
+    dec = RegistryDecoder()
+    wrong = 0
+    for i in range(4):
+        uid = "0427" if "0427" not in REG else "0428"
+        crop, reg = _crop(uid, 20 + i, motion_blur_px=20.0, motion_angle_deg=45.0)
+        ctx = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG))
+        res = dec.decode(crop.image, reg, ctx)
+        wrong += res is not None
+    assert wrong == 0
+
+
+def test_partial_frame_and_unknown_row_time() -> None:
+    dec = RegistryDecoder()
+    uid = REG[11]
+    # 200 px lamp, 6 rows per narrow: the frame (330 rows) does not fit in the lamp.
+    crop = render_crop(uid, size=260, diameter_px=200, narrow_rows=6.0, rng=3)
+    reg = detect_regions(crop.image)[0]
+    ctx = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG))
+    res = dec.decode(crop.image, reg, ctx)
+    assert res is not None and res.uid == uid
+    # Row time unknown: the frame period comes from the profile's autocorrelation.
+    crop2, reg2 = _crop(uid, 5, motion_blur_px=15.0, motion_angle_deg=45.0)
+    period = estimate_frame_period(stripe_profile(crop2.image, reg2).values)
+    assert period is not None and abs(period - 55 * 4.0) < 2.0
+    res2 = dec.decode(crop2.image, reg2, DecodeContext(uids=frozenset(REG)))
+    assert res2 is not None and res2.uid == uid and res2.unit_us is None
+
+
+def test_no_candidates_no_result() -> None:
+    crop, reg = _crop(REG[0], 1)
+    assert RegistryDecoder().decode(crop.image, reg, DecodeContext(row_time_us=25.0)) is None
