@@ -30,6 +30,7 @@ from app.schemas.agent import PoseOut
 from app.schemas.observation import ObservationIn, ObservationOut, Validation
 from app.services.errors import Invalid, NotFound
 from app.services.eventsio import parse_event_upload
+from app.services.tracking import track_json
 from app.state import AgentInfo, AppState, LampInfo, pose_message
 
 
@@ -107,7 +108,7 @@ def _finite_or(value: float, default: float) -> float:
 
 @dataclass(frozen=True)
 class Fix:
-    """One accepted position fix of an agent, from any source (lamps, frames, events)."""
+    """One position fix of an agent, from any source (lamps, frames, events)."""
 
     ts: datetime
     pose: PoseOut
@@ -116,6 +117,7 @@ class Fix:
     lamps_used: int
     residual_px: float
     floor: str | None
+    cov: np.ndarray | None = None  # (3, 3) position covariance, m^2
 
 
 async def resolve_agent(state: AppState, agent_id: int) -> AgentInfo:
@@ -136,37 +138,131 @@ def reject(state: AppState, reason: str | None, message: str, **extra: Any) -> I
     return Invalid(message, reason=reason, **extra)
 
 
-async def publish_fix(state: AppState, agent: AgentInfo, fix: Fix) -> int | None:
-    """Stream the fix to every replica's clients and queue it for the pose history."""
-    ts = fix.ts.timestamp()
+def _fix_cov(fix: Fix) -> np.ndarray:
+    if fix.cov is not None and np.all(np.isfinite(fix.cov)):
+        return np.asarray(fix.cov, dtype=np.float64)
+    sigma = max(fix.accuracy_m, 0.01) / math.sqrt(2.0)
+    return np.diag([sigma**2, sigma**2, (2 * sigma) ** 2])
+
+
+def track_update(
+    state: AppState,
+    agent: AgentInfo,
+    ts: datetime,
+    fix: Fix | None,
+    odometry: dict[str, Any] | None,
+    heading_deg: float | None,
+) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """Feed the agent's track; (fused track JSON, fix verdict) — None before the first fix."""
+    tracker_fix = None
+    if fix is not None:
+        p = fix.pose
+        tracker_fix = (
+            np.array([p.x, p.y, p.z]),
+            _fix_cov(fix),
+            p.yaw_deg,
+            (p.pitch_deg, p.roll_deg),
+        )
+    result = state.tracks.observe(
+        agent.id,
+        agent.kind,
+        ts.timestamp(),
+        fix=tracker_fix,
+        odometry=odometry,
+        heading_deg=heading_deg,
+    )
+    verdict = (
+        None
+        if result is None
+        else {
+            "accepted": result.accepted,
+            "reason": result.reason,
+            "mahalanobis": _finite_or(result.mahalanobis, -1.0),
+        }
+    )
+    fused = state.tracks.state(agent.id)
+    if fused is None:
+        return None, verdict
+    status = state.tracks.status_of(agent.id)
+    return track_json(fused, status), verdict
+
+
+async def publish_fix(
+    state: AppState,
+    agent: AgentInfo,
+    fix: Fix | None,
+    ts: datetime,
+    *,
+    floor: str | None,
+    odometry: dict[str, Any] | None = None,
+    heading_deg: float | None = None,
+) -> tuple[int | None, dict[str, Any] | None]:
+    """Fuse the fix (and odometry) into the agent's track, stream the fused state to every
+    replica's clients and queue it for the pose history. Returns (seq, track)."""
+    track, verdict = track_update(state, agent, ts, fix, odometry, heading_deg)
+    if track is None:
+        if fix is None:
+            raise reject(state, "no_track", "no fix and no track to coast on yet")
+        track = {
+            "x": fix.pose.x,
+            "y": fix.pose.y,
+            "z": fix.pose.z,
+            "yaw_deg": fix.pose.yaw_deg,
+            "accuracy_m": fix.accuracy_m,
+            "status": "ok",
+        }
+    pose = fix.pose if fix is not None else None
+    fused_pose = {
+        "x": track["x"],
+        "y": track["y"],
+        "z": track["z"] if agent.kind != "robot" or pose is None else pose.z,
+        "yaw_deg": track["yaw_deg"],
+        "pitch_deg": pose.pitch_deg if pose else 0.0,
+        "roll_deg": pose.roll_deg if pose else 0.0,
+    }
+    method = fix.method if fix is not None else "odometry"
     message = pose_message(
         agent.id,
         agent.name,
         agent.kind,
-        fix.floor,
-        fix.pose.model_dump(),
-        fix.accuracy_m,
-        fix.method,
-        ts,
+        floor,
+        fused_pose,
+        track["accuracy_m"],
+        method,
+        ts.timestamp(),
     )
-    seq = await state.bus.publish("pose", message, ts=ts)
+    message |= {k: track[k] for k in ("ellipse", "velocity", "speed_mps", "status") if k in track}
+    if fix is not None:
+        message["fix"] = {
+            "x": fix.pose.x,
+            "y": fix.pose.y,
+            "z": fix.pose.z,
+            "accuracy_m": fix.accuracy_m,
+            **(verdict or {}),
+        }
+    seq = await state.bus.publish("pose", message, ts=ts.timestamp())
     if seq is None:
         BUS_PUBLISH_FAILURES.inc()
     state.history.add(
         {
             "agent_id": agent.id,
-            "ts": fix.ts,
-            "floor": fix.floor,
-            **fix.pose.model_dump(),
-            "accuracy_m": fix.accuracy_m,
-            "method": fix.method,
-            "lamps_used": fix.lamps_used,
-            "residual_px": fix.residual_px,
+            "ts": ts,
+            "floor": floor,
+            **fused_pose,
+            "accuracy_m": track["accuracy_m"],
+            "method": method,
+            "lamps_used": fix.lamps_used if fix else 0,
+            "residual_px": fix.residual_px if fix else 0.0,
+            "fix_x": pose.x if pose else None,
+            "fix_y": pose.y if pose else None,
+            "fix_z": pose.z if pose else None,
+            "fix_accepted": verdict["accepted"] if verdict else None,
+            "status": track["status"],
         }
     )
     state.stats["accepted"] += 1
     OBSERVATIONS.labels("accepted", "").inc()
-    return seq
+    return seq, track | {"fix": verdict}
 
 
 def fix_from_solution(solution: PoseSolution, ts: datetime, floor: str | None) -> Fix:
@@ -178,6 +274,7 @@ def fix_from_solution(solution: PoseSolution, ts: datetime, floor: str | None) -
         lamps_used=solution.lamps_used,
         residual_px=_finite_or(solution.residual_px, 0.0),
         floor=floor,
+        cov=solution.covariance,
     )
 
 
@@ -187,7 +284,34 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
     t0 = time.perf_counter()
     solution, used, unknown = _solve(state, agent, obs)
     SOLVE_SECONDS.labels(solution.method or "none").observe(time.perf_counter() - t0)
+    odometry = obs.odometry.model_dump(exclude_none=True) if obs.odometry else None
+    floor = used[0].floor if used else agent.floor
     if not solution.ok:
+        # Without a fix, odometry still moves an existing track (it coasts, uncertainty grows).
+        if odometry and state.tracks.state(agent.id) is not None:
+            seq, track = await publish_fix(
+                state,
+                agent,
+                None,
+                obs.ts,
+                floor=floor,
+                odometry=odometry,
+                heading_deg=obs.heading_deg,
+            )
+            return ObservationOut(
+                pose=None,
+                accuracy_m=None,
+                method="odometry",
+                lamps_used=0,
+                residual_px=None,
+                unknown_uids=unknown,
+                seq=seq,
+                track=track,
+                fix_error={
+                    "reason": solution.reason.value if solution.reason else None,
+                    "message": solution.message,
+                },
+            )
         raise reject(
             state,
             solution.reason.value if solution.reason else None,
@@ -195,8 +319,10 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
             unknown_uids=unknown,
             lamps_matched=len(used),
         )
-    fix = fix_from_solution(solution, obs.ts, used[0].floor if used else agent.floor)
-    seq = await publish_fix(state, agent, fix)
+    fix = fix_from_solution(solution, obs.ts, floor)
+    seq, track = await publish_fix(
+        state, agent, fix, obs.ts, floor=floor, odometry=odometry, heading_deg=obs.heading_deg
+    )
     return ObservationOut(
         pose=fix.pose,
         accuracy_m=fix.accuracy_m,
@@ -205,6 +331,7 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
         residual_px=fix.residual_px,
         unknown_uids=unknown,
         seq=seq,
+        track=track,
         validation=_validation(solution, obs),
     )
 
@@ -379,12 +506,15 @@ async def process_events(
             leds=found["leds"],
             events=found["events"],
         )
-    seq = await publish_fix(state, agent, fix)
+    seq, track = await publish_fix(
+        state, agent, fix, meta.ts, floor=fix.floor, heading_deg=meta.heading_deg
+    )
     return found | {
         "pose": fix.pose.model_dump(),
         "accuracy_m": fix.accuracy_m,
         "method": fix.method,
         "lamps_used": fix.lamps_used,
         "seq": seq,
+        "track": track,
         "candidates": candidates,
     }

@@ -17,7 +17,17 @@ from fastapi.staticfiles import StaticFiles
 from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
-from app.api.routes import agents, audit, events, ingest, lamps, misc, stream, surveys
+from app.api.routes import (
+    agents,
+    audit,
+    coop,
+    events,
+    ingest,
+    lamps,
+    misc,
+    stream,
+    surveys,
+)
 from app.core.config import Settings, get_settings
 from app.core.logging import RequestIdMiddleware
 from app.core.metrics import bind_live_source
@@ -49,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         state.load_latest_poses()
         await state.bus.start()
         state.history.start()
+        state.coordinator.start()
         app.state.vlp = state
         bind_live_source(
             lambda: (state.hub.client_count, state.hub.queue_depths(), state.hub.dropped_clients)
@@ -56,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            await state.coordinator.stop()
             await state.history.stop()
             await state.bus.stop()
             state.engine.dispose()
@@ -75,7 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
 
-    for module in (misc, lamps, agents, audit, stream, ingest, events, surveys):
+    for module in (misc, lamps, agents, audit, stream, ingest, events, surveys, coop):
         app.include_router(module.router)
     Instrumentator(excluded_handlers=["/metrics", "/healthz"]).instrument(app).expose(
         app, include_in_schema=False

@@ -20,7 +20,9 @@ from app.live.bus import Bus, LocalBus, RedisBus
 from app.live.hub import StreamHub
 from app.positioning.camera import CameraModel
 from app.services.auth import TokenVerifier
+from app.services.coordination import Coordinator
 from app.services.history import HistoryWriter
+from app.services.tracking import TrackBook
 
 log = logging.getLogger(__name__)
 
@@ -133,9 +135,18 @@ class AppState:
     # CPU-heavy work (image and event decoding) runs in worker threads, at most this many at once.
     cpu_limiter: CapacityLimiter = field(default_factory=lambda: CapacityLimiter(2))
     event_trackers: dict[int, Any] = field(default_factory=dict)
+    tracks: TrackBook = field(default_factory=TrackBook)
+    coordinator: Coordinator = field(init=False)
+    task_status: dict[int, dict[str, Any]] = field(default_factory=dict)
     event_locks: dict[int, asyncio.Lock] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.coordinator = Coordinator(self)
+        self.tracks = TrackBook(
+            self.settings.degraded_after_s,
+            self.settings.lost_after_s,
+            self.settings.offline_after_s,
+        )
         if self.settings.redis_url:
             self.bus = RedisBus(
                 self.settings.redis_url, self.apply_message, prefix=self.settings.redis_prefix
@@ -162,12 +173,23 @@ class AppState:
             agent_id = message["data"]["agent_id"]
             self.latest.pop(agent_id, None)
             self.event_trackers.pop(agent_id, None)
+            self.tracks.drop(agent_id)
             self.registry.invalidate_agent(agent_id)
             self.verifier.invalidate()
         elif kind == "agent_changed":
             self.registry.invalidate_agent(message["data"]["agent_id"])
         elif kind == "lamps_changed":
             self.registry.invalidate_lamps()
+        elif kind == "status":
+            pose = self.latest.get(message["data"]["agent_id"])
+            if pose is not None:
+                pose["status"] = message["data"]["status"]
+        elif kind == "task":
+            self.task_status[message["data"]["task_id"]] = message["data"]
+        elif kind == "zones_changed":
+            self.coordinator.zones_changed()
+        elif kind == "tasks_changed":
+            self.coordinator.tasks_changed()
         self.hub.deliver(message)
 
     @classmethod
@@ -181,7 +203,9 @@ class AppState:
             verifier=TokenVerifier(settings.admin_token, settings.token_cache_s),
             hub=StreamHub(settings.ws_queue_size),
             registry=RegistryCache(factory),
-            history=HistoryWriter(factory, settings.history_flush_s),
+            history=HistoryWriter(
+                factory, settings.history_flush_s, retention_days=settings.history_retention_days
+            ),
         )
 
     def load_latest_poses(self) -> None:

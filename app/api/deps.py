@@ -117,3 +117,20 @@ async def websocket_viewer(websocket: WebSocket) -> Principal | None | bool:
     if principal is None or principal.role not in ("admin", "viewer"):
         return False
     return principal
+
+
+async def require_reader_or_own_agent(
+    agent_id: int, state: StateDep, principal: OptionalPrincipalDep
+) -> Principal | None:
+    """Viewers and admins (or anyone on a public dashboard) read any agent; an agent token
+    reads only its own agent."""
+    if principal is None:
+        if state.settings.public_dashboard:
+            return None
+        raise _unauthorized("missing bearer token (Authorization: Bearer <token>)")
+    if principal.role == "agent" and principal.agent_id != agent_id:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this token belongs to another agent")
+    return principal
+
+
+AgentReaderDep = Annotated[Principal | None, Depends(require_reader_or_own_agent)]

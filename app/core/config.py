@@ -43,9 +43,25 @@ class Settings(BaseSettings):
     # Default camera height (m) per agent kind for single-lamp fixes when the agent has none.
     phone_height_m: float = 1.3
     token_cache_s: float = Field(default=5.0, ge=0)
+    # Track statuses by seconds since the last accepted fix; offline: nothing heard at all.
+    degraded_after_s: float = Field(default=1.0, gt=0)
+    lost_after_s: float = Field(default=5.0, gt=0)
+    offline_after_s: float = Field(default=30.0, gt=0)
+    # Robot-person safety distance (m) and the larger distance at which an alert clears.
+    safety_distance_m: float = Field(default=1.5, gt=0)
+    clear_distance_m: float = Field(default=2.0, gt=0)
+    coop_period_s: float = Field(default=0.2, gt=0, le=10)
+    # Pose history older than this is deleted (0: keep forever).
+    history_retention_days: float = Field(default=30.0, ge=0)
     # Event-camera uploads: bytes per request and events per batch.
     events_max_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     events_max_count: int = Field(default=5_000_000, ge=1000)
+
+    @model_validator(mode="after")
+    def _clear_beyond_safety(self) -> Settings:
+        if self.clear_distance_m <= self.safety_distance_m:
+            raise ValueError("VLP_CLEAR_DISTANCE_M must exceed VLP_SAFETY_DISTANCE_M")
+        return self
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

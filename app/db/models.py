@@ -11,6 +11,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    Boolean,
     DateTime,
     Float,
     ForeignKey,
@@ -147,6 +148,12 @@ class PoseRecord(Base):
     method: Mapped[str] = mapped_column(String(32))
     lamps_used: Mapped[int] = mapped_column(Integer)
     residual_px: Mapped[float] = mapped_column(Float)
+    # x, y, z, yaw are the fused track; these are the raw fix and whether the filter took it.
+    fix_x: Mapped[float | None] = mapped_column(Float, nullable=True)
+    fix_y: Mapped[float | None] = mapped_column(Float, nullable=True)
+    fix_z: Mapped[float | None] = mapped_column(Float, nullable=True)
+    fix_accepted: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    status: Mapped[str | None] = mapped_column(String(16), nullable=True)
 
 
 class AuditEntry(Base):
@@ -195,3 +202,44 @@ class SurveySampleRow(Base):
     ts: Mapped[float] = mapped_column(Float)
     pose: Mapped[dict[str, Any]] = mapped_column(JSON)
     detections: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+
+
+class Zone(Base):
+    """A floor polygon with its own robot-person safety distance."""
+
+    __tablename__ = "zones"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    floor: Mapped[str] = mapped_column(String(64))
+    polygon: Mapped[list[list[float]]] = mapped_column(JSON)
+    safety_distance_m: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class Task(Base):
+    """A rendezvous: a robot sent to a person's live position."""
+
+    __tablename__ = "tasks"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("agents.id", ondelete="CASCADE"), index=True)
+    target_id: Mapped[int] = mapped_column(ForeignKey("agents.id", ondelete="CASCADE"))
+    status: Mapped[str] = mapped_column(String(16), default="active")
+    arrive_tolerance_m: Mapped[float] = mapped_column(Float, default=0.5)
+    created_by: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    last: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class EventRecord(Base):
+    """A cooperative event (proximity raised/cleared, task progress) as it was streamed."""
+
+    __tablename__ = "events"
+    __table_args__ = (Index("ix_events_ts", "ts"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    ts: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    kind: Mapped[str] = mapped_column(String(32))
+    data: Mapped[dict[str, Any]] = mapped_column(JSON)

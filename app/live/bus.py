@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import uuid
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -29,6 +30,8 @@ class Bus(Protocol):
     async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int | None: ...
 
     async def ping(self) -> bool: ...
+
+    async def try_lead(self, name: str, ttl_s: float) -> bool: ...
 
 
 def _message(msg_type: str, seq: int, data: Any, fields: dict[str, Any]) -> dict[str, Any]:
@@ -59,6 +62,9 @@ class LocalBus:
     async def ping(self) -> bool:
         return True
 
+    async def try_lead(self, name: str, ttl_s: float) -> bool:
+        return True
+
 
 # KEYS[1] counter, KEYS[2] stream; ARGV[1] body (JSON without seq), ARGV[2] approximate maxlen.
 _PUBLISH_LUA = """
@@ -85,6 +91,7 @@ class RedisBus:
         self._last_id = "$"
         self.connected = False
         self.reconnects = 0
+        self._replica_id = uuid.uuid4().hex
 
     async def start(self) -> None:
         with contextlib.suppress(Exception):
@@ -121,6 +128,21 @@ class RedisBus:
             return bool(await self._redis.ping())
         except Exception:
             return False
+
+    async def try_lead(self, name: str, ttl_s: float) -> bool:
+        """Hold a lease so that one replica runs cluster-wide jobs (SET NX PX, renewed by the
+        holder); False when another replica holds it or Redis is unreachable."""
+        key = f"{self._counter.rsplit(':', 2)[0]}:lead:{name}"
+        ttl_ms = int(ttl_s * 1000)
+        try:
+            if await self._redis.set(key, self._replica_id, nx=True, px=ttl_ms):
+                return True
+            if await self._redis.get(key) == self._replica_id.encode():
+                await self._redis.pexpire(key, ttl_ms)
+                return True
+        except Exception:
+            return False
+        return False
 
     async def _read_forever(self) -> None:
         backoff = 0.1

@@ -93,7 +93,8 @@ class Pose:
         pitch_deg: float = 0.0,
         roll_deg: float = 0.0,
     ) -> Pose:
-        return cls(np.array([x, y, z], dtype=np.float64), rotation_from_ypr(yaw_deg, pitch_deg, roll_deg))
+        rotation = rotation_from_ypr(yaw_deg, pitch_deg, roll_deg)
+        return cls(np.array([x, y, z], dtype=np.float64), rotation)
 
     def ypr(self) -> tuple[float, float, float]:
         return ypr_from_rotation(self.r_wc)

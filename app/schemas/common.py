@@ -39,6 +39,10 @@ def parse_timestamp(value: Any) -> datetime:
         return datetime.fromtimestamp(float(value), UTC)
     if isinstance(value, str):
         try:
+            return parse_timestamp(float(value))  # unix seconds sent as text (query strings)
+        except ValueError:
+            pass
+        try:
             dt = datetime.fromisoformat(value.replace("Z", "+00:00"))
         except ValueError as exc:
             raise ValueError("timestamp must be unix seconds or ISO 8601") from exc

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import BaseModel, Field
 
 from app.schemas.agent import PoseOut
@@ -54,11 +56,21 @@ class Validation(BaseModel):
 
 
 class ObservationOut(BaseModel):
-    pose: PoseOut
-    accuracy_m: float
+    pose: PoseOut | None = Field(
+        description="The solved camera pose of this observation (null "
+        "when it had no fix and only odometry moved the track)"
+    )
+    accuracy_m: float | None
     method: str
     lamps_used: int
-    residual_px: float
+    residual_px: float | None
     unknown_uids: list[str]
     seq: int | None = Field(description="Live stream seq of the pose; null if fan-out failed")
     validation: Validation | None = None
+    track: dict[str, Any] | None = Field(
+        default=None,
+        description="The fused track after this "
+        "observation: position, velocity, ellipse, status, and "
+        "whether the filter accepted the fix",
+    )
+    fix_error: dict[str, Any] | None = None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from typing import Any
 
 from anyio import to_thread
@@ -12,6 +13,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.models import Agent, PoseRecord
+from app.services.history_query import purge_history
 
 log = logging.getLogger(__name__)
 
@@ -22,7 +24,10 @@ class HistoryWriter:
         session_factory: sessionmaker[Session],
         flush_s: float = 0.5,
         max_pending: int = 100_000,
+        retention_days: float = 0.0,
     ) -> None:
+        self._retention_days = retention_days
+        self._last_purge = 0.0
         self._factory = session_factory
         self._flush_s = flush_s
         self._max_pending = max_pending
@@ -54,8 +59,25 @@ class HistoryWriter:
             await asyncio.sleep(self._flush_s)
             try:
                 await self.flush()
+                await self._purge_if_due()
             except Exception:  # keep the writer alive; the batch is retried next time
                 log.exception("pose history flush failed")
+
+    async def _purge_if_due(self, every_s: float = 3600.0) -> None:
+        now = time.monotonic()
+        if self._retention_days <= 0 or now - self._last_purge < every_s:
+            return
+        self._last_purge = now
+
+        def purge() -> int:
+            with self._factory() as session:
+                return purge_history(session, self._retention_days)
+
+        removed = await to_thread.run_sync(purge)
+        if removed:
+            log.info(
+                "pose history: removed %d poses older than %g days", removed, self._retention_days
+            )
 
     async def flush(self) -> None:
         if not self._pending:

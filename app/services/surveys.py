@@ -27,8 +27,14 @@ from app.services.errors import Conflict, Invalid, NotFound
 from app.services.lamps import MIN_LAMP_SPACING_M, audit, ensure_floor, lamp_record
 from app.state import camera_from_spec
 
-CONFIG_FIELDS = ("lamp_height_m", "center_radius_px", "refine_radius_px", "min_observations",
-                 "min_spacing_m", "min_frequency_spacing_hz")
+CONFIG_FIELDS = (
+    "lamp_height_m",
+    "center_radius_px",
+    "refine_radius_px",
+    "min_observations",
+    "min_spacing_m",
+    "min_frequency_spacing_hz",
+)
 FREQUENCY_MATCH = 0.05  # an FDMA lamp matches a registry lamp within 5 % of its frequency
 
 
@@ -63,9 +69,15 @@ def add_samples(session: Session, survey: Survey, samples: list[SurveySampleIn])
             _to_sample(sample.model_dump())
         except ValueError as exc:
             raise Invalid(f"samples[{i}]: {exc}", index=i) from exc
-    session.add_all(SurveySampleRow(
-        survey_id=survey.id, ts=s.ts, pose=s.pose.model_dump(),
-        detections=[d.model_dump() for d in s.detections]) for s in samples)
+    session.add_all(
+        SurveySampleRow(
+            survey_id=survey.id,
+            ts=s.ts,
+            pose=s.pose.model_dump(),
+            detections=[d.model_dump() for d in s.detections],
+        )
+        for s in samples
+    )
     if survey.status == "solved":
         survey.status, survey.result = "open", None
     session.commit()
@@ -73,28 +85,40 @@ def add_samples(session: Session, survey: Survey, samples: list[SurveySampleIn])
 
 
 def sample_count(session: Session, survey_id: int) -> int:
-    return session.scalar(select(func.count(SurveySampleRow.id))
-                          .where(SurveySampleRow.survey_id == survey_id)) or 0
+    return (
+        session.scalar(
+            select(func.count(SurveySampleRow.id)).where(SurveySampleRow.survey_id == survey_id)
+        )
+        or 0
+    )
 
 
 def _to_sample(row: dict[str, Any]) -> SurveySample:
     pose = row["pose"]
     cov = np.array(pose["cov"], dtype=np.float64) if pose.get("cov") is not None else None
     return SurveySample(
-        ts=float(row["ts"]), pose=(pose["x"], pose["y"], pose["z"], pose["yaw_deg"]),
-        pose_cov=cov, pitch_deg=pose.get("pitch_deg", 0.0), roll_deg=pose.get("roll_deg", 0.0),
-        detections=[Detection(d.get("uid"), d.get("frequency_hz"), d["u"], d["v"])
-                    for d in row["detections"]])
+        ts=float(row["ts"]),
+        pose=(pose["x"], pose["y"], pose["z"], pose["yaw_deg"]),
+        pose_cov=cov,
+        pitch_deg=pose.get("pitch_deg", 0.0),
+        roll_deg=pose.get("roll_deg", 0.0),
+        detections=[
+            Detection(d.get("uid"), d.get("frequency_hz"), d["u"], d["v"])
+            for d in row["detections"]
+        ],
+    )
 
 
 def solve_survey(session: Session, survey: Survey) -> Survey:
     """Run the pipeline over every stored sample and keep the proposed map."""
     if survey.status == "applied":
         raise Conflict(f"survey {survey.id} was already applied")
-    rows = session.scalars(select(SurveySampleRow).where(SurveySampleRow.survey_id == survey.id)
-                           .order_by(SurveySampleRow.ts, SurveySampleRow.id))
-    samples = [_to_sample({"ts": r.ts, "pose": r.pose, "detections": r.detections})
-               for r in rows]
+    rows = session.scalars(
+        select(SurveySampleRow)
+        .where(SurveySampleRow.survey_id == survey.id)
+        .order_by(SurveySampleRow.ts, SurveySampleRow.id)
+    )
+    samples = [_to_sample({"ts": r.ts, "pose": r.pose, "detections": r.detections}) for r in rows]
     if not samples:
         raise Invalid("the survey has no samples yet")
     cfg = survey.config
@@ -114,14 +138,24 @@ def _key(uid: str | None, frequency_hz: float | None) -> str:
 
 
 def _result_json(result: SurveyResult) -> dict[str, Any]:
-    stats = {k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None)
-             for k, v in result.stats.__dict__.items()}
+    stats = {
+        k: (v if not (isinstance(v, float) and not math.isfinite(v)) else None)
+        for k, v in result.stats.__dict__.items()
+    }
     return {
-        "lamps": [{
-            "key": _key(lp.uid, lp.frequency_hz), "uid": lp.uid, "frequency_hz": lp.frequency_hz,
-            "x": float(lp.position[0]), "y": float(lp.position[1]), "z": float(lp.position[2]),
-            "observations": lp.observations, "spread_m": float(lp.spread_m),
-        } for lp in result.lamps],
+        "lamps": [
+            {
+                "key": _key(lp.uid, lp.frequency_hz),
+                "uid": lp.uid,
+                "frequency_hz": lp.frequency_hz,
+                "x": float(lp.position[0]),
+                "y": float(lp.position[1]),
+                "z": float(lp.position[2]),
+                "observations": lp.observations,
+                "spread_m": float(lp.spread_m),
+            }
+            for lp in result.lamps
+        ],
         "dropped": [{"identity": d.identity, "reason": d.reason} for d in result.dropped],
         "stats": stats,
         "warnings": list(result.warnings),
@@ -133,8 +167,9 @@ def _registry_match(session: Session, lamp: dict[str, Any], floor: str) -> Lamp 
         return session.scalar(select(Lamp).where(Lamp.uid == lamp["uid"]))
     freq = float(lamp["frequency_hz"])
     best = None
-    for cand in session.scalars(select(Lamp).where(Lamp.frequency_hz.is_not(None),
-                                                   Lamp.floor == floor)):
+    for cand in session.scalars(
+        select(Lamp).where(Lamp.frequency_hz.is_not(None), Lamp.floor == floor)
+    ):
         err = abs(float(cand.frequency_hz or 0.0) - freq) / freq
         if err <= FREQUENCY_MATCH and (best is None or err < best[0]):
             best = (err, cand)
@@ -143,20 +178,31 @@ def _registry_match(session: Session, lamp: dict[str, Any], floor: str) -> Lamp 
 
 def survey_read(session: Session, survey: Survey) -> SurveyRead:
     out = SurveyRead(
-        id=survey.id, agent_id=survey.agent_id, status=survey.status,  # type: ignore[arg-type]
-        floor=survey.floor, config={k: v for k, v in survey.config.items() if k != "camera"},
-        samples=sample_count(session, survey.id), created_at=survey.created_at,
-        created_by=survey.created_by, solved_at=survey.solved_at, applied_at=survey.applied_at,
-        applied_by=survey.applied_by)
+        id=survey.id,
+        agent_id=survey.agent_id,
+        status=survey.status,  # type: ignore[arg-type]
+        floor=survey.floor,
+        config={k: v for k, v in survey.config.items() if k != "camera"},
+        samples=sample_count(session, survey.id),
+        created_at=survey.created_at,
+        created_by=survey.created_by,
+        solved_at=survey.solved_at,
+        applied_at=survey.applied_at,
+        applied_by=survey.applied_by,
+    )
     if survey.result is None:
         return out
     lamps = []
     for lamp in survey.result["lamps"]:
         match = _registry_match(session, lamp, survey.floor)
-        delta = None if match is None else math.dist(
-            (lamp["x"], lamp["y"], lamp["z"]), (match.x, match.y, match.z))
-        lamps.append(ProposedLamp(**lamp, registry_uid=match.uid if match else None,
-                                  registry_delta_m=delta))
+        delta = (
+            None
+            if match is None
+            else math.dist((lamp["x"], lamp["y"], lamp["z"]), (match.x, match.y, match.z))
+        )
+        lamps.append(
+            ProposedLamp(**lamp, registry_uid=match.uid if match else None, registry_delta_m=delta)
+        )
     out.lamps = lamps
     out.dropped = survey.result["dropped"]
     out.stats = survey.result["stats"]
@@ -165,8 +211,7 @@ def survey_read(session: Session, survey: Survey) -> SurveyRead:
     return out
 
 
-def apply_survey(session: Session, survey: Survey, body: SurveyApply, actor: str
-                 ) -> dict[str, Any]:
+def apply_survey(session: Session, survey: Survey, body: SurveyApply, actor: str) -> dict[str, Any]:
     """Write the accepted lamps into the registry in one transaction, audited."""
     if survey.status != "solved" or survey.result is None:
         raise Conflict(f"survey {survey.id} is {survey.status}: solve it before applying")
@@ -218,26 +263,37 @@ def _align(session: Session, proposed: dict[str, dict[str, Any]], body: SurveyAp
 
 
 def _alignment_json(sim: Any) -> dict[str, Any]:
-    return {"scale": sim.scale, "yaw_deg": sim.yaw_deg, "translation": sim.translation.tolist(),
-            "rms_m": sim.rms_m, "mode": sim.mode, "residuals_m": sim.residuals_m}
+    return {
+        "scale": sim.scale,
+        "yaw_deg": sim.yaw_deg,
+        "translation": sim.translation.tolist(),
+        "rms_m": sim.rms_m,
+        "mode": sim.mode,
+        "residuals_m": sim.residuals_m,
+    }
 
 
-def _write_lamp(session: Session, survey: Survey, lamp: dict[str, Any], pos: np.ndarray,
-                actor: str) -> dict[str, Any]:
+def _write_lamp(
+    session: Session, survey: Survey, lamp: dict[str, Any], pos: np.ndarray, actor: str
+) -> dict[str, Any]:
     current = _registry_match(session, lamp, survey.floor)
     x, y, z = (float(c) for c in pos)
     if current is None:
         uid = lamp["uid"] or f"F{round(lamp['frequency_hz'])}"
-        data = LampCreate(uid=uid, x=x, y=y, z=z, frequency_hz=lamp["frequency_hz"],
-                          floor=survey.floor)
+        data = LampCreate(
+            uid=uid, x=x, y=y, z=z, frequency_hz=lamp["frequency_hz"], floor=survey.floor
+        )
         session.add(Lamp(**data.model_dump()))
         audit(session, actor, "survey.apply", uid, None, data.model_dump())
         return {"uid": uid, "action": "created"}
     before = lamp_record(current)
     current.x, current.y, current.z, current.floor = x, y, z, survey.floor
     audit(session, actor, "survey.apply", current.uid, before, lamp_record(current))
-    return {"uid": current.uid, "action": "updated",
-            "moved_m": math.dist((before["x"], before["y"], before["z"]), (x, y, z))}
+    return {
+        "uid": current.uid,
+        "action": "updated",
+        "moved_m": math.dist((before["x"], before["y"], before["z"]), (x, y, z)),
+    }
 
 
 def _check_spacing(session: Session, floor: str) -> None:
@@ -248,5 +304,7 @@ def _check_spacing(session: Session, floor: str) -> None:
     d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2) + np.eye(len(pts)) * 1e9
     i, j = np.unravel_index(int(np.argmin(d)), d.shape)
     if d[i, j] < MIN_LAMP_SPACING_M:
-        raise Conflict(f"lamps {lamps[i].uid!r} and {lamps[j].uid!r} would be "
-                       f"{d[i, j] * 100:.1f} cm apart; nothing changed")
+        raise Conflict(
+            f"lamps {lamps[i].uid!r} and {lamps[j].uid!r} would be "
+            f"{d[i, j] * 100:.1f} cm apart; nothing changed"
+        )

@@ -42,7 +42,8 @@ def test_snapshot_then_poses_in_seq_order(client: TestClient) -> None:
             msg = ws.receive_json()
             assert msg["type"] == "pose" and msg["seq"] == r.json()["seq"]
             assert msg["data"]["agent_id"] == agent_id and msg["data"]["method"] == "pnp"
-            assert msg["data"]["x"] == pytest.approx(0.6 + 0.01 * i, abs=0.01)
+            assert msg["data"]["fix"]["x"] == pytest.approx(0.6 + 0.01 * i, abs=0.01)
+            assert msg["data"]["x"] == pytest.approx(0.6 + 0.01 * i, abs=0.05)  # fused
             assert {"name", "kind", "z", "yaw_deg", "accuracy_m", "floor"} <= msg["data"].keys()
             seqs.append(msg["seq"])
         assert seqs == list(range(snap["seq"] + 1, snap["seq"] + 6))

@@ -15,6 +15,7 @@ from app.db.migrate import downgrade, upgrade
 from app.db.models import Base
 
 TABLES = {
+    "zones", "tasks", "events",
     "sites", "floors", "lamps", "agents", "api_tokens", "poses", "audit_log", "surveys",
     "survey_samples",
 }

@@ -68,7 +68,7 @@ def test_observation_posted_to_a_reaches_a_dashboard_on_b(
                 msg = _recv(ws)
             assert msg["seq"] == out["seq"]
             assert msg["data"]["agent_id"] == agent_id
-            assert abs(msg["data"]["x"] - (0.5 + 0.02 * i)) < 0.01
+            assert abs(msg["data"]["fix"]["x"] - (0.5 + 0.02 * i)) < 0.01
     # B learnt the latest pose from the bus: its agent list and a fresh snapshot have it.
     with connect(f"{b.ws}/ws/v1/positions?token={ADMIN}") as ws:
         snap = _recv(ws)

@@ -30,8 +30,12 @@ def _may_use(principal: Principal, agent_id: int | None) -> None:
     raise HTTPException(status.HTTP_403_FORBIDDEN, "only the survey's robot or an admin")
 
 
-@router.post("/surveys", response_model=SurveyRead, status_code=status.HTTP_201_CREATED,
-             summary="Open a survey for a robot agent")
+@router.post(
+    "/surveys",
+    response_model=SurveyRead,
+    status_code=status.HTTP_201_CREATED,
+    summary="Open a survey for a robot agent",
+)
 def create_survey(data: SurveyCreate, session: SessionDep, admin: AdminDep) -> SurveyRead:
     survey = service.create_survey(session, data, admin.actor)
     return service.survey_read(session, survey)
@@ -42,8 +46,11 @@ def list_surveys(session: SessionDep, _: AdminDep) -> list[SurveyRead]:
     return [service.survey_read(session, s) for s in service.list_surveys(session)]
 
 
-@router.get("/surveys/{survey_id}", response_model=SurveyRead,
-            summary="A survey and its proposed map, compared with the registry")
+@router.get(
+    "/surveys/{survey_id}",
+    response_model=SurveyRead,
+    summary="A survey and its proposed map, compared with the registry",
+)
 def get_survey(survey_id: int, session: SessionDep, principal: PrincipalDep) -> SurveyRead:
     survey = service.get_survey(session, survey_id)
     _may_use(principal, survey.agent_id)
@@ -51,8 +58,12 @@ def get_survey(survey_id: int, session: SessionDep, principal: PrincipalDep) -> 
 
 
 @router.post("/surveys/{survey_id}/samples", summary="Post one sample or {samples: [...]}")
-def post_samples(survey_id: int, body: SurveySampleIn | SurveySamplesIn, session: SessionDep,
-                 principal: PrincipalDep) -> dict[str, int]:
+def post_samples(
+    survey_id: int,
+    body: SurveySampleIn | SurveySamplesIn,
+    session: SessionDep,
+    principal: PrincipalDep,
+) -> dict[str, int]:
     survey = service.get_survey(session, survey_id)
     _may_use(principal, survey.agent_id)
     samples = body.samples if isinstance(body, SurveySamplesIn) else [body]
@@ -60,8 +71,11 @@ def post_samples(survey_id: int, body: SurveySampleIn | SurveySamplesIn, session
     return {"accepted": len(samples), "samples": total}
 
 
-@router.post("/surveys/{survey_id}/solve", response_model=SurveyRead,
-             summary="Run the calibration pipeline over the samples")
+@router.post(
+    "/surveys/{survey_id}/solve",
+    response_model=SurveyRead,
+    summary="Run the calibration pipeline over the samples",
+)
 async def solve_survey(survey_id: int, state: StateDep, _: AdminDep) -> SurveyRead:
     def run() -> SurveyRead:
         with state.session_factory() as session:
@@ -71,10 +85,13 @@ async def solve_survey(survey_id: int, state: StateDep, _: AdminDep) -> SurveyRe
     return await to_thread.run_sync(run, limiter=state.cpu_limiter)
 
 
-@router.post("/surveys/{survey_id}/apply",
-             summary="Write the proposed lamps into the registry (one transaction, audited)")
-def apply_survey(survey_id: int, body: SurveyApply, session: SessionDep, state: StateDep,
-                 admin: AdminDep) -> dict[str, Any]:
+@router.post(
+    "/surveys/{survey_id}/apply",
+    summary="Write the proposed lamps into the registry (one transaction, audited)",
+)
+def apply_survey(
+    survey_id: int, body: SurveyApply, session: SessionDep, state: StateDep, admin: AdminDep
+) -> dict[str, Any]:
     survey = service.get_survey(session, survey_id)
     result = service.apply_survey(session, survey, body, admin.actor)
     _lamps_changed(state)
