@@ -13,10 +13,12 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
+import anyio
 import numpy as np
 from anyio import to_thread
 
 from app.core.metrics import BUS_PUBLISH_FAILURES, DECODE_SECONDS, OBSERVATIONS, SOLVE_SECONDS
+from app.positioning.decode import decode_image
 from app.positioning.events import (
     choose_position,
     detect_leds,
@@ -30,6 +32,7 @@ from app.schemas.agent import PoseOut
 from app.schemas.observation import ObservationIn, ObservationOut, Validation
 from app.services.errors import Invalid, NotFound
 from app.services.eventsio import parse_event_upload
+from app.services.images import decode_checked
 from app.services.tracking import track_json
 from app.state import AgentInfo, AppState, LampInfo, pose_message
 
@@ -518,3 +521,99 @@ async def process_events(
         "track": track,
         "candidates": candidates,
     }
+
+
+# --- frames (stripe images) ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameMeta:
+    ts: datetime
+    crop_offsets: list[tuple[float, float]]
+    gravity_cam: list[float] | None
+    heading_deg: float | None
+
+
+def _decode_frames(
+    state: AppState, agent: AgentInfo, images: list[bytes], meta: FrameMeta
+) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    s = state.settings
+    registry = state.registry.registry_lamps()
+    found: list[dict[str, Any]] = []
+    for index, data in enumerate(images):
+        image = decode_checked(data, max_bytes=s.frames_max_bytes, max_pixels=s.frame_max_pixels)
+        dx, dy = meta.crop_offsets[index]
+        result = decode_image(
+            image,
+            row_time_us=agent.camera.row_time_us,
+            registry=registry,
+            exposure_us=agent.camera.exposure_us,
+        )
+        for lamp in result.lamps:
+            uid = lamp.uid
+            if uid is None and lamp.frequency_hz is not None:
+                match = state.registry.lamp_by_frequency(lamp.frequency_hz)
+                uid = match.uid if match else None
+            x, y, w, h = lamp.bbox
+            found.append(
+                {
+                    "image": index,
+                    "uid": uid,
+                    "frequency_hz": lamp.frequency_hz,
+                    "center": [lamp.center[0] + dx, lamp.center[1] + dy],
+                    "bbox": [x + int(dx), y + int(dy), w, h],
+                    "confidence": lamp.confidence,
+                    "method": lamp.method,
+                    "reversed": lamp.reversed,
+                    "cut_by_border": lamp.cut_by_border,
+                }
+            )
+    return {"lamps": found, "decode_ms": (time.perf_counter() - t0) * 1e3}
+
+
+async def process_frames(
+    state: AppState, agent_id: int, images: list[bytes], meta: FrameMeta
+) -> dict[str, Any]:
+    agent = await resolve_agent(state, agent_id)
+    try:
+        with anyio.fail_after(state.settings.frame_decode_timeout_s * len(images)):
+            decoded = await to_thread.run_sync(
+                _decode_frames,
+                state,
+                agent,
+                images,
+                meta,
+                limiter=state.cpu_limiter,
+                abandon_on_cancel=True,
+            )
+    except TimeoutError as exc:
+        raise reject(
+            state,
+            "decode_timeout",
+            f"decoding took longer than {state.settings.frame_decode_timeout_s:g} s per image",
+        ) from exc
+    DECODE_SECONDS.observe(decoded["decode_ms"] / 1e3)
+    # The best-centred sighting of each lamp (a lamp may appear in two crops).
+    best: dict[str, dict[str, Any]] = {}
+    for lamp in decoded["lamps"]:
+        uid = lamp["uid"]
+        if uid is not None and (
+            uid not in best or (best[uid]["cut_by_border"] and not lamp["cut_by_border"])
+        ):
+            best[uid] = lamp
+    obs = ObservationIn(
+        ts=meta.ts,
+        gravity_cam=meta.gravity_cam,
+        heading_deg=meta.heading_deg,
+        lamps=[
+            {"uid": uid, "u": lp["center"][0], "v": lp["center"][1]}  # type: ignore[misc]
+            for uid, lp in best.items()
+        ],
+    )
+    try:
+        out = await process_observation(state, agent_id, obs)
+    except Invalid as exc:
+        exc.extra["lamps"] = decoded["lamps"]
+        raise
+    return out.model_dump() | decoded

@@ -19,6 +19,7 @@ from app.db.session import make_engine, make_session_factory
 from app.live.bus import Bus, LocalBus, RedisBus
 from app.live.hub import StreamHub
 from app.positioning.camera import CameraModel
+from app.positioning.decode import RegistryLamp
 from app.services.auth import TokenVerifier
 from app.services.coordination import Coordinator
 from app.services.history import HistoryWriter
@@ -69,6 +70,7 @@ class RegistryCache:
         self._lock = threading.Lock()
         self._lamps: dict[str, LampInfo] | None = None
         self._agents: dict[int, AgentInfo] = {}
+        self._decode_registry: tuple[dict[str, LampInfo], list[RegistryLamp]] | None = None
 
     def lamps(self) -> dict[str, LampInfo]:
         lamps = self._lamps
@@ -111,6 +113,32 @@ class RegistryCache:
                 )
             self._agents[agent_id] = info
         return info
+
+    def registry_lamps(self) -> list[RegistryLamp]:
+        """The registry as the image decoders want it (ITF uid + unit, or FDMA frequency)."""
+        lamps = self.lamps()
+        cached = self._decode_registry
+        if cached is None or cached[0] is not lamps:
+            cached = (
+                lamps,
+                [
+                    RegistryLamp(
+                        lp.uid if lp.frequency_hz is None else None, lp.frequency_hz, lp.unit_us
+                    )
+                    for lp in lamps.values()
+                ],
+            )
+            self._decode_registry = cached
+        return cached[1]
+
+    def lamp_by_frequency(self, frequency_hz: float, tolerance: float = 0.03) -> LampInfo | None:
+        best = None
+        for lamp in self.lamps().values():
+            if lamp.frequency_hz:
+                err = abs(lamp.frequency_hz - frequency_hz) / lamp.frequency_hz
+                if err <= tolerance and (best is None or err < best[0]):
+                    best = (err, lamp)
+        return best[1] if best else None
 
     def invalidate_lamps(self) -> None:
         self._lamps = None

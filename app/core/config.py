@@ -53,6 +53,11 @@ class Settings(BaseSettings):
     coop_period_s: float = Field(default=0.2, gt=0, le=10)
     # Pose history older than this is deleted (0: keep forever).
     history_retention_days: float = Field(default=30.0, ge=0)
+    # Frame uploads: bytes per request, pixels per image, images per request, seconds per frame.
+    frames_max_bytes: int = Field(default=40 * 1024 * 1024, ge=1024)
+    frame_max_pixels: int = Field(default=40_000_000, ge=1000)
+    frames_max_images: int = Field(default=32, ge=1, le=256)
+    frame_decode_timeout_s: float = Field(default=5.0, gt=0)
     # Event-camera uploads: bytes per request and events per batch.
     events_max_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     events_max_count: int = Field(default=5_000_000, ge=1000)
