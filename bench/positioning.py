@@ -2,23 +2,44 @@
 
 Simulates the paper's static experiment: 9 lamps 0.62 m apart at 2.04 m over a 181 x 181 cm
 area, a 1600 x 1200 camera on a robot at ~0.2 m, 7 x 7 test points, several trials per point.
-Each trial draws a new pose (random yaw, tilt up to 5 deg), pixel noise, and a new lamp
-"survey" (every lamp coordinate off by N(0, 1 cm)); solvers get the surveyed map, errors are
-measured against the true camera centre. Writes the table to ``<out>/positioning.md`` and a
-plot (per-grid-point mean error maps and error CDFs, drawn with OpenCV) to
-``<out>/positioning.png``.
+Each trial draws a new pose (random yaw, tilt up to 5 deg), pixel noise, and a new lamp survey;
+solvers get the surveyed map, errors are measured against the true camera centre.
 
-Run: ``.venv/bin/python bench/positioning.py [--seed 0] [--out var/bench] [--trials 10]``
+"Lamp positions surveyed to 1 cm" is read two ways, and both are run:
+
+- ``rounded`` (the main case): the survey records each coordinate to the nearest centimetre.
+  The true lamps sit anywhere within their centimetre (a fresh uniform sub-centimetre offset
+  per trial), the map holds the rounded values, so the map error is uniform in +-0.5 cm per
+  axis (sigma 1 cm / sqrt(12) = 0.29 cm, which is the ``lamp_sigma_m`` the solvers get).
+- ``gaussian`` (a sensitivity case): every map coordinate is off by N(0, 1 cm);
+  ``lamp_sigma_m`` = 0.01.
+
+The focal length is not given by the paper; fx = fy = 1000 px on the 1600 x 1200 sensor (half
+FOV 38.7 x 31.0 deg) is the lens that matches its test bed: from 0.2 m it sees 2 to 9 of the 3
+x 3 lamps fully over the whole 181 cm area (the paper: at least 2 at every test point). A
+longer lens leaves corner points with fewer than 2 lamps, a shorter one spreads each centimetre
+over fewer pixels; it is not tuned to pass the goals.
+
+Writes one table per survey model to ``<out>/positioning.md`` and plots (per-grid-point mean
+error maps and error CDFs, drawn with OpenCV) to ``<out>/positioning.png`` (rounded) and
+``<out>/positioning-gaussian.png``. ``ms / solve`` columns are the median and 99th percentile
+of ``time.perf_counter`` around each ``solve_pose`` call; ``--timing`` re-times every recorded
+call in a quiet replay (garbage collector off, a few passes) and adds a per-lamp-count table.
+
+Run: ``.venv/bin/python bench/positioning.py [--seed 0] [--out var/bench] [--trials 10]
+[--timing]``
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -38,13 +59,19 @@ PAPER_MEAN_CM = 3.93
 PAPER_MAX_CM = 6.0
 GOALS = {"pnp": (1.5, 4.0), "pnp + gravity": (1.5, 4.0), "two_lamp_gravity": (2.0, None)}
 SOLVERS = ("pnp", "pnp + gravity", "two_lamp_gravity", "one_lamp_gravity_heading")
+SURVEYS = ("rounded", "gaussian")
+SURVEY_TEXT = {
+    "rounded": "rounded to 1 cm (map error uniform +-0.5 cm per axis, sigma 0.29 cm)",
+    "gaussian": "Gaussian, sigma 1 cm per axis (sensitivity case)",
+}
 
 
 @dataclass
 class Config:
     fx: float = 1000.0
     pixel_sigma: float = 0.5
-    survey_sigma_m: float = 0.01
+    survey: str = "rounded"
+    survey_step_m: float = 0.01  # "surveyed to 1 cm"
     tilt_max_deg: float = 5.0
     gravity_rms_deg: float = 0.5  # RMS of the total tilt error of the gravity vector
     heading_sigma_deg: float = 1.0
@@ -57,18 +84,40 @@ class Config:
         """Per-axis sigma: the tilt error has two axes."""
         return self.gravity_rms_deg / math.sqrt(2.0)
 
+    @property
+    def lamp_sigma_m(self) -> float:
+        """Per-coordinate sigma of the map error the solvers are told."""
+        if self.survey == "rounded":
+            return self.survey_step_m / math.sqrt(12.0)
+        return self.survey_step_m
+
+
+Call = tuple[FloatArray, FloatArray, dict[str, Any]]
+
 
 @dataclass
 class Stats:
     errors: list[float] = field(default_factory=list)
     accuracies: list[float] = field(default_factory=list)
     attempts: int = 0
-    seconds: float = 0.0
+    seconds: list[float] = field(default_factory=list)  # per call
     per_point: dict[int, list[float]] = field(default_factory=dict)
+    calls: list[Call] = field(default_factory=list)  # inputs, for the timing replay
+    ambiguous: int = 0  # solutions whose message reports a flip ambiguity
+
+    def solve(self, point: int, truth: Pose, world: FloatArray, px: FloatArray, **kw: Any) -> None:
+        camera = kw.pop("camera")
+        t0 = time.perf_counter()
+        sol = solve_pose(world, px, camera, **kw)
+        self.seconds.append(time.perf_counter() - t0)
+        self.calls.append((world, px, {"camera": camera, **kw}))
+        self.add(point, sol, truth)
 
     def add(self, point: int, sol: PoseSolution, truth: Pose) -> None:
         if not sol.ok or sol.position is None:
             return
+        if "ambiguous" in sol.message or "P3P poses fit" in sol.message:
+            self.ambiguous += 1
         err = float(np.linalg.norm(sol.position[:2] - truth.position[:2]))
         self.errors.append(err)
         self.accuracies.append(sol.accuracy_m)
@@ -96,10 +145,23 @@ def perturb_gravity(g: FloatArray, sigma_deg: float, rng: np.random.Generator) -
     return np.asarray(r @ g, dtype=np.float64)
 
 
+def survey(
+    cfg: Config, nominal: FloatArray, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """(true lamp positions, the surveyed map) for one trial."""
+    step = cfg.survey_step_m
+    if cfg.survey == "rounded":
+        true = nominal + rng.uniform(-0.5 * step, 0.5 * step, nominal.shape)
+        return true, np.round(true / step) * step
+    if cfg.survey == "gaussian":
+        return nominal, nominal + rng.normal(0.0, step, nominal.shape)
+    raise ValueError(f"unknown survey model {cfg.survey!r}")
+
+
 def run(cfg: Config) -> tuple[dict[str, Stats], list[int], CameraModel]:
     rng = np.random.default_rng(cfg.seed)
     camera = CameraModel(1600, 1200, cfg.fx, cfg.fx, 799.5, 599.5)
-    lamps = lamp_grid()
+    nominal = lamp_grid()
     stats = {name: Stats() for name in SOLVERS}
     visible_counts: list[int] = []
     centre = np.array([camera.cx, camera.cy])
@@ -115,7 +177,7 @@ def run(cfg: Config) -> tuple[dict[str, Stats], list[int], CameraModel]:
                 tilt * math.cos(az),
                 tilt * math.sin(az),
             )
-            surveyed = lamps + rng.normal(0.0, cfg.survey_sigma_m, lamps.shape)
+            lamps, surveyed = survey(cfg, nominal, rng)
             uv, front = camera.project(lamps, truth)
             depth = truth.world_to_camera(lamps)[:, 2]
             radius_px = cfg.fx * LAMP_DIAMETER_M / 2.0 / np.maximum(depth, 1e-6)
@@ -127,85 +189,124 @@ def run(cfg: Config) -> tuple[dict[str, Stats], list[int], CameraModel]:
             visible_counts.append(int(vis.sum()))
             px = uv + rng.normal(0.0, cfg.pixel_sigma, uv.shape)
             g_true = gravity_in_camera(truth.r_wc)
-            common = {"pixel_sigma": cfg.pixel_sigma, "lamp_sigma_m": cfg.survey_sigma_m}
+            common: dict[str, Any] = {
+                "camera": camera,
+                "pixel_sigma": cfg.pixel_sigma,
+                "lamp_sigma_m": cfg.lamp_sigma_m,
+            }
             idx = np.nonzero(vis)[0]
             by_centre = idx[np.argsort(np.linalg.norm(px[idx] - centre, axis=1))]
 
-            st = stats["pnp"]
-            st.attempts += 1
+            for name in SOLVERS:
+                stats[name].attempts += 1
             if len(idx) >= 3:
-                t0 = time.perf_counter()
-                sol = solve_pose(surveyed[idx], px[idx], camera, **common)  # type: ignore[arg-type]
-                st.seconds += time.perf_counter() - t0
-                st.add(point, sol, truth)
-
-            st = stats["pnp + gravity"]
-            st.attempts += 1
-            if len(idx) >= 3:
-                t0 = time.perf_counter()
-                sol = solve_pose(
+                stats["pnp"].solve(point, truth, surveyed[idx], px[idx], **common)
+                stats["pnp + gravity"].solve(
+                    point,
+                    truth,
                     surveyed[idx],
                     px[idx],
-                    camera,
                     gravity_cam=perturb_gravity(g_true, cfg.gravity_axis_deg, rng),
                     gravity_sigma_deg=cfg.gravity_axis_deg,
-                    **common,  # type: ignore[arg-type]
+                    **common,
                 )
-                st.seconds += time.perf_counter() - t0
-                st.add(point, sol, truth)
-
-            st = stats["two_lamp_gravity"]
-            st.attempts += 1
             if len(idx) >= 2:
                 pair = by_centre[:2]
-                t0 = time.perf_counter()
-                sol = solve_pose(
+                stats["two_lamp_gravity"].solve(
+                    point,
+                    truth,
                     surveyed[pair],
                     px[pair],
-                    camera,
                     gravity_cam=perturb_gravity(g_true, cfg.gravity_axis_deg, rng),
                     gravity_sigma_deg=cfg.gravity_axis_deg,
-                    **common,  # type: ignore[arg-type]
+                    **common,
                 )
-                st.seconds += time.perf_counter() - t0
-                st.add(point, sol, truth)
-
-            st = stats["one_lamp_gravity_heading"]
-            st.attempts += 1
             if len(idx) >= 1:
                 one = by_centre[:1]
-                t0 = time.perf_counter()
-                sol = solve_pose(
+                stats["one_lamp_gravity_heading"].solve(
+                    point,
+                    truth,
                     surveyed[one],
                     px[one],
-                    camera,
                     gravity_cam=perturb_gravity(g_true, cfg.gravity_axis_deg, rng),
                     gravity_sigma_deg=cfg.gravity_axis_deg,
                     heading_deg=truth.ypr()[0] + rng.normal(0.0, cfg.heading_sigma_deg),
                     heading_sigma_deg=cfg.heading_sigma_deg,
                     camera_height_m=CAMERA_Z_M + rng.normal(0.0, cfg.height_sigma_m),
                     height_sigma_m=cfg.height_sigma_m,
-                    **common,  # type: ignore[arg-type]
+                    **common,
                 )
-                st.seconds += time.perf_counter() - t0
-                st.add(point, sol, truth)
     return stats, visible_counts, camera
 
 
-def table(stats: dict[str, Stats]) -> str:
+# --------------------------------------------------------------------------------------------
+# Timing
+
+
+def replay(calls: list[Call], passes: int) -> list[float]:
+    """Per-call seconds of ``passes`` quiet re-runs of the recorded calls (after a warm-up)."""
+    for world, px, kw in calls[:20]:
+        solve_pose(world, px, **kw)
+    out: list[float] = []
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(passes):
+            for world, px, kw in calls:
+                t0 = time.perf_counter()
+                solve_pose(world, px, **kw)
+                out.append(time.perf_counter() - t0)
+    finally:
+        if enabled:
+            gc.enable()
+    return out
+
+
+def ms(seconds: list[float]) -> tuple[str, str]:
+    """(median, p99) in ms, formatted."""
+    if not seconds:
+        return "-", "-"
+    s = np.array(seconds) * 1e3
+    return f"{np.median(s):.3f}", f"{np.percentile(s, 99):.3f}"
+
+
+def timing_table(stats: dict[str, Stats], passes: int) -> str:
+    rows = [
+        "| solver | lamps | calls | ms / solve median | ms / solve p99 |",
+        "|---|---|---|---|---|",
+    ]
+    for name, st in stats.items():
+        if not st.calls:
+            continue
+        by_n: dict[int, list[Call]] = {}
+        for call in st.calls:
+            by_n.setdefault(len(call[0]), []).append(call)
+        for n in sorted(by_n):
+            med, p99 = ms(replay(by_n[n], passes))
+            rows.append(f"| {name} | {n} | {len(by_n[n]) * passes} | {med} | {p99} |")
+    return "\n".join(rows)
+
+
+# --------------------------------------------------------------------------------------------
+# Tables
+
+
+def table(stats: dict[str, Stats], timings: dict[str, list[float]] | None = None) -> str:
     rows = [
         "| solver | solved | mean err (cm) | max err (cm) | RMS err (cm) | RMS accuracy_m (cm) "
-        "| calibration (RMS err / RMS acc) | ms / solve | goal |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| calibration (RMS err / RMS acc) | flip ambiguous | ms / solve median | ms / solve p99 "
+        "| goal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
         f"| paper A (real system, >= 2 lamps) | - | {PAPER_MEAN_CM:.2f} | {PAPER_MAX_CM:.2f} "
-        "| - | - | - | 44.3 (whole pipeline, RPi 3B) | - |",
+        "| - | - | - | - | 44.3 (whole pipeline, RPi 3B) | - | - |",
     ]
     for name, st in stats.items():
         e = np.array(st.errors) * 100.0
         a = np.array(st.accuracies) * 100.0
         solved = len(e) / max(st.attempts, 1)
+        med, p99 = ms(timings[name] if timings is not None else st.seconds)
         if len(e) == 0:
-            rows.append(f"| {name} | {solved:.0%} | - | - | - | - | - | - | - |")
+            rows.append(f"| {name} | {solved:.0%} | - | - | - | - | - | - | {med} | {p99} | - |")
             continue
         rms_e, rms_a = float(np.sqrt(np.mean(e**2))), float(np.sqrt(np.mean(a**2)))
         goal = "-"
@@ -216,7 +317,8 @@ def table(stats: dict[str, Stats]) -> str:
             goal = f"{'PASS' if ok else 'FAIL'} ({text})"
         rows.append(
             f"| {name} | {solved:.0%} | {e.mean():.2f} | {e.max():.2f} | {rms_e:.2f} | "
-            f"{rms_a:.2f} | {rms_e / rms_a:.2f} | {st.seconds / len(e) * 1e3:.1f} | {goal} |"
+            f"{rms_a:.2f} | {rms_e / rms_a:.2f} | {st.ambiguous / len(e):.0%} | {med} | {p99} "
+            f"| {goal} |"
         )
     return "\n".join(rows)
 
@@ -289,9 +391,9 @@ def plot(stats: dict[str, Stats], path: Path, vmax_cm: float = 4.0) -> None:
         e = np.sort(np.array(st.errors) * 100.0)
         if len(e) == 0:
             continue
-        frac = np.arange(1, len(e) + 1) / max(st.attempts, 1)
+        cdf = np.arange(1, len(e) + 1) / max(st.attempts, 1)
         xs = left + np.clip(e / 6.0, 0, 1) * (right - left)
-        ys = bottom - frac * (bottom - top)
+        ys = bottom - cdf * (bottom - top)
         poly = np.column_stack([xs, ys]).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(img, [poly], False, COLOURS[k % len(COLOURS)], 2, cv2.LINE_AA)
         cv2.putText(
@@ -309,50 +411,87 @@ def plot(stats: dict[str, Stats], path: Path, vmax_cm: float = 4.0) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("var/bench"))
     ap.add_argument("--trials", type=int, default=10, help="trials per grid point")
     ap.add_argument("--fx", type=float, default=1000.0, help="focal length in pixels")
     ap.add_argument("--gravity-deg", type=float, default=0.5, help="RMS gravity tilt error")
+    ap.add_argument(
+        "--survey", choices=(*SURVEYS, "both"), default="both", help="lamp survey model"
+    )
+    ap.add_argument(
+        "--timing", action="store_true", help="quiet re-timing of every call (median, p99)"
+    )
+    ap.add_argument("--timing-passes", type=int, default=3, help="replays per call")
     args = ap.parse_args(argv)
-    cfg = Config(fx=args.fx, trials=args.trials, seed=args.seed, gravity_rms_deg=args.gravity_deg)
+    models = SURVEYS if args.survey == "both" else (args.survey,)
 
-    t0 = time.perf_counter()
-    stats, visible, camera = run(cfg)
-    elapsed = time.perf_counter() - t0
-    vis = np.array(visible)
-    half_fov = np.degrees(np.arctan(np.array([camera.width, camera.height]) / 2 / camera.fx))
-    lines = [
-        "# Positioning benchmark (background A test bed, simulated)",
-        "",
-        f"- camera 1600 x 1200, fx = fy = {cfg.fx:g} px (half FOV {half_fov[0]:.1f} x "
-        f"{half_fov[1]:.1f} deg), no distortion, at z = {CAMERA_Z_M} m; lamps at {LAMP_Z_M} m",
-        f"- lamps fully in view per frame: min {vis.min()}, median {int(np.median(vis))}, "
-        f"max {vis.max()} (>= 4 in {np.mean(vis >= 4):.0%} of frames)",
-        f"- 49 points x {cfg.trials} trials, seed {cfg.seed}; random yaw, tilt <= "
-        f"{cfg.tilt_max_deg:g} deg; pixel noise {cfg.pixel_sigma} px; lamp survey N(0, "
-        f"{cfg.survey_sigma_m * 100:g} cm) per coordinate (solvers get the surveyed map and "
-        f"lamp_sigma_m = {cfg.survey_sigma_m})",
-        f"- gravity error {cfg.gravity_rms_deg:g} deg RMS tilt ({cfg.gravity_axis_deg:.2f} deg per "
-        f"axis); heading N(0, {cfg.heading_sigma_deg:g} deg); height N(0, "
-        f"{cfg.height_sigma_m * 100:g} cm)",
-        "- pnp: all visible lamps, pixels only; pnp + gravity: the same with gravity_cam "
-        "(candidate choice and fused as a prior); two_lamp_gravity: the 2 lamps nearest the "
-        "image centre; one_lamp_gravity_heading: the nearest lamp",
-        "- errors are horizontal (xy); calibration = RMS error / RMS accuracy_m (1 = honest, "
-        "> 1 over-confident)",
-        "",
-        table(stats),
-        "",
-        f"run time {elapsed:.1f} s",
-    ]
+    t_start = time.perf_counter()
+    lines = ["# Positioning benchmark (background A test bed, simulated)", ""]
+    results: list[tuple[str, dict[str, Stats]]] = []
+    for k, model in enumerate(models):
+        cfg = Config(
+            fx=args.fx,
+            trials=args.trials,
+            seed=args.seed,
+            gravity_rms_deg=args.gravity_deg,
+            survey=model,
+        )
+        stats, visible, camera = run(cfg)
+        results.append((model, stats))
+        if k == 0:
+            vis = np.array(visible)
+            half_fov = np.degrees(np.arctan(np.array([camera.width, camera.height]) / 2 / cfg.fx))
+            lines += [
+                f"- camera 1600 x 1200, fx = fy = {cfg.fx:g} px (half FOV {half_fov[0]:.1f} x "
+                f"{half_fov[1]:.1f} deg; the paper gives no focal length, this one sees >= 2 "
+                f"lamps everywhere like its test bed), no distortion, at z = {CAMERA_Z_M} m; "
+                f"lamps at {LAMP_Z_M} m",
+                f"- lamps fully in view per frame: min {vis.min()}, median "
+                f"{int(np.median(vis))}, max {vis.max()} (>= 4 in {np.mean(vis >= 4):.0%} of "
+                "frames)",
+                f"- 49 points x {cfg.trials} trials, seed {cfg.seed}; random yaw, tilt <= "
+                f"{cfg.tilt_max_deg:g} deg; pixel noise {cfg.pixel_sigma} px",
+                f"- gravity error {cfg.gravity_rms_deg:g} deg RMS tilt ({cfg.gravity_axis_deg:.2f}"
+                f" deg per axis); heading N(0, {cfg.heading_sigma_deg:g} deg); height N(0, "
+                f"{cfg.height_sigma_m * 100:g} cm)",
+                "- pnp: all visible lamps, pixels only (prefer_upward prior for flip-ambiguous "
+                "poses); pnp + gravity: the same with gravity_cam (candidate choice and fused "
+                "as a prior); two_lamp_gravity: the 2 lamps nearest the image centre; "
+                "one_lamp_gravity_heading: the nearest lamp",
+                "- errors are horizontal (xy); calibration = RMS error / RMS accuracy_m (1 = "
+                "honest, > 1 over-confident); flip ambiguous = share of solutions whose message "
+                "reports poses that fit about equally (a mirror pose, or P3P roots; accuracy_m "
+                "then covers them)",
+            ]
+        timings = None
+        if args.timing:
+            timings = {name: replay(st.calls, args.timing_passes) for name, st in stats.items()}
+        lines += [
+            "",
+            f"## Lamp survey {SURVEY_TEXT[model]}: solvers get lamp_sigma_m = "
+            f"{cfg.lamp_sigma_m:.4f}",
+            "",
+            table(stats, timings),
+        ]
+    if args.timing:
+        lines += [
+            "",
+            f"## Timing by lamp count ({SURVEY_TEXT[models[0]].split(' (')[0]} survey; "
+            f"{args.timing_passes} quiet replays per call)",
+            "",
+            timing_table(results[0][1], args.timing_passes),
+        ]
+    lines += ["", f"run time {time.perf_counter() - t_start:.1f} s"]
     text = "\n".join(lines)
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "positioning.md").write_text(text + "\n")
-    plot(stats, args.out / "positioning.png")
-    print(f"\nwrote {args.out / 'positioning.md'} and {args.out / 'positioning.png'}")
+    for model, stats in results:
+        name = "positioning.png" if model == SURVEYS[0] else f"positioning-{model}.png"
+        plot(stats, args.out / name)
+    print(f"\nwrote {args.out / 'positioning.md'} and the plots next to it")
     return 0
 
 

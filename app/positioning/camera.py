@@ -14,6 +14,11 @@ from numpy.typing import NDArray
 
 from app.positioning.geometry import FloatArray, Pose
 
+#: Termination of the iterative undistortion: up to 20 iterations or a reprojection change
+#: below 1e-10 px.
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
+_UNDISTORT_ITER = getattr(cv2, "undistortPointsIter", None)
+
 
 @dataclass(frozen=True)
 class CameraModel:
@@ -73,11 +78,23 @@ class CameraModel:
         )
 
     def normalized(self, uv: FloatArray) -> FloatArray:
-        """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2)."""
+        """Pixels (N, 2) -> undistorted normalised image coordinates (N, 2).
+
+        With distortion the fixed-point inversion runs to convergence (``UNDISTORT_CRITERIA``:
+        ~1e-13 in normalised units for the lenses we use); OpenCV's default stops after 5
+        iterations, which is visibly off towards the corners of a strongly distorted lens.
+        """
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
         if self.has_distortion:
-            out = cv2.undistortPoints(uv, self.matrix, self.dist_coeffs)
-            return np.asarray(out.reshape(-1, 2), dtype=np.float64)
+            if _UNDISTORT_ITER is not None:  # OpenCV 4.x
+                out = _UNDISTORT_ITER(
+                    uv, self.matrix, self.dist_coeffs, None, None, UNDISTORT_CRITERIA
+                )
+            else:  # OpenCV 5 folded undistortPointsIter into undistortPoints
+                out = cv2.undistortPoints(
+                    uv, self.matrix, self.dist_coeffs, criteria=UNDISTORT_CRITERIA
+                )
+            return np.asarray(out, dtype=np.float64).reshape(-1, 2)
         uv2 = uv.reshape(-1, 2)
         return np.column_stack([(uv2[:, 0] - self.cx) / self.fx, (uv2[:, 1] - self.cy) / self.fy])
 

@@ -13,17 +13,34 @@ the lamp map was surveyed). Covariances are of the camera centre, in m^2.
 
 Uncertainty model: every solver ends in the same linearised error propagation. The measurements
 (pixels; gravity, heading and camera height when the solver uses them) are stacked with their
-covariances ``W^-1`` and ``cov6 = (J^T W J)^-1`` with ``J`` the numeric Jacobian of the predicted
-measurements w.r.t. the pose (camera centre, small world-frame rotation). For the closed-form
-solvers the system is exactly determined, so this *is* the propagation of the input noise through
-the closed form. For PnP it is scaled by ``max(1, chi2 / (2N - 6))`` so that residuals larger than
-``pixel_sigma`` (or ``lamp_sigma_m``) explain widen the covariance.
+covariances ``W^-1`` and ``cov6 = (J^T W J)^-1`` with ``J`` the *analytic* Jacobian of the
+predicted measurements w.r.t. the pose (camera centre, small world-frame rotation ``w`` with
+``r_wc <- exp(w) r_wc``). A lamp's survey error moves its pixel like the opposite camera
+displacement, so each pixel pair has ``cov_i = pixel_sigma^2 I + lamp_sigma^2 A_i A_i^T`` with
+``A_i`` its Jacobian w.r.t. the lamp position. For the closed-form solvers the system is exactly
+determined, so this *is* the propagation of the input noise through the closed form. For PnP it
+is scaled by ``max(1, chi2 / (2N - 6))`` so that residuals larger than ``pixel_sigma`` (or
+``lamp_sigma_m``) explain widen the covariance.
+
+PnP: coplanar lamps (one ceiling height) seed from IPPE's two poses (the planar flip ambiguity),
+other layouts from SQPnP, three lamps from the P3P quartic; each seed is refined by a few
+Gauss-Newton steps on the whitened pixel residuals (Levenberg-Marquardt damping only when a step
+fails), and the last Jacobian gives the covariance. Other seeds (SQPnP, EPnP, IPPE, the two-lamp
+gravity pose) are tried only when the first ones give no acceptable pose.
+
+Flip ambiguity (``prefer_upward``): when several distinct poses fit the pixels (and gravity,
+when given) about equally well -- their cost differs by at most ``AMBIGUITY_CHI2`` after scaling
+by the best pose's chi2 per degree of freedom -- the data cannot tell them apart. The solver
+then applies a documented prior: the lamps are on the ceiling and the camera looks up at them,
+so the pose whose optical axis is closest to world up wins (``prefer_upward=False`` keeps the
+lowest cost). Either way the message says so and the covariance is widened by
+``d d^T / 4`` for each such alternative (``d`` its centre minus the chosen one), so
+``accuracy_m`` spans both poses.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -35,7 +52,6 @@ from app.positioning.camera import CameraModel
 from app.positioning.geometry import (
     GRAVITY_WORLD,
     FloatArray,
-    Pose,
     rot_z,
     tilt_from_gravity,
     ypr_from_rotation,
@@ -59,10 +75,26 @@ RESIDUAL_GATE = 5.0
 GRAVITY_GATE = 5.0
 #: Relative second singular value of the centred lamp positions below which lamps are collinear.
 COLLINEAR_RATIO = 1e-3
+#: Relative third singular value below which lamps are nearly coplanar (one ceiling, surveyed
+#: heights off by centimetres): PnP then seeds from IPPE on the lamps projected onto their
+#: best-fit plane, which yields both poses of the flip ambiguity.
+PLANAR_RATIO = 0.05
 #: Condition number of the information matrix above which the geometry is degenerate.
 MAX_CONDITION = 1e12
+#: Two PnP poses whose (scaled) chi2 differ by at most this fit "about equally" (3 sigma).
+AMBIGUITY_CHI2 = 9.0
 
-_JAC_STEP = 1e-6
+#: Gauss-Newton stops once a step is below this (metres / radians) or its Newton decrement
+#: ``g . step`` (the squared length of the step in sigmas: 1e-4 is 0.01 sigma) is below
+#: ``_DECREMENT_TOL``; what is left is
+#: of second order.
+_STEP_TOL = 1e-5
+_DECREMENT_TOL = 1e-4
+#: Seeds starting this much (scaled chi2) above the best pose are not refined.
+_SKIP_CHI2 = 10.0 * AMBIGUITY_CHI2
+_MAX_ITER = 20
+#: Cross-product matrix of GRAVITY_WORLD = (0, 0, -1).
+_SKEW_G = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
 
 
 class FailReason(StrEnum):
@@ -108,19 +140,13 @@ class Validation:
 
 
 # --------------------------------------------------------------------------------------------
-# Small rotation / projection helpers
+# Small rotation helpers
 
 
 def _so3_exp(w: FloatArray) -> FloatArray:
     """Rotation matrix of the rotation vector ``w`` (3,) in radians (Rodrigues)."""
-    theta = float(np.linalg.norm(w))
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-12:
-        return np.asarray(np.eye(3) + k, dtype=np.float64)
-    k /= theta
-    return np.asarray(
-        np.eye(3) + math.sin(theta) * k + (1.0 - math.cos(theta)) * (k @ k), dtype=np.float64
-    )
+    r, _ = cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))
+    return np.asarray(r, dtype=np.float64)
 
 
 def _wrap_rad(a: float) -> float:
@@ -131,55 +157,8 @@ def _wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
-def _distort(camera: CameraModel, xn: FloatArray) -> FloatArray:
-    pts = np.column_stack([xn, np.ones(len(xn))]).reshape(-1, 1, 3)
-    uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), camera.matrix, camera.dist_coeffs)
-    return np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-
-
-def _bearings(camera: CameraModel, uv: FloatArray) -> FloatArray:
-    """Unit rays (N, 3) of pixels (N, 2), exact to ~1e-12 also with strong distortion.
-
-    ``CameraModel.bearings`` relies on ``cv2.undistortPoints`` (a few fixed-point iterations,
-    off by up to ~1e-5 rad near the corners of a wide lens); this polishes its result with
-    Newton steps on the distortion model.
-    """
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    xn = camera.normalized(uv)
-    if camera.has_distortion:
-        h = 1e-7
-        for _ in range(4):
-            n = len(xn)
-            stacked = np.vstack([xn, xn + [h, 0.0], xn + [0.0, h]])
-            proj = _distort(camera, stacked)
-            base, du, dv = proj[:n], proj[n : 2 * n], proj[2 * n :]
-            jac = np.stack([(du - base) / h, (dv - base) / h], axis=2)  # (N, 2, 2)
-            step = np.linalg.solve(jac, (uv - base)[:, :, None])[:, :, 0]
-            xn = xn + step
-            if float(np.max(np.abs(step))) < 1e-13:
-                break
-    rays = np.column_stack([xn, np.ones(len(xn))])
-    return np.asarray(rays / np.linalg.norm(rays, axis=1, keepdims=True), dtype=np.float64)
-
-
 def _yaw_rad(r_wc: FloatArray) -> float:
     return math.atan2(float(r_wc[1, 0]), float(r_wc[0, 0]))
-
-
-def _project(
-    camera: CameraModel, world: FloatArray, r_wc: FloatArray, position: FloatArray
-) -> FloatArray:
-    uv, _ = camera.project(world, Pose(position, r_wc))
-    return uv
-
-
-def _to_cv(r_wc: FloatArray, position: FloatArray) -> tuple[FloatArray, FloatArray]:
-    r_cw = r_wc.T
-    rvec, _ = cv2.Rodrigues(r_cw)
-    tvec = -r_cw @ position
-    return np.asarray(rvec, dtype=np.float64).reshape(3, 1), np.asarray(
-        tvec, dtype=np.float64
-    ).reshape(3, 1)
 
 
 def _from_cv(rvec: FloatArray, tvec: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -199,95 +178,259 @@ def _kabsch(p_c: FloatArray, p_w: FloatArray) -> tuple[FloatArray, FloatArray]:
     return np.asarray(r_wc, dtype=np.float64), np.asarray(mw - r_wc @ mc, dtype=np.float64)
 
 
+def _unit_rows(xn: FloatArray) -> FloatArray:
+    """Unit rays (N, 3) of undistorted normalised image points (N, 2)."""
+    rays = np.empty((len(xn), 3))
+    rays[:, :2] = xn
+    rays[:, 2] = 1.0
+    return np.asarray(rays / np.sqrt(np.sum(rays * rays, axis=1))[:, None], dtype=np.float64)
+
+
 # --------------------------------------------------------------------------------------------
-# Uncertainty: one linearised propagation shared by all solvers
+# The measurement model: projection with its analytic Jacobian
 
 
 @dataclass(frozen=True)
-class _Priors:
-    """Non-pixel measurements a solver used, with their 1-sigma (radians / metres)."""
+class _Problem:
+    """One solve's constants: lens, lamps, pixels (and their undistorted normalised form)."""
 
-    gravity_cam: FloatArray | None = None
-    gravity_sigma: float = 0.0
-    heading_rad: float | None = None
-    heading_sigma: float = 0.0
-    height_m: float | None = None
-    height_sigma: float = 0.0
+    kmat: FloatArray  # (3, 3) intrinsics
+    dist: FloatArray | None  # OpenCV distortion coefficients; None for a pinhole
+    world: FloatArray  # (N, 3)
+    pixels: FloatArray  # (N, 2)
+    xn: FloatArray  # (N, 2) undistorted normalised pixels
+    sp2: float  # pixel_sigma^2
+    sl2: float  # lamp_sigma^2
+    flat: FloatArray | None = None  # (N, 3) lamps on their best-fit plane, if nearly planar
+    normal: FloatArray | None = None  # (3,) unit normal of that plane
+
+    @staticmethod
+    def build(
+        camera: CameraModel,
+        world: FloatArray,
+        pixels: FloatArray,
+        pixel_sigma: float,
+        lamp_sigma: float,
+    ) -> _Problem:
+        dc = camera.dist_coeffs
+        if bool(np.any(dc != 0.0)):
+            dist: FloatArray | None = dc
+            xn = camera.normalized(pixels)
+        else:  # no need for cv2.undistortPoints
+            dist = None
+            xn = (pixels - (camera.cx, camera.cy)) / (camera.fx, camera.fy)
+        return _Problem(
+            camera.matrix,
+            dist,
+            world,
+            pixels,
+            np.asarray(xn, dtype=np.float64),
+            float(pixel_sigma) ** 2,
+            float(lamp_sigma) ** 2,
+        )
+
+    def subset(self, keep: NDArray[np.bool_] | NDArray[np.intp]) -> _Problem:
+        return _Problem(
+            self.kmat,
+            self.dist,
+            self.world[keep],
+            self.pixels[keep],
+            self.xn[keep],
+            self.sp2,
+            self.sl2,
+            None if self.flat is None else self.flat[keep],
+            self.normal,
+        )
+
+    def with_plane(self, flat: FloatArray, normal: FloatArray) -> _Problem:
+        return _Problem(
+            self.kmat, self.dist, self.world, self.pixels, self.xn, self.sp2, self.sl2, flat, normal
+        )
 
 
-def _numeric_jacobian(
-    fun: Callable[[FloatArray, FloatArray], FloatArray],
-    r_wc: FloatArray,
-    position: FloatArray,
-    wrap: bool = False,
-) -> FloatArray:
-    """Central-difference Jacobian of ``fun(r_wc, position)`` w.r.t. (centre, world rotation)."""
-    cols: list[FloatArray] = []
-    for k in range(6):
-        step = np.zeros(3)
-        step[k % 3] = _JAC_STEP
-        if k < 3:
-            plus, minus = fun(r_wc, position + step), fun(r_wc, position - step)
+@dataclass(frozen=True)
+class _Lin:
+    """Whitened pixel residuals and Jacobian at one pose.
+
+    Rows are interleaved ``u0, v0, u1, v1, ...``; whitening uses the lower Cholesky factor
+    ``L`` of each lamp's 2 x 2 pixel covariance (``e = L^-1 r``).
+    """
+
+    pc: FloatArray  # (N, 3) lamps in camera axes
+    res: FloatArray  # (N, 2) measured - predicted pixels
+    e: FloatArray  # (2N,) whitened residual
+    jw: FloatArray  # (2N, 6) whitened d(predicted uv)/d(centre, world rotation)
+    chol: FloatArray | None  # (N, 2, 2) L; None: pixel_sigma * I
+    sigma: float  # pixel_sigma
+    info: FloatArray  # (6, 6) J^T W J
+    grad: FloatArray  # (6,) J^T W r
+
+    @property
+    def chi2(self) -> float:
+        return float(self.e @ self.e)
+
+    def shifted(self, step: FloatArray, pc: FloatArray) -> _Lin:
+        """The same linearisation moved by a (tiny) ``step``: residuals to second order."""
+        e = self.e - self.jw @ step
+        if self.chol is None:
+            res = e.reshape(-1, 2) * self.sigma
         else:
-            plus = fun(_so3_exp(step) @ r_wc, position)
-            minus = fun(_so3_exp(-step) @ r_wc, position)
-        diff = plus - minus
-        if wrap:
-            diff = (diff + math.pi) % (2.0 * math.pi) - math.pi
-        cols.append(np.asarray(diff, dtype=np.float64).ravel() / (2.0 * _JAC_STEP))
-    return np.asarray(np.column_stack(cols), dtype=np.float64)
+            res = (self.chol @ e.reshape(-1, 2, 1)).reshape(-1, 2)
+        return _Lin(pc, res, e, self.jw, self.chol, self.sigma, self.info, self.grad)
 
 
-@dataclass(frozen=True)
-class _Uncertainty:
-    cov6: FloatArray  # (6, 6) over (centre xyz, world rotation xyz)
-    chi2: float  # whitened squared pixel residual
-    condition: float
+_ZERO3 = np.zeros(3)
 
 
-def _uncertainty(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
-    r_wc: FloatArray,
-    position: FloatArray,
-    pixel_sigma: float,
-    lamp_sigma: float,
-    priors: _Priors,
-) -> _Uncertainty:
-    n = len(world)
-    uv = _project(camera, world, r_wc, position)
-    j_pix = _numeric_jacobian(
-        lambda r, p: _project(camera, world, r, p).ravel(), r_wc, position
-    )  # (2N, 6)
-    info = np.zeros((6, 6))
-    chi2 = 0.0
-    for i in range(n):
-        ji = j_pix[2 * i : 2 * i + 2]
-        # A lamp displaced by dL moves its pixel like the camera displaced by -dL.
-        cov_i = pixel_sigma**2 * np.eye(2) + lamp_sigma**2 * (ji[:, :3] @ ji[:, :3].T)
-        w_i = np.linalg.inv(cov_i)
-        info += ji.T @ w_i @ ji
-        r_i = pixels[i] - uv[i]
-        chi2 += float(r_i @ w_i @ r_i)
-    if priors.gravity_cam is not None:
-        j_g = _numeric_jacobian(lambda r, p: r.T @ GRAVITY_WORLD, r_wc, position)
-        info += j_g.T @ j_g / priors.gravity_sigma**2
-    if priors.heading_rad is not None:
-        j_h = _numeric_jacobian(lambda r, p: np.array([_yaw_rad(r)]), r_wc, position, wrap=True)
-        info += j_h.T @ j_h / priors.heading_sigma**2
-    if priors.height_m is not None:
-        j_z = np.zeros((1, 6))
-        j_z[0, 2] = 1.0
-        info += j_z.T @ j_z / priors.height_sigma**2
-    eig = np.linalg.eigvalsh(info)
-    condition = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
-    cov6 = np.linalg.pinv(info) if not np.isfinite(condition) else np.linalg.inv(info)
-    return _Uncertainty(np.asarray(cov6, dtype=np.float64), chi2, condition)
+def _linearize(p: _Problem, r_wc: FloatArray, position: FloatArray) -> _Lin:
+    """Project the lamps and differentiate analytically (one OpenCV call, no per-lamp Python).
+
+    ``cv2.projectPoints`` of the lamps in camera axes with a zero pose returns, besides the
+    pixels, d(uv)/d(rvec, tvec) at zero: the derivatives w.r.t. a small camera-frame rotation
+    (``p_c -> p_c + phi x p_c``) and translation (``p_c -> p_c + t``) of the lamps, lens
+    distortion included. A world centre step ``dc`` moves them by ``t = -R^T dc``, a world
+    rotation ``w`` by ``phi = -R^T w``.
+    """
+    n = len(p.world)
+    pc = (p.world - position) @ r_wc
+    uv, jcv = cv2.projectPoints(pc, _ZERO3, _ZERO3, p.kmat, p.dist)
+    r_cw = -r_wc.T
+    tmat = np.zeros((6, 6))
+    tmat[:3, 3:] = r_cw  # rvec rows -> world rotation columns
+    tmat[3:, :3] = r_cw  # tvec rows -> centre columns
+    jac = jcv[:, :6] @ tmat
+    res = p.pixels - uv.reshape(n, 2)
+    chol: FloatArray | None = None
+    sigma = math.sqrt(p.sp2)
+    if p.sl2 > 0.0:
+        # A lamp displaced by dL moves its pixel like the camera displaced by -dL, so its
+        # covariance is sp2 I + sl2 A A^T with A = d(uv)/d(lamp in camera axes).
+        a = jcv[:, 3:6].reshape(n, 2, 3)
+        s = a @ a.transpose(0, 2, 1)
+        l00 = np.sqrt(p.sp2 + p.sl2 * s[:, 0, 0])
+        l10 = p.sl2 * s[:, 1, 0] / l00
+        l11 = np.sqrt(p.sp2 + p.sl2 * s[:, 1, 1] - l10 * l10)
+        chol = np.zeros((n, 2, 2))
+        chol[:, 0, 0] = l00
+        chol[:, 1, 0] = l10
+        chol[:, 1, 1] = l11
+        inv = np.zeros((n, 2, 2))
+        inv[:, 0, 0] = 1.0 / l00
+        inv[:, 1, 1] = 1.0 / l11
+        inv[:, 1, 0] = -l10 * inv[:, 0, 0] * inv[:, 1, 1]
+        jw = (inv @ jac.reshape(n, 2, 6)).reshape(2 * n, 6)
+        e = (inv @ res[:, :, None]).reshape(2 * n)
+    else:
+        jw = jac / sigma
+        e = res.reshape(2 * n) / sigma
+    return _Lin(pc, res, e, jw, chol, sigma, jw.T @ jw, jw.T @ e)
+
+
+def _gravity_jacobian(r_wc: FloatArray) -> FloatArray:
+    """d(predicted gravity in camera axes)/d(centre, world rotation), (3, 6)."""
+    j = np.zeros((3, 6))
+    j[:, 3:] = r_wc.T @ _SKEW_G
+    return j
+
+
+def _gravity_info(r_wc: FloatArray, sigma: float) -> FloatArray:
+    jg = _gravity_jacobian(r_wc)
+    return np.asarray(jg.T @ jg / sigma**2, dtype=np.float64)
+
+
+def _heading_info(r_wc: FloatArray, sigma: float) -> FloatArray:
+    """Information of a yaw measurement: d yaw / d(world rotation) in closed form."""
+    r00, r10, r20 = float(r_wc[0, 0]), float(r_wc[1, 0]), float(r_wc[2, 0])
+    h = r00 * r00 + r10 * r10
+    jh = np.zeros(6)
+    jh[3:] = (-r00 * r20 / h, -r10 * r20 / h, 1.0)
+    return np.asarray(np.outer(jh, jh) / sigma**2, dtype=np.float64)
+
+
+def _covariance(info: FloatArray) -> tuple[FloatArray, float]:
+    """(cov6, condition number) of an information matrix, from one eigendecomposition."""
+    eig, vec = np.linalg.eigh(0.5 * (info + info.T))
+    if not eig[0] > 0:
+        return np.asarray(np.linalg.pinv(info), dtype=np.float64), math.inf
+    return np.asarray((vec / eig) @ vec.T, dtype=np.float64), float(eig[-1] / eig[0])
 
 
 # --------------------------------------------------------------------------------------------
-# Candidate evaluation
+# Refinement and candidate evaluation
+
+
+@dataclass(frozen=True)
+class _Refined:
+    r_wc: FloatArray
+    position: FloatArray
+    lin: _Lin  # pixels at (r_wc, position), Jacobian from the last linearisation
+    info: FloatArray  # lin.info plus the gravity prior, when used
+    cost: float  # lin.chi2 plus the gravity prior's chi2, when used
+    dropped: bool = False  # stopped early: heading for a known pose, or hopeless
+
+
+def _with_prior(
+    lin: _Lin, r_wc: FloatArray, prior: tuple[FloatArray, float] | None
+) -> tuple[FloatArray, FloatArray, float]:
+    """(information, gradient, cost) of the pixels plus the gravity prior."""
+    if prior is None:
+        return lin.info, lin.grad, lin.chi2
+    g_cam, sigma = prior
+    jg = _gravity_jacobian(r_wc) / sigma
+    rg = (g_cam - r_wc.T @ GRAVITY_WORLD) / sigma
+    return lin.info + jg.T @ jg, lin.grad + jg.T @ rg, lin.chi2 + float(rg @ rg)
+
+
+def _refine(
+    p: _Problem,
+    r_wc: FloatArray,
+    position: FloatArray,
+    prior: tuple[FloatArray, float] | None = None,
+    start: _Lin | None = None,
+    max_iter: int = _MAX_ITER,
+    known: list[FloatArray] | None = None,
+    give_up: float = math.inf,
+) -> _Refined:
+    """Gauss-Newton on whitened pixels (+ gravity), damped (LM) only when a step fails.
+
+    ``prior`` is (gravity in camera axes, its sigma in radians); ``start`` a linearisation at
+    the start pose, if the caller has one. Refinement stops early (``dropped``) when it is
+    about to converge onto one of the ``known`` camera centres (within 2 mm), or when after 2
+    steps its cost is still above ``give_up``.
+    """
+    lin = _linearize(p, r_wc, position) if start is None else start
+    info, grad, cost = _with_prior(lin, r_wc, prior)
+    lam = 0.0
+    for it in range(max_iter):
+        h = info + lam * np.diag(np.diag(info) + 1e-12) if lam > 0.0 else info
+        try:
+            step = np.asarray(np.linalg.solve(h, grad), dtype=np.float64)
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(step)):
+            break
+        r_new = _so3_exp(step[3:]) @ r_wc
+        c_new = position + step[:3]
+        if float(step @ grad) < _DECREMENT_TOL or float(np.max(np.abs(step))) < _STEP_TOL:
+            # Converged: what is left after this step is second order; keep the Jacobian.
+            lin = lin.shifted(step, (p.world - c_new) @ r_new)
+            _, _, cost = _with_prior(lin, r_new, prior)
+            return _Refined(r_new, c_new, lin, info, cost)
+        lin_n = _linearize(p, r_new, c_new)
+        info_n, grad_n, cost_n = _with_prior(lin_n, r_new, prior)
+        if cost_n <= cost * (1.0 + 1e-12) + 1e-300:
+            r_wc, position, lin, info, grad, cost = r_new, c_new, lin_n, info_n, grad_n, cost_n
+            lam = 0.0 if lam < 1e-5 else lam / 10.0
+            near = known and float(np.max(np.abs(step))) < 1e-2
+            if (near and any(float(np.max(np.abs(position - q))) < 2e-3 for q in known or ())) or (
+                it >= 1 and cost > give_up
+            ):
+                return _Refined(r_wc, position, lin, info, cost, dropped=True)
+        else:
+            lam = 1e-4 if lam == 0.0 else lam * 10.0
+            if lam > 1e8:
+                break
+    return _Refined(r_wc, position, lin, info, cost)
 
 
 @dataclass(frozen=True)
@@ -300,6 +443,59 @@ class _Candidate:
     gravity_err_deg: float  # nan without gravity
     invalid: FailReason | None
     detail: str
+    chi2: float = 0.0  # pixel part of ``cost``
+    info: FloatArray | None = None  # (6, 6) information at the pose (pixels, + gravity if fused)
+    lin: _Lin | None = None  # the pixels' linearisation at the pose
+
+
+def _gravity_err_deg(r_wc: FloatArray, gravity_cam: FloatArray) -> float:
+    """Angle between measured gravity and that of the pose ``r_wc``, degrees."""
+    cosang = -float(r_wc[2] @ gravity_cam)  # r_wc.T @ (0, 0, -1) is -r_wc[2]
+    return math.degrees(math.acos(min(1.0, max(-1.0, cosang))))
+
+
+def _assess(
+    p: _Problem,
+    r_wc: FloatArray,
+    position: FloatArray,
+    lin: _Lin,
+    gravity_cam: FloatArray | None,
+    gravity_sigma: float,
+    info: FloatArray | None = None,
+) -> _Candidate:
+    z = lin.pc[:, 2]
+    invalid: FailReason | None = None
+    detail = ""
+    lowest = float(np.min(p.world[:, 2]))
+    if np.any(z <= 1e-9):
+        invalid = FailReason.BEHIND_CAMERA
+        detail = f"{int(np.sum(z <= 1e-9))} lamp(s) behind the camera"
+    elif position[2] >= lowest:
+        invalid = FailReason.ABOVE_LAMPS
+        detail = (
+            f"best fit puts the camera at z={position[2]:.2f} m, above the lamps "
+            f"(lowest z={lowest:.2f} m): mirrored lamp map or camera model?"
+        )
+    chi2 = lin.chi2
+    cost = chi2
+    grav_err = math.nan
+    if gravity_cam is not None:
+        grav_err = _gravity_err_deg(r_wc, gravity_cam)
+        cost += (math.radians(grav_err) / gravity_sigma) ** 2
+    n = len(lin.res)
+    return _Candidate(
+        r_wc=r_wc,
+        position=position,
+        residual_px=math.sqrt(float(np.sum(lin.res * lin.res)) / n),
+        whitened_rms=math.sqrt(chi2 / n),
+        cost=cost,
+        gravity_err_deg=grav_err,
+        invalid=invalid,
+        detail=detail,
+        chi2=chi2,
+        info=lin.info if info is None else info,
+        lin=lin,
+    )
 
 
 def _evaluate(
@@ -313,43 +509,10 @@ def _evaluate(
     gravity_cam: FloatArray | None,
     gravity_sigma: float,
 ) -> _Candidate:
-    p_c = (world - position) @ r_wc
-    z = p_c[:, 2]
-    invalid: FailReason | None = None
-    detail = ""
-    if np.any(z <= 1e-9):
-        invalid = FailReason.BEHIND_CAMERA
-        detail = f"{int(np.sum(z <= 1e-9))} lamp(s) behind the camera"
-    elif position[2] >= float(np.min(world[:, 2])):
-        invalid = FailReason.ABOVE_LAMPS
-        detail = (
-            f"best fit puts the camera at z={position[2]:.2f} m, above the lamps "
-            f"(lowest z={float(np.min(world[:, 2])):.2f} m): mirrored lamp map or camera model?"
-        )
-    uv = _project(camera, world, r_wc, position)
-    res = pixels - uv
-    sq = np.sum(res**2, axis=1)
-    f_mean = 0.5 * (camera.fx + camera.fy)
-    depth = np.maximum(np.abs(z), 1e-6)
-    sigma_eff2 = pixel_sigma**2 + (lamp_sigma * f_mean / depth) ** 2
-    wsq = sq / sigma_eff2
-    cost = float(np.sum(wsq))  # chi2 of the pixels (isotropic approximation)
-    grav_err = math.nan
-    if gravity_cam is not None:
-        pred = r_wc.T @ GRAVITY_WORLD
-        cosang = float(np.clip(pred @ gravity_cam, -1.0, 1.0))
-        grav_err = math.degrees(math.acos(cosang))
-        cost += (math.radians(grav_err) / gravity_sigma) ** 2
-    return _Candidate(
-        r_wc=r_wc,
-        position=position,
-        residual_px=float(np.sqrt(np.mean(sq))),
-        whitened_rms=float(np.sqrt(np.mean(wsq))),
-        cost=cost,
-        gravity_err_deg=grav_err,
-        invalid=invalid,
-        detail=detail,
-    )
+    """Residuals, cost and validity of one pose (``gravity_sigma`` in radians)."""
+    p = _Problem.build(camera, world, pixels, pixel_sigma, lamp_sigma)
+    lin = _linearize(p, r_wc, position)
+    return _assess(p, r_wc, position, lin, gravity_cam, gravity_sigma)
 
 
 def _fits(c: _Candidate) -> bool:
@@ -369,172 +532,285 @@ def _gravity_gate_deg(gravity_sigma_deg: float) -> float:
 def _p3p(bearings: FloatArray, world: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
     """All P3P poses for 3 lamps (OpenCV 5 needs 4 points for its P3P solvers).
 
-    With distances ``s_i`` along the unit bearings, ``s2`` and ``s3`` follow from ``s1`` through
-    the law of cosines (two signs each); the remaining side gives a 1-D equation in ``s1`` whose
-    sign changes are bracketed on a dense grid and polished by bisection.
+    With distances ``s_i`` along the unit bearings, ``u = s2 / s1`` and ``v = s3 / s1``, the
+    law of cosines for the three sides gives two conics in (u, v); their difference is linear in
+    ``u``, and substituting it back leaves a quartic in ``v`` (Grunert's formulation).
     """
     j1, j2, j3 = bearings
-    c_ab, c_ac, c_bc = float(j1 @ j2), float(j1 @ j3), float(j2 @ j3)
-    d12 = float(np.linalg.norm(world[0] - world[1]))
-    d13 = float(np.linalg.norm(world[0] - world[2]))
-    d23 = float(np.linalg.norm(world[1] - world[2]))
-    s1_max = min(
-        d12 / math.sqrt(max(1.0 - c_ab**2, 1e-15)), d13 / math.sqrt(max(1.0 - c_ac**2, 1e-15))
-    )
-
-    def branches(
-        s1: FloatArray, sign2: float, sign3: float
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        r2 = np.sqrt(np.maximum(d12**2 - s1**2 * (1.0 - c_ab**2), 0.0))
-        r3 = np.sqrt(np.maximum(d13**2 - s1**2 * (1.0 - c_ac**2), 0.0))
-        s2 = s1 * c_ab + sign2 * r2
-        s3 = s1 * c_ac + sign3 * r3
-        f = s2**2 + s3**2 - 2.0 * s2 * s3 * c_bc - d23**2
-        return f, s2, s3
-
+    c12, c13, c23 = float(j1 @ j2), float(j1 @ j3), float(j2 @ j3)
+    d12 = float(np.sum((world[0] - world[1]) ** 2))
+    d13 = float(np.sum((world[0] - world[2]) ** 2))
+    d23 = float(np.sum((world[1] - world[2]) ** 2))
+    if min(d12, d13, d23) < 1e-18:
+        return []
+    q = np.array([1.0, -2.0 * c13, 1.0])  # 1 - 2 c13 v + v^2, increasing powers
+    num = (d23 - d12) * q - d13 * np.array([-1.0, 0.0, 1.0])  # u = num(v) / den(v)
+    den = np.array([2.0 * d13 * c12, -2.0 * d13 * c23])
+    poly = np.zeros(5)
+    dd = np.convolve(den, den)
+    poly[:3] += d13 * dd
+    poly += d13 * np.convolve(num, num)
+    poly[:4] -= 2.0 * d13 * c12 * np.convolve(num, den)
+    poly -= d12 * np.convolve(q, dd)
+    if not np.all(np.isfinite(poly)) or float(np.max(np.abs(poly))) == 0.0:
+        return []
+    roots = np.roots(poly[::-1])
     out: list[tuple[FloatArray, FloatArray]] = []
-    grid = np.linspace(1e-6, s1_max * (1.0 - 1e-12), 4000)
-    for sign2 in (1.0, -1.0):
-        for sign3 in (1.0, -1.0):
-            f, _, _ = branches(grid, sign2, sign3)
-            idx = np.nonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)[0]
-            for i in idx:
-                lo, hi = float(grid[i]), float(grid[i + 1])
-                f_lo = float(f[i])
-                for _ in range(60):
-                    mid = 0.5 * (lo + hi)
-                    f_mid = float(branches(np.array([mid]), sign2, sign3)[0][0])
-                    if (f_mid < 0) == (f_lo < 0):
-                        lo, f_lo = mid, f_mid
-                    else:
-                        hi = mid
-                s1 = np.array([0.5 * (lo + hi)])
-                _, s2, s3 = branches(s1, sign2, sign3)
-                if s2[0] <= 0 or s3[0] <= 0:
-                    continue
-                p_c = np.vstack([s1[0] * j1, s2[0] * j2, s3[0] * j3])
-                out.append(_kabsch(p_c, world))
+    for root in roots:
+        v = float(root.real)
+        if abs(root.imag) > 1e-4 * (1.0 + abs(v)) or v <= 0.0:
+            continue
+        den_v = den[0] + den[1] * v
+        qv = 1.0 - 2.0 * c13 * v + v * v
+        if abs(den_v) < 1e-12 * d13 or qv <= 0.0:
+            continue
+        u = float(num[0] + num[1] * v + num[2] * v * v) / den_v
+        if u <= 0.0:
+            continue
+        s1 = math.sqrt(d13 / qv)
+        p_c = np.vstack([s1 * j1, u * s1 * j2, v * s1 * j3])
+        out.append(_kabsch(p_c, world))
     return out
 
 
-def _refine_lm(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
-    r_wc: FloatArray,
-    position: FloatArray,
-) -> tuple[FloatArray, FloatArray]:
-    rvec, tvec = _to_cv(r_wc, position)
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-12)
-    rv, tv = cv2.solvePnPRefineLM(
-        world.reshape(-1, 1, 3),
-        pixels.reshape(-1, 1, 2),
-        camera.matrix,
-        camera.dist_coeffs,
-        rvec,
-        tvec,
-        criteria,
-    )
-    return _from_cv(np.asarray(rv, dtype=np.float64), np.asarray(tv, dtype=np.float64))
+_PNP_FLAGS = {"ippe": cv2.SOLVEPNP_IPPE, "sqpnp": cv2.SOLVEPNP_SQPNP, "epnp": cv2.SOLVEPNP_EPNP}
 
 
-def _pnp_candidates(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
-    gravity_cam: FloatArray | None,
+def _cv_seeds(p: _Problem, method: str) -> list[tuple[FloatArray, FloatArray]]:
+    """OpenCV PnP on the undistorted normalised pixels (identity intrinsics, no distortion).
+
+    IPPE gets the lamps flattened onto their plane (it returns nothing for points off a plane);
+    the refinement then uses the true lamps.
+    """
+    obj = p.flat if method == "ippe" and p.flat is not None else p.world
+    try:
+        _, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+            obj.reshape(-1, 1, 3),
+            p.xn.reshape(-1, 1, 2),
+            np.eye(3),
+            None,
+            flags=_PNP_FLAGS[method],
+        )
+    except cv2.error:
+        return []
+    return [
+        _from_cv(np.asarray(rv, dtype=np.float64), np.asarray(tv, dtype=np.float64))
+        for rv, tv in zip(rvecs, tvecs, strict=False)
+    ]
+
+
+def _flip(p: _Problem, r_wc: FloatArray, position: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The planar flip partner of a pose (exact for an orthographic view of a planar map).
+
+    Seen along the line of sight ``v`` to the lamps' centroid, a plane tilted one way and the
+    same plane tilted the other way give the same image: the camera-frame plane axes differ by
+    the reflection ``H = I - 2 v v^T``. With ``D = I - 2 n n^T`` the reflection through the
+    lamps' plane (normal ``n``), ``R_cw' = H R_cw D`` is a proper rotation; the centroid keeps
+    its camera-frame position.
+    """
+    assert p.normal is not None
+    m = p.world.mean(axis=0)
+    pcm = r_wc.T @ (m - position)
+    v = pcm / math.sqrt(float(pcm @ pcm))
+    h = np.eye(3) - 2.0 * np.outer(v, v)
+    d = np.eye(3) - 2.0 * np.outer(p.normal, p.normal)
+    r_cw = h @ r_wc.T @ d
+    return np.asarray(r_cw.T, dtype=np.float64), np.asarray(m - r_cw.T @ pcm, dtype=np.float64)
+
+
+_LEVEL = np.array([0.0, 0.0, -1.0])  # gravity of a level, upward-looking camera
+_UPWARD_COS = math.cos(math.radians(30.0))
+
+
+def _pair_seed(p: _Problem, gravity_cam: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
+    """The two-lamp closed form on the most separated pair: a seed in the basin of poses that
+    agree with ``gravity_cam`` (the measured one, or that of a level camera)."""
+    d = np.sum((p.world[:, None, :2] - p.world[None, :, :2]) ** 2, axis=2)
+    i, j = np.unravel_index(int(np.argmax(d)), d.shape)
+    two = _two_lamp_closed_form(p.subset(np.array([i, j])), gravity_cam, None)
+    if isinstance(two[0], FailReason):
+        return []
+    return [(np.asarray(two[0]), np.asarray(two[1]))]
+
+
+def _seeds(
+    p: _Problem, stage: int, gravity_cam: FloatArray | None
 ) -> list[tuple[FloatArray, FloatArray]]:
-    n = len(world)
-    obj = world.reshape(-1, 1, 3)
-    img = pixels.reshape(-1, 1, 2)
-    seeds: list[tuple[FloatArray, FloatArray]] = []
-    flags = [cv2.SOLVEPNP_SQPNP]
-    if n >= 4:
-        flags += [cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_EPNP]
-    for flag in flags:
-        try:
-            _, rvecs, tvecs, _ = cv2.solvePnPGeneric(
-                obj, img, camera.matrix, camera.dist_coeffs, flags=flag
-            )
-        except cv2.error:
-            continue
-        for rv, tv in zip(rvecs, tvecs, strict=False):
-            seeds.append(
-                _from_cv(np.asarray(rv, dtype=np.float64), np.asarray(tv, dtype=np.float64))
-            )
-    if n == 3:
-        seeds += _p3p(_bearings(camera, pixels), world)
+    """Stage 0: the cheap seeds that cover the usual case; 1: the level-camera seed; 2: the rest.
+
+    Stage 0: nearly planar lamps: IPPE's two poses (or, where IPPE fails -- three of four lamps
+    in a row -- SQPnP's pose and its flip partner); other layouts: SQPnP; three lamps: P3P.
+    Stage 1 (no gravity, and no pose found so far looks up within 30 deg): the two-lamp
+    pose of a level camera, since the IPPE / SQPnP poses of a few close lamps with map errors
+    can all miss the physically plausible basin. Stage 2 (nothing acceptable yet): SQPnP, EPnP,
+    their flip partners and the two-lamp pose for gravity.
+    """
+    n = len(p.world)
+    planar = p.flat is not None
+    if stage == 0:
+        if n == 3:
+            return _p3p(_unit_rows(p.xn), p.world)
+        if not planar:
+            seeds = _cv_seeds(p, "sqpnp")
+        else:
+            seeds = _cv_seeds(p, "ippe")
+            if len(seeds) < 2:
+                seeds = seeds or _cv_seeds(p, "sqpnp")
+                seeds += [_flip(p, r, c) for r, c in seeds]
+        return seeds
+    if stage == 1:
+        return _pair_seed(p, _LEVEL) if n > 3 and gravity_cam is None else []
+    seeds = _cv_seeds(p, "sqpnp") if n == 3 else _cv_seeds(p, "sqpnp") + _cv_seeds(p, "epnp")
+    if planar:
+        seeds += [_flip(p, r, c) for r, c in seeds]
     if gravity_cam is not None:
-        # The most separated pair with gravity gives a seed in the gravity-consistent basin.
-        d = np.linalg.norm(world[:, None, :2] - world[None, :, :2], axis=2)
-        i, j = np.unravel_index(int(np.argmax(d)), d.shape)
-        two = _two_lamp_closed_form(camera, world[[i, j]], pixels[[i, j]], gravity_cam, None)
-        if not isinstance(two[0], FailReason):
-            seeds.append((np.asarray(two[0]), np.asarray(two[1])))
-    out: list[tuple[FloatArray, FloatArray]] = []
+        seeds += _pair_seed(p, gravity_cam)
+    return seeds
+
+
+def _refine_seeds(
+    p: _Problem,
+    seeds: list[tuple[FloatArray, FloatArray]],
+    gravity_cam: FloatArray | None,
+    gravity_sigma: float,
+    known: list[_Candidate],
+) -> list[_Candidate]:
+    """Refine seeds in order of their starting cost into distinct candidate poses.
+
+    A refinement stops early when it heads for a pose already found, or when after a few steps
+    it is still more than ``_SKIP_CHI2`` (scaled like the ambiguity test) above the best valid
+    pose so far: such a pose could not fit about as well.
+    """
+    dof = 2 * len(p.world) - 6
+    start: list[tuple[float, FloatArray, FloatArray, _Lin]] = []
     for r_wc, position in seeds:
         if not (np.all(np.isfinite(r_wc)) and np.all(np.isfinite(position))):
             continue
-        try:
-            r_wc, position = _refine_lm(camera, world, pixels, r_wc, position)
-        except cv2.error:
-            pass
-        if not (np.all(np.isfinite(r_wc)) and np.all(np.isfinite(position))):
+        lin = _linearize(p, r_wc, position)
+        cost = lin.chi2
+        if gravity_cam is not None:
+            cost += (math.radians(_gravity_err_deg(r_wc, gravity_cam)) / gravity_sigma) ** 2
+        start.append((cost, r_wc, position, lin))
+    start.sort(key=lambda s: s[0])
+    good = [c for c in known if c.invalid is None and _fits(c)]
+    best = min(good, key=lambda c: c.cost) if good else None
+    out: list[_Candidate] = []
+    for _, r_wc, position, lin in start:
+        give_up = math.inf
+        if best is not None:
+            scale = max(1.0, best.chi2 / dof) if dof > 0 else 1.0
+            give_up = best.cost + _SKIP_CHI2 * scale
+        found = [c.position for c in (*known, *out)]
+        ref = _refine(p, r_wc, position, start=lin, known=found, give_up=give_up)
+        if ref.dropped or not (np.all(np.isfinite(ref.r_wc)) and np.all(np.isfinite(ref.position))):
             continue
         if any(
-            np.linalg.norm(position - p) < 1e-7 and np.linalg.norm(r_wc - r) < 1e-7 for r, p in out
+            np.linalg.norm(ref.position - c.position) < 1e-5
+            and np.linalg.norm(ref.r_wc - c.r_wc) < 1e-5
+            for c in (*known, *out)
         ):
             continue
-        out.append((r_wc, position))
+        cand = _assess(p, ref.r_wc, ref.position, ref.lin, gravity_cam, gravity_sigma)
+        out.append(cand)
+        if cand.invalid is None and _fits(cand) and (best is None or cand.cost < best.cost):
+            best = cand
     return out
 
 
+@dataclass(frozen=True)
+class _Pick:
+    best: _Candidate | None  # best fitting valid candidate
+    best_invalid: _Candidate | None  # best fitting invalid candidate
+    cands: list[_Candidate]
+    alternatives: list[_Candidate]  # valid candidates that fit about as well as ``best``
+
+
+def _choose(
+    valid: list[_Candidate], dof: int, prefer_upward: bool
+) -> tuple[_Candidate, list[_Candidate]]:
+    """The chosen pose and the distinct ones that fit about as well (see module docstring).
+
+    Distinct: camera centres further apart than 3 sigma of the best pose's centre (closer
+    minima are one solution for every practical purpose).
+    """
+    ranked = sorted(valid, key=lambda c: c.cost)
+    top = ranked[0]
+    scale = max(1.0, top.chi2 / dof) if dof > 0 else 1.0
+    close = [c for c in ranked[1:] if (c.cost - top.cost) / scale <= AMBIGUITY_CHI2]
+    if not close:
+        return top, []
+    sep = 1e-3
+    if top.info is not None:
+        cov6, _ = _covariance(top.info)
+        sep = max(sep, 3.0 * math.sqrt(max(float(np.trace(cov6[:3, :3])) * scale, 0.0)))
+    group = [top]
+    for c in close:
+        if all(float(np.linalg.norm(c.position - o.position)) > sep for o in group):
+            group.append(c)
+    chosen = max(group, key=lambda c: float(c.r_wc[2, 2])) if prefer_upward else top
+    return chosen, [c for c in group if c is not chosen]
+
+
 def _best_pnp(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
-    pixel_sigma: float,
-    lamp_sigma: float,
+    p: _Problem,
     gravity_cam: FloatArray | None,
     gravity_sigma_deg: float,
-) -> tuple[_Candidate | None, _Candidate | None, list[_Candidate]]:
-    """(best fitting valid candidate, best fitting invalid candidate, all candidates)."""
+    prefer_upward: bool,
+) -> _Pick:
     gravity_sigma = math.radians(gravity_sigma_deg)
-    cands = [
-        _evaluate(camera, world, pixels, r, p, pixel_sigma, lamp_sigma, gravity_cam, gravity_sigma)
-        for r, p in _pnp_candidates(camera, world, pixels, gravity_cam)
-    ]
-    fitting = [c for c in cands if _fits(c)]
-    valid = [c for c in fitting if c.invalid is None]
-    invalid = [c for c in fitting if c.invalid is not None]
-    best_valid = None
-    if valid:
-        if gravity_cam is None and len(world) == 3 and len(valid) > 1:
-            # Three lamps and no gravity: P3P is ambiguous; prefer the most upward-looking pose
-            # (lamps are on the ceiling), the closest one to a level camera.
-            best_valid = max(valid, key=lambda c: float(c.r_wc[2, 2]))
-        else:
-            best_valid = min(valid, key=lambda c: c.cost)
+    gate_deg = _gravity_gate_deg(gravity_sigma_deg)
+    cands: list[_Candidate] = []
+    valid: list[_Candidate] = []
+    invalid: list[_Candidate] = []
+    for stage in (0, 1, 2):
+        if stage == 1 and (
+            gravity_cam is not None or any(float(c.r_wc[2, 2]) >= _UPWARD_COS for c in valid)
+        ):
+            continue
+        seeds = _seeds(p, stage, gravity_cam)
+        cands += _refine_seeds(p, seeds, gravity_cam, gravity_sigma, cands)
+        fitting = [c for c in cands if _fits(c)]
+        valid = [c for c in fitting if c.invalid is None]
+        invalid = [c for c in fitting if c.invalid is not None]
+        good = valid and (gravity_cam is None or min(c.gravity_err_deg for c in valid) <= gate_deg)
+        if good and (stage > 0 or gravity_cam is not None):
+            break
+        if good and any(float(c.r_wc[2, 2]) >= _UPWARD_COS for c in valid):
+            break
     best_invalid = min(invalid, key=lambda c: c.cost) if invalid else None
-    return best_valid, best_invalid, cands
+    if not valid:
+        return _Pick(None, best_invalid, cands, [])
+    best, alternatives = _choose(valid, 2 * len(p.world) - 6, prefer_upward)
+    return _Pick(best, best_invalid, cands, alternatives)
+
+
+def _ambiguity_note(n: int, gravity_cam: FloatArray | None, pick: _Pick, upward: bool) -> str:
+    best = pick.best
+    assert best is not None
+    k = len(pick.alternatives) + 1
+    how = "the most upward-looking" if upward else "the lowest cost"
+    if n == 3 and gravity_cam is None:
+        return f"3 lamps without gravity_cam: {k} P3P poses fit; chose {how}"
+    far = max(float(np.linalg.norm(c.position - best.position)) for c in pick.alternatives)
+    what = "pixels and gravity" if gravity_cam is not None else "the pixels"
+    return (
+        f"ambiguous: {k} poses (up to {far * 100:.0f} cm apart, a mirror pose) fit {what} "
+        f"about equally; chose {how}, accuracy_m covers them"
+    )
 
 
 def _solve_pnp(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
+    p: _Problem,
     gravity_cam: FloatArray | None,
     heading_deg: float | None,
-    pixel_sigma: float,
-    lamp_sigma: float,
     gravity_sigma_deg: float,
+    prefer_upward: bool,
 ) -> PoseSolution:
-    n = len(world)
+    n = len(p.world)
     mask = np.ones(n, dtype=bool)
     notes: list[str] = []
-    best, best_invalid, cands = _best_pnp(
-        camera, world, pixels, pixel_sigma, lamp_sigma, gravity_cam, gravity_sigma_deg
-    )
+    pick = _best_pnp(p, gravity_cam, gravity_sigma_deg, prefer_upward)
+    best, best_invalid, cands = pick.best, pick.best_invalid, pick.cands
     if best is None and best_invalid is not None and best_invalid.invalid is not None:
         return _fail(best_invalid.invalid, best_invalid.detail, METHOD_PNP)
     gate_deg = _gravity_gate_deg(gravity_sigma_deg)
@@ -548,22 +824,19 @@ def _solve_pnp(
         detail = f"{best_invalid.detail}; only that pose agrees with gravity_cam"
         return _fail(best_invalid.invalid, detail, METHOD_PNP)
     if best is None and n >= 5:
-        loo: list[tuple[int, _Candidate]] = []
+        loo: list[tuple[int, _Pick]] = []
         for drop in range(n):
-            keep = np.arange(n) != drop
-            b, _, _ = _best_pnp(
-                camera,
-                world[keep],
-                pixels[keep],
-                pixel_sigma,
-                lamp_sigma,
+            sub = _best_pnp(
+                p.subset(np.arange(n) != drop),
                 gravity_cam,
                 gravity_sigma_deg,
+                prefer_upward,
             )
-            if b is not None:
-                loo.append((drop, b))
+            if sub.best is not None:
+                loo.append((drop, sub))
         if loo:
-            drop, best = min(loo, key=lambda t: t[1].cost)
+            drop, pick = min(loo, key=lambda t: t[1].best.cost if t[1].best else math.inf)
+            best = pick.best
             mask[drop] = False
             notes.append(f"lamp {drop} rejected as an outlier (leave-one-out)")
     if best is None:
@@ -573,31 +846,28 @@ def _solve_pnp(
         if top.invalid is not None:
             return _fail(top.invalid, top.detail, METHOD_PNP)
         best = top
+        pick = _Pick(top, None, cands, [])
         notes.append(
-            f"residual {top.residual_px:.1f} px is large for pixel_sigma={pixel_sigma:g}: "
+            f"residual {top.residual_px:.1f} px is large for pixel_sigma={math.sqrt(p.sp2):g}: "
             "pose unreliable (misidentified lamp or wrong map?)"
         )
-    if n == 3 and gravity_cam is None:
-        distinct = {tuple(np.round(c.position, 3)) for c in cands if c.invalid is None and _fits(c)}
-        if len(distinct) > 1:
-            notes.append(
-                f"3 lamps without gravity_cam: {len(distinct)} P3P poses fit; "
-                "chose the most upward-looking"
-            )
-    w, p = world[mask], pixels[mask]
-    unc = _uncertainty(camera, w, p, best.r_wc, best.position, pixel_sigma, lamp_sigma, _Priors())
-    degenerate = unc.condition > MAX_CONDITION
+    if pick.alternatives:
+        notes.append(_ambiguity_note(n, gravity_cam, pick, prefer_upward))
+    q = p.subset(mask) if not mask.all() else p
+    assert best.info is not None
+    cov6, condition = _covariance(best.info)
+    degenerate = condition > MAX_CONDITION
     if degenerate and gravity_cam is None:
         return _fail(
             FailReason.DEGENERATE, "PnP pose is not observable from these lamps", METHOD_PNP
         )
-    dof = 2 * len(w) - 6
-    scale = max(1.0, unc.chi2 / dof) if dof > 0 else 1.0
-    cov = unc.cov6[:3, :3] * scale
+    dof = 2 * len(q.world) - 6
+    scale = max(1.0, best.chi2 / dof) if dof > 0 else 1.0
+    cov = cov6[:3, :3] * scale
     msg = f"PnP with {int(mask.sum())} lamps"
     if gravity_cam is not None and not math.isnan(best.gravity_err_deg):
         # Compare with the combined uncertainty of gravity and of the PnP tilt itself.
-        tilt_var = scale * max(float(unc.cov6[3, 3]), float(unc.cov6[4, 4]))
+        tilt_var = scale * max(float(cov6[3, 3]), float(cov6[4, 4]))
         limit = math.degrees(
             GRAVITY_GATE * math.sqrt(math.radians(gravity_sigma_deg) ** 2 + tilt_var)
         )
@@ -606,7 +876,7 @@ def _solve_pnp(
                 f"gravity_cam disagrees with the PnP tilt by {best.gravity_err_deg:.1f} deg "
                 f"(limit {limit:.1f} deg), not fused"
             )
-            if len(w) == 3:
+            if len(q.world) == 3:
                 # Three lamps cannot check themselves: a mirrored map fits them exactly.
                 return _fail(
                     FailReason.NO_CONVERGENCE,
@@ -616,79 +886,42 @@ def _solve_pnp(
                 )
             notes.append(text)
         else:
-            fused = _fuse_gravity(
-                camera, w, p, best, pixel_sigma, lamp_sigma, gravity_cam, gravity_sigma_deg
-            )
+            fused = _fuse_gravity(q, best, gravity_cam, gravity_sigma_deg)
             if fused.invalid is not None:
                 return _fail(fused.invalid, fused.detail, METHOD_PNP)
-            priors = _Priors(gravity_cam=gravity_cam, gravity_sigma=math.radians(gravity_sigma_deg))
-            unc = _uncertainty(
-                camera, w, p, fused.r_wc, fused.position, pixel_sigma, lamp_sigma, priors
-            )
-            if unc.condition > MAX_CONDITION:
+            assert fused.info is not None
+            cov6, condition = _covariance(fused.info)
+            if condition > MAX_CONDITION:
                 return _fail(
                     FailReason.DEGENERATE, "PnP pose is not observable from these lamps", METHOD_PNP
                 )
             g_chi2 = (math.radians(fused.gravity_err_deg) / math.radians(gravity_sigma_deg)) ** 2
-            scale = max(1.0, (unc.chi2 + g_chi2) / (dof + 2))
-            cov = unc.cov6[:3, :3] * scale
+            scale = max(1.0, (fused.chi2 + g_chi2) / (dof + 2))
+            cov = cov6[:3, :3] * scale
             best = fused
             msg += " + gravity"
+    for alt in pick.alternatives:
+        d = alt.position - best.position
+        cov = cov + np.outer(d, d) / 4.0
     _heading_note(best.r_wc, heading_deg, notes)
     return _success(METHOD_PNP, msg, notes, best, cov, mask)
 
 
 def _fuse_gravity(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
+    p: _Problem,
     start: _Candidate,
-    pixel_sigma: float,
-    lamp_sigma: float,
     gravity_cam: FloatArray,
     gravity_sigma_deg: float,
 ) -> _Candidate:
-    """Levenberg-Marquardt on whitened pixel residuals plus the gravity direction.
+    """Gauss-Newton on whitened pixel residuals plus the gravity direction.
 
     The horizontal position of a PnP pose is strongly coupled with its tilt (shifting the
     camera and tilting it back barely changes the image of a small lamp patch); an
     accelerometer pins the tilt, so fusing it is worth most with few or close lamps.
     """
-    f_mean = 0.5 * (camera.fx + camera.fy)
-    depth = np.maximum(((world - start.position) @ start.r_wc)[:, 2], 1e-6)
-    sigma = np.sqrt(pixel_sigma**2 + (lamp_sigma * f_mean / depth) ** 2)[:, None]
     g_sigma = math.radians(gravity_sigma_deg)
-
-    def residual(r_wc: FloatArray, position: FloatArray) -> FloatArray:
-        rp = (pixels - _project(camera, world, r_wc, position)) / sigma
-        rg = (gravity_cam - r_wc.T @ GRAVITY_WORLD) / g_sigma
-        return np.concatenate([rp.ravel(), rg])
-
-    r_wc, position = start.r_wc, start.position
-    res = residual(r_wc, position)
-    cost = float(res @ res)
-    lam = 1e-3
-    for _ in range(30):
-        jac = _numeric_jacobian(residual, r_wc, position)
-        jtj, jtr = jac.T @ jac, jac.T @ res
-        step: FloatArray = np.asarray(
-            np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtr), dtype=np.float64
-        )
-        r_new, p_new = _so3_exp(step[3:]) @ r_wc, position + step[:3]
-        res_new = residual(r_new, p_new)
-        cost_new = float(res_new @ res_new)
-        if cost_new < cost:
-            r_wc, position, res, cost = r_new, p_new, res_new, cost_new
-            lam = max(lam / 10.0, 1e-9)
-            if float(np.max(np.abs(step))) < 1e-10:
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e6:
-                break
-    return _evaluate(
-        camera, world, pixels, r_wc, position, pixel_sigma, lamp_sigma, gravity_cam, g_sigma
-    )
+    ref = _refine(p, start.r_wc, start.position, (gravity_cam, g_sigma), start=start.lin)
+    return _assess(p, ref.r_wc, ref.position, ref.lin, gravity_cam, g_sigma, ref.info)
 
 
 # --------------------------------------------------------------------------------------------
@@ -696,14 +929,13 @@ def _fuse_gravity(
 
 
 def _two_lamp_closed_form(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
+    p: _Problem,
     gravity_cam: FloatArray,
     heading_deg: float | None,
 ) -> tuple[FloatArray, FloatArray] | tuple[FailReason, str]:
+    world = p.world
     r_lc = tilt_from_gravity(gravity_cam)
-    d = _bearings(camera, pixels) @ r_lc.T  # rays in the levelled frame, (2, 3)
+    d = _unit_rows(p.xn) @ r_lc.T  # rays in the levelled frame, (2, 3)
     if np.any(d[:, 2] <= 1e-9):
         return (
             FailReason.ABOVE_LAMPS,
@@ -712,7 +944,7 @@ def _two_lamp_closed_form(
     f = d[:, :2] / d[:, 2:3]  # horizontal offset per metre of height
     delta = float(world[0, 2] - world[1, 2])
     w_vec = world[0, :2] - world[1, :2]
-    dist = float(np.linalg.norm(w_vec))
+    dist = math.hypot(float(w_vec[0]), float(w_vec[1]))
     df = f[0] - f[1]
     a = float(df @ df)
     if dist < 1e-6 or a < 1e-12:
@@ -732,9 +964,8 @@ def _two_lamp_closed_form(
         v_vec = h1 * f[0] - h2 * f[1]
         yaw = math.atan2(w_vec[1], w_vec[0]) - math.atan2(v_vec[1], v_vec[0])
         rz = rot_z(yaw)
-        centre_xy = np.mean(
-            [world[0, :2] - h1 * rz[:2, :2] @ f[0], world[1, :2] - h2 * rz[:2, :2] @ f[1]], axis=0
-        )
+        r2 = rz[:2, :2]
+        centre_xy = 0.5 * (world[0, :2] - h1 * (r2 @ f[0]) + world[1, :2] - h2 * (r2 @ f[1]))
         position = np.array([centre_xy[0], centre_xy[1], world[0, 2] - h1])
         sols.append((np.asarray(rz @ r_lc, dtype=np.float64), position))
     if not sols:
@@ -747,86 +978,58 @@ def _two_lamp_closed_form(
 
 
 def _solve_two_lamp(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
+    p: _Problem,
     gravity_cam: FloatArray,
     heading_deg: float | None,
-    pixel_sigma: float,
-    lamp_sigma: float,
     gravity_sigma_deg: float,
     mask: NDArray[np.bool_],
     note: str = "",
 ) -> PoseSolution:
-    sol = _two_lamp_closed_form(camera, world, pixels, gravity_cam, heading_deg)
+    sol = _two_lamp_closed_form(p, gravity_cam, heading_deg)
     if isinstance(sol[0], FailReason):
         return _fail(sol[0], str(sol[1]), METHOD_TWO_LAMP)
     r_wc, position = np.asarray(sol[0]), np.asarray(sol[1])
-    priors = _Priors(gravity_cam=gravity_cam, gravity_sigma=math.radians(gravity_sigma_deg))
-    unc = _uncertainty(camera, world, pixels, r_wc, position, pixel_sigma, lamp_sigma, priors)
-    if unc.condition > MAX_CONDITION:
+    g_sigma = math.radians(gravity_sigma_deg)
+    lin = _linearize(p, r_wc, position)
+    cov6, condition = _covariance(lin.info + _gravity_info(r_wc, g_sigma))
+    if condition > MAX_CONDITION:
         return _fail(FailReason.DEGENERATE, "two-lamp pose is not observable", METHOD_TWO_LAMP)
-    cand = _evaluate(
-        camera,
-        world,
-        pixels,
-        r_wc,
-        position,
-        pixel_sigma,
-        lamp_sigma,
-        gravity_cam,
-        math.radians(gravity_sigma_deg),
-    )
+    cand = _assess(p, r_wc, position, lin, gravity_cam, g_sigma)
     notes = [note] if note else []
     _heading_note(r_wc, heading_deg, notes)
-    return _success(METHOD_TWO_LAMP, "2 lamps + gravity", notes, cand, unc.cov6[:3, :3], mask)
+    return _success(METHOD_TWO_LAMP, "2 lamps + gravity", notes, cand, cov6[:3, :3], mask)
 
 
 def _two_lamp_fallback(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
+    p: _Problem,
     gravity_cam: FloatArray,
     heading_deg: float | None,
-    pixel_sigma: float,
-    lamp_sigma: float,
     gravity_sigma_deg: float,
     note: str,
 ) -> PoseSolution:
-    """Two-lamp solver on the most separated pair of ``world`` (N >= 3, PnP unusable)."""
+    """Two-lamp solver on the most separated pair of the lamps (N >= 3, PnP unusable)."""
+    world = p.world
     dd = np.linalg.norm(world[:, None, :] - world[None, :, :], axis=2)
     i, j = np.unravel_index(int(np.argmax(dd)), dd.shape)
     mask = np.zeros(len(world), dtype=bool)
     mask[[i, j]] = True
     return _solve_two_lamp(
-        camera,
-        world[mask],
-        pixels[mask],
-        gravity_cam,
-        heading_deg,
-        pixel_sigma,
-        lamp_sigma,
-        gravity_sigma_deg,
-        mask,
-        note=note,
+        p.subset(mask), gravity_cam, heading_deg, gravity_sigma_deg, mask, note=note
     )
 
 
 def _solve_one_lamp(
-    camera: CameraModel,
-    world: FloatArray,
-    pixels: FloatArray,
+    p: _Problem,
     gravity_cam: FloatArray,
     heading_deg: float,
     camera_height_m: float,
-    pixel_sigma: float,
-    lamp_sigma: float,
     gravity_sigma_deg: float,
     heading_sigma_deg: float,
     height_sigma_m: float,
 ) -> PoseSolution:
+    world = p.world
     r_wc = rot_z(math.radians(heading_deg)) @ tilt_from_gravity(gravity_cam)
-    ray = r_wc @ _bearings(camera, pixels)[0]
+    ray = r_wc @ _unit_rows(p.xn)[0]
     height = float(world[0, 2]) - camera_height_m
     if height <= 0:
         return _fail(
@@ -839,32 +1042,19 @@ def _solve_one_lamp(
             FailReason.ABOVE_LAMPS, "the lamp ray points level or downwards", METHOD_ONE_LAMP
         )
     position = world[0] - ray * (height / ray[2])
-    priors = _Priors(
-        gravity_cam=gravity_cam,
-        gravity_sigma=math.radians(gravity_sigma_deg),
-        heading_rad=math.radians(heading_deg),
-        heading_sigma=math.radians(heading_sigma_deg),
-        height_m=camera_height_m,
-        height_sigma=height_sigma_m,
-    )
-    unc = _uncertainty(camera, world, pixels, r_wc, position, pixel_sigma, lamp_sigma, priors)
-    cand = _evaluate(
-        camera,
-        world,
-        pixels,
-        r_wc,
-        position,
-        pixel_sigma,
-        lamp_sigma,
-        gravity_cam,
-        math.radians(gravity_sigma_deg),
-    )
+    g_sigma = math.radians(gravity_sigma_deg)
+    lin = _linearize(p, r_wc, position)
+    info = lin.info + _gravity_info(r_wc, g_sigma)
+    info += _heading_info(r_wc, math.radians(heading_sigma_deg))
+    info[2, 2] += 1.0 / height_sigma_m**2
+    cov6, _ = _covariance(info)
+    cand = _assess(p, r_wc, position, lin, gravity_cam, g_sigma)
     return _success(
         METHOD_ONE_LAMP,
         "1 lamp + gravity + heading + height",
         [],
         cand,
-        unc.cov6[:3, :3],
+        cov6[:3, :3],
         np.ones(1, dtype=bool),
     )
 
@@ -905,13 +1095,13 @@ def _success(
         method=method,
         reason=None,
         message=text,
-        position=np.asarray(cand.position, dtype=np.float64).copy(),
-        r_wc=np.asarray(cand.r_wc, dtype=np.float64).copy(),
+        position=np.array(cand.position, dtype=np.float64),
+        r_wc=np.array(cand.r_wc, dtype=np.float64),
         covariance=np.asarray(cov, dtype=np.float64),
         accuracy_m=acc,
         residual_px=cand.residual_px,
         lamps_used=int(mask.sum()),
-        inlier_mask=np.asarray(mask, dtype=bool).copy(),
+        inlier_mask=np.array(mask, dtype=bool),
     )
 
 
@@ -944,6 +1134,7 @@ def solve_pose(
     heading_sigma_deg: float = 3.0,
     height_sigma_m: float = 0.05,
     lamp_sigma_m: float = 0.0,
+    prefer_upward: bool = True,
 ) -> PoseSolution:
     """Camera pose from lamps at ``world`` (N, 3) seen at ``pixels`` (N, 2).
 
@@ -955,6 +1146,11 @@ def solve_pose(
 
     ``lamp_sigma_m`` (an extension; default 0) is the 1-sigma survey error of each lamp
     coordinate. It is added to the pixel noise in the covariance and in the PnP residual gate.
+
+    ``prefer_upward`` (default True) is the prior for PnP poses the data cannot tell apart (the
+    coplanar flip ambiguity, P3P's roots): lamps are on the ceiling, the camera looks up at
+    them, so the pose whose optical axis is closest to world up wins. The message reports the
+    ambiguity and ``accuracy_m`` is widened to cover the alternatives either way.
     """
     try:
         w = np.asarray(world, dtype=np.float64)
@@ -991,9 +1187,11 @@ def solve_pose(
 
     n = len(w)
     try:
+        prob = _Problem.build(camera, w, px, pixel_sigma, lamp_sigma_m)
         if n >= 3:
-            centred = w - w.mean(axis=0)
-            sv = np.linalg.svd(centred, compute_uv=False)
+            mean = w.mean(axis=0)
+            centred = w - mean
+            _, sv, vt = np.linalg.svd(centred, full_matrices=False)
             if sv[0] < 1e-6 or sv[1] < COLLINEAR_RATIO * sv[0]:
                 if g is None:
                     return _fail(
@@ -1003,28 +1201,20 @@ def solve_pose(
                         METHOD_PNP,
                     )
                 return _two_lamp_fallback(
-                    camera,
-                    w,
-                    px,
+                    prob,
                     g,
                     heading_deg,
-                    pixel_sigma,
-                    lamp_sigma_m,
                     gravity_sigma_deg,
                     f"{n} collinear lamps: used the outer two",
                 )
-            pnp = _solve_pnp(
-                camera, w, px, g, heading_deg, pixel_sigma, lamp_sigma_m, gravity_sigma_deg
-            )
+            if sv[2] <= PLANAR_RATIO * sv[0]:
+                prob = prob.with_plane(mean + (centred @ vt[:2].T) @ vt[:2], vt[2])
+            pnp = _solve_pnp(prob, g, heading_deg, gravity_sigma_deg, prefer_upward)
             if pnp.reason is FailReason.DEGENERATE and g is not None:
                 return _two_lamp_fallback(
-                    camera,
-                    w,
-                    px,
+                    prob,
                     g,
                     heading_deg,
-                    pixel_sigma,
-                    lamp_sigma_m,
                     gravity_sigma_deg,
                     f"{pnp.message}: used the outer two lamps + gravity",
                 )
@@ -1034,17 +1224,7 @@ def solve_pose(
                 return _fail(
                     FailReason.MISSING_GRAVITY, "2 usable lamps and no gravity_cam: PnP needs 3"
                 )
-            return _solve_two_lamp(
-                camera,
-                w,
-                px,
-                g,
-                heading_deg,
-                pixel_sigma,
-                lamp_sigma_m,
-                gravity_sigma_deg,
-                np.ones(2, dtype=bool),
-            )
+            return _solve_two_lamp(prob, g, heading_deg, gravity_sigma_deg, np.ones(2, dtype=bool))
         if g is None:
             return _fail(
                 FailReason.MISSING_GRAVITY,
@@ -1061,14 +1241,10 @@ def solve_pose(
                 "1 usable lamp and no camera_height_m: distance to the lamp is unknown",
             )
         return _solve_one_lamp(
-            camera,
-            w,
-            px,
+            prob,
             g,
             float(heading_deg),
             float(camera_height_m),
-            pixel_sigma,
-            lamp_sigma_m,
             gravity_sigma_deg,
             heading_sigma_deg,
             height_sigma_m,

@@ -126,7 +126,8 @@ def _three_good_lamps(world: FloatArray, pose: Pose) -> list[int]:
                 uy = (a @ a * (c[0] - b[0]) + b @ b * (a[0] - c[0]) + c @ c * (b[0] - a[0])) / d
                 centre = np.array([ux, uy])
                 margin = abs(
-                    np.linalg.norm(pose.position[:2] - centre) - np.linalg.norm(a - centre)
+                    float(np.linalg.norm(pose.position[:2] - centre))
+                    - float(np.linalg.norm(a - centre))
                 )
                 if margin > best[0]:
                     best = (margin, [i, j, k])
@@ -139,6 +140,7 @@ def test_pnp_three_lamps_without_gravity_is_flagged_ambiguous() -> None:
     sol = solve_pose(world[pick], px[pick], PINHOLE)
     assert sol.ok
     assert sol.lamps_used == 3
+    assert sol.position is not None
     if "P3P poses fit" not in sol.message:  # unique root: then it must be the right one
         assert_allclose(sol.position, pose.position, atol=1e-6)
 
@@ -458,9 +460,9 @@ def test_failure_reasons(name: str, spec: dict[str, object], reason: FailReason)
         if kwargs.pop("pixels_nan", False):
             px[0, 0] = np.nan
         kwargs["world"], kwargs["pixels"] = world, px
-    world = kwargs.pop("world")
+    world_in = kwargs.pop("world")
     pixels = kwargs.pop("pixels")
-    sol = solve_pose(world, pixels, PINHOLE, **kwargs)  # type: ignore[arg-type]
+    sol = solve_pose(world_in, pixels, PINHOLE, **kwargs)  # type: ignore[arg-type]
     assert not sol.ok
     assert sol.reason is reason, sol.message
     assert sol.message
@@ -487,10 +489,15 @@ def test_no_convergence_when_opencv_finds_nothing(monkeypatch: pytest.MonkeyPatc
     def broken(*args: object, **kwargs: object) -> None:
         raise cv2.error("synthetic failure")
 
-    monkeypatch.setattr(solvers.cv2, "solvePnPGeneric", broken)
-    _, world, px, _ = scene(POSES[0], PINHOLE)
-    sol = solve_pose(world, px, PINHOLE)
+    monkeypatch.setattr(cv2, "solvePnPGeneric", broken)
+    pose, world, px, _ = scene(POSES[0], PINHOLE)
+    # Three lamps: P3P is not OpenCV's, so break it too; then no seed is left.
+    monkeypatch.setattr(solvers, "_p3p", lambda *a: [])
+    sol = solve_pose(world[[0, 2, 7]], px[[0, 2, 7]], PINHOLE)
     assert not sol.ok and sol.reason is FailReason.NO_CONVERGENCE
+    # With more lamps the level-camera two-lamp seed still finds the pose.
+    sol = solve_pose(world, px, PINHOLE)
+    assert_exact(sol, pose, "pnp")
 
 
 def test_never_raises_on_garbage() -> None:
@@ -542,3 +549,97 @@ def test_solution_ypr_matches_rotation() -> None:
     sol = solve_pose(world, px, PINHOLE)
     assert_allclose(sol.ypr(), pose.ypr(), atol=1e-6)
     assert_allclose(rotation_from_ypr(*sol.ypr()), pose.r_wc, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# Analytic Jacobian, undistortion, flip ambiguity, timing
+
+
+def test_analytic_jacobian_matches_numeric() -> None:
+    pose = Pose.from_ypr(*POSES[2])
+    world = LAMPS
+    px, _ = DISTORTED.project(world, pose)
+    p = solvers._Problem.build(DISTORTED, world, px + 0.3, 0.5, 0.0)
+    lin = solvers._linearize(p, pose.r_wc, pose.position)
+    h = 1e-6
+    cols = []
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = h
+        uv = []
+        for sgn in (1.0, -1.0):
+            r = solvers._so3_exp(sgn * step[3:]) @ pose.r_wc
+            uv.append(DISTORTED.project(world, Pose(pose.position + sgn * step[:3], r))[0])
+        cols.append(((uv[0] - uv[1]) / (2 * h)).ravel())
+    assert_allclose(lin.jw * 0.5, np.column_stack(cols), rtol=1e-5, atol=1e-3)
+
+
+def test_normalized_is_exact_with_strong_distortion() -> None:
+    xn = np.array([[0.78, 0.55], [-0.75, 0.52], [-0.7, -0.5], [0.01, 0.02]])
+    uv, _ = cv2.projectPoints(
+        np.column_stack([xn, np.ones(4)]),
+        np.zeros(3),
+        np.zeros(3),
+        DISTORTED.matrix,
+        DISTORTED.dist_coeffs,
+    )
+    got = DISTORTED.normalized(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
+    assert float(np.max(np.abs(got - xn))) < 1e-12
+
+
+# A frame from bench/positioning.py (rounded survey): 4 lamps, three in a row, seen from a
+# corner. Pixels alone fit the true pose and a mirror pose 1.5 m away about equally.
+FLIP_WORLD = np.array(
+    [[-0.62, -0.62, 2.04], [0.0, -0.62, 2.04], [0.62, -0.62, 2.04], [0.62, 0.0, 2.04]]
+)
+FLIP_PX = np.array(
+    [
+        [1421.020313, 241.240877],
+        [1097.411907, 356.602833],
+        [778.420073, 471.168457],
+        [667.814245, 154.044904],
+    ]
+)
+FLIP_TRUTH = np.array([0.603333, -0.905, 0.2])
+
+
+def test_flip_ambiguity_prefers_upward_and_widens_accuracy() -> None:
+    lamp = 0.01 / np.sqrt(12.0)
+    up = solve_pose(FLIP_WORLD, FLIP_PX, PINHOLE, pixel_sigma=0.5, lamp_sigma_m=lamp)
+    low = solve_pose(
+        FLIP_WORLD, FLIP_PX, PINHOLE, pixel_sigma=0.5, lamp_sigma_m=lamp, prefer_upward=False
+    )
+    assert up.ok and low.ok and up.position is not None and low.position is not None
+    assert up.r_wc is not None and up.r_wc[2, 2] > 0.99  # optical axis within 8 deg of up
+    assert np.linalg.norm(up.position[:2] - FLIP_TRUTH[:2]) < 0.1
+    for sol in (up, low):
+        assert "ambiguous" in sol.message
+    # Both report an accuracy that spans the two poses.
+    gap = float(np.linalg.norm(up.position[:2] - low.position[:2]))
+    assert gap > 1.0
+    assert up.accuracy_m > gap / 2.5 and low.accuracy_m > gap / 2.5
+    assert validate_pose(up, low.position).consistent
+
+
+@pytest.mark.parametrize(
+    ("n", "gravity", "limit_ms"), [(9, False, 2.0), (9, True, 3.0), (2, True, 1.5), (1, True, 1.5)]
+)
+def test_solve_is_fast(n: int, gravity: bool, limit_ms: float) -> None:
+    """A loose guard (10x-ish the targets) against falling back to numeric Jacobians."""
+    import time
+
+    pose, world, px, grav = scene(POSES[1], PINHOLE, noise_px=0.5, seed=2)
+    kw: dict[str, object] = {"pixel_sigma": 0.5}
+    if gravity:
+        kw["gravity_cam"] = grav
+    if n == 1:
+        kw.update(heading_deg=pose.ypr()[0], camera_height_m=0.2)
+    idx = [4] if n == 1 else [4, 5] if n == 2 else list(range(len(world)))
+    args = (world[idx], px[idx], PINHOLE)
+    times = []
+    for _ in range(30):
+        t0 = time.perf_counter()
+        sol = solve_pose(*args, **kw)  # type: ignore[arg-type]
+        times.append(time.perf_counter() - t0)
+    assert sol.ok
+    assert float(np.median(times)) * 1e3 < limit_ms
