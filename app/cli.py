@@ -11,7 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import httpx
 import typer
@@ -159,6 +159,12 @@ def demo(
     people: Annotated[int, typer.Option(help="Walking people with phones")] = 3,
     duration: Annotated[float | None, typer.Option(help="Stop after N seconds")] = None,
     event_camera: Annotated[bool, typer.Option(help="Add a simulated event camera")] = True,
+    frames_every: Annotated[
+        int,
+        typer.Option(
+            help="Phones post every Nth fix as rendered stripe crops (0: decoded lamps only)"
+        ),
+    ] = 5,
 ) -> None:
     """Start the server with a public dashboard and a simulated fleet posting at 10 Hz."""
     _logging()
@@ -197,6 +203,7 @@ def demo(
                     people=people,
                     duration_s=duration,
                     stop_event=stop,
+                    frames_every=frames_every,
                 )
             finally:
                 stop.set()
@@ -209,6 +216,288 @@ def demo(
             server.wait(10)
         except subprocess.TimeoutExpired:
             server.kill()
+
+
+def _read_camera(path: Path | None) -> Any:
+    import json
+
+    from app.schemas.agent import CameraSpec
+    from app.state import camera_from_spec
+
+    if path is None:
+        return None
+    try:
+        spec = CameraSpec.model_validate(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, ValueError) as exc:
+        raise typer.BadParameter(f"{path}: {exc}") from exc
+    return camera_from_spec(spec.model_dump(exclude_none=True))
+
+
+def _read_lamps(path: Path | None) -> list[Any]:
+    from app.positioning.locate import MapLamp
+    from app.services import lamps as service
+    from app.services.errors import ServiceError
+
+    if path is None:
+        return []
+    try:
+        text = path.read_text(encoding="utf-8")
+        rows = service.parse_json(text) if path.suffix == ".json" else service.parse_csv(text)
+    except (OSError, ServiceError) as exc:
+        raise typer.BadParameter(f"{path}: {getattr(exc, 'message', exc)}") from exc
+    lamps, errors = service.validate_rows(rows)
+    if errors:
+        raise typer.BadParameter(f"{path} row {errors[0].row}: {errors[0].error}")
+    return [
+        MapLamp(
+            lp.uid if lp.frequency_hz is None else None,
+            (lp.x, lp.y, lp.z),
+            lp.frequency_hz,
+            lp.unit_us,
+        )
+        for lp in lamps
+    ]
+
+
+def _read_image(path: Path) -> Any:
+    from app.services.errors import ServiceError
+    from app.services.images import decode_checked
+
+    settings = get_settings()
+    try:
+        return decode_checked(
+            path.read_bytes(),
+            max_bytes=settings.frames_max_bytes,
+            max_pixels=settings.frame_max_pixels,
+        )
+    except (OSError, ServiceError) as exc:
+        raise ValueError(getattr(exc, "message", str(exc))) from exc
+
+
+@cli.command()
+def decode(
+    images: Annotated[list[Path], typer.Argument(help="PNG or JPEG images")],
+    camera: Annotated[Path | None, typer.Option(help="CAM.json: the agent camera fields")] = None,
+    lamps: Annotated[Path | None, typer.Option(help="LAMPS.csv: allows registry decoding")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image")] = False,
+) -> None:
+    """Find and decode every lamp in each image (blind unless --lamps is given)."""
+    import json
+
+    from app.positioning.decode import RegistryLamp, decode_image
+
+    cam = _read_camera(camera)
+    registry = [RegistryLamp(m.uid, m.frequency_hz, m.unit_us) for m in _read_lamps(lamps)]
+    failed = False
+    for path in images:
+        try:
+            image = _read_image(path)
+        except ValueError as exc:
+            failed = True
+            typer.echo(
+                json.dumps({"image": str(path), "error": str(exc)})
+                if as_json
+                else f"{path}: error: {exc}"
+            )
+            continue
+        result = decode_image(
+            image,
+            row_time_us=cam.row_time_us if cam else None,
+            registry=registry or None,
+            allow_registry=bool(registry),
+            exposure_us=cam.exposure_us if cam else None,
+        )
+        found = [
+            {
+                "uid": lp.uid,
+                "frequency_hz": lp.frequency_hz,
+                "center": [round(lp.center[0], 3), round(lp.center[1], 3)],
+                "bbox": list(lp.bbox),
+                "confidence": round(lp.confidence, 4),
+                "method": lp.method,
+            }
+            for lp in result.lamps
+        ]
+        if as_json:
+            typer.echo(
+                json.dumps(
+                    {"image": str(path), "lamps": found, "elapsed_ms": round(result.elapsed_ms, 3)}
+                )
+            )
+        else:
+            typer.echo(f"{path}: {len(found)} lamps in {result.elapsed_ms:.1f} ms")
+            for lp in found:
+                ident = lp["uid"] or (f"{lp['frequency_hz']:.0f} Hz" if lp["frequency_hz"] else "?")
+                typer.echo(
+                    f"  {ident:>10}  at ({lp['center'][0]:.1f}, {lp['center'][1]:.1f})"
+                    f"  conf {lp['confidence']:.2f}  {lp['method']}"
+                )
+    if failed:
+        raise typer.Exit(1)
+
+
+@cli.command()
+def locate(
+    image: Annotated[Path, typer.Argument(help="PNG or JPEG image")],
+    camera: Annotated[Path, typer.Option(help="CAM.json: the agent camera fields")],
+    lamps: Annotated[Path, typer.Option(help="LAMPS.csv (registry CSV) or .json")],
+    gravity: Annotated[str | None, typer.Option(help="gravity_cam as gx,gy,gz")] = None,
+    heading: Annotated[float | None, typer.Option(help="heading_deg")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON")] = False,
+) -> None:
+    """Decode the lamps of IMAGE and solve the camera pose; non-zero exit when unsolvable."""
+    import json
+
+    import numpy as np
+
+    from app.positioning.locate import locate_image
+
+    cam = _read_camera(camera)
+    g = None
+    if gravity:
+        try:
+            g = np.array([float(v) for v in gravity.split(",")])
+        except ValueError as exc:
+            raise typer.BadParameter("--gravity needs gx,gy,gz") from exc
+        if g.shape != (3,):
+            raise typer.BadParameter("--gravity needs three numbers gx,gy,gz")
+    try:
+        img = _read_image(image)
+    except ValueError as exc:
+        typer.echo(json.dumps({"error": str(exc)}) if as_json else f"error: {exc}")
+        raise typer.Exit(1) from exc
+    result = locate_image(img, cam, _read_lamps(lamps), gravity_cam=g, heading_deg=heading)
+    sol = result.solution
+    if not sol.ok or sol.position is None:
+        reason = sol.reason.value if sol.reason else "unsolved"
+        out = {"error": reason, "message": sol.message, "elapsed_ms": round(result.elapsed_ms, 3)}
+        typer.echo(json.dumps(out) if as_json else f"error: {reason}: {sol.message}")
+        raise typer.Exit(2)
+    yaw, pitch, roll = sol.ypr()
+    out = {
+        "pose": {
+            "x": float(sol.position[0]),
+            "y": float(sol.position[1]),
+            "z": float(sol.position[2]),
+            "yaw_deg": yaw,
+            "pitch_deg": pitch,
+            "roll_deg": roll,
+        },
+        "accuracy_m": sol.accuracy_m,
+        "method": sol.method,
+        "lamps_used": sol.lamps_used,
+        "residual_px": sol.residual_px,
+        "elapsed_ms": round(result.elapsed_ms, 3),
+    }
+    if as_json:
+        typer.echo(json.dumps(out))
+    else:
+        p = out["pose"]
+        typer.echo(
+            f"x {p['x']:.3f}  y {p['y']:.3f}  z {p['z']:.3f} m  yaw {yaw:.1f} deg  "
+            f"+-{sol.accuracy_m * 100:.1f} cm  ({sol.method}, {sol.lamps_used} lamps, "
+            f"{result.elapsed_ms:.0f} ms)"
+        )
+
+
+@simulate_cli.command("frames")
+def simulate_frames_cmd(
+    out: Annotated[Path, typer.Argument(help="Output folder")],
+    count: Annotated[int, typer.Option(help="Frames to render", min=1, max=10_000)] = 5,
+    seed: Annotated[int, typer.Option(help="Random seed")] = 0,
+    blur: Annotated[float, typer.Option(help="Motion blur length, px")] = 0.0,
+    blur_angle: Annotated[float, typer.Option(help="Motion blur angle, deg (0 = along u)")] = 0.0,
+    defocus: Annotated[float, typer.Option(help="Defocus disk radius, px")] = 0.0,
+    jpeg: Annotated[int | None, typer.Option(help="JPEG quality (default: PNG)")] = None,
+) -> None:
+    """Rolling-shutter frames of background A's 3 x 3 test bed from random poses, with
+    camera.json, lamps.csv and one ground-truth JSON per frame (ready for `vlp locate`)."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from app.positioning.geometry import Pose, gravity_in_camera
+    from app.positioning.render import RenderLamp, render_frame
+    from app.sim.scenarios import TESTBED_FRAME_CAMERA, testbed_lamps
+
+    out.mkdir(parents=True, exist_ok=True)
+    cam = TESTBED_FRAME_CAMERA
+    lamps = testbed_lamps()
+    (out / "camera.json").write_text(
+        json.dumps(
+            {
+                "width": cam.width,
+                "height": cam.height,
+                "fx": cam.fx,
+                "fy": cam.fy,
+                "cx": cam.cx,
+                "cy": cam.cy,
+                "row_time_us": cam.row_time_us,
+                "exposure_us": cam.exposure_us,
+            }
+        )
+    )
+    (out / "lamps.csv").write_text(
+        "uid,x,y,z,diameter_m,unit_us\n"
+        + "".join(
+            f"{lp['uid']},{lp['x']},{lp['y']},{lp['z']},{lp['diameter_m']},{lp['unit_us']}\n"
+            for lp in lamps
+        )
+    )
+    rng = np.random.default_rng(seed)
+    render = [
+        RenderLamp(lp["uid"], (lp["x"], lp["y"], lp["z"]), lp["diameter_m"], lp["unit_us"])
+        for lp in lamps
+    ]
+    with typer.progressbar(range(count), label="rendering") as frames:
+        for i in frames:
+            pose = Pose.from_ypr(
+                float(rng.uniform(0.1, 1.7)),
+                float(rng.uniform(0.1, 1.7)),
+                0.2,
+                yaw_deg=float(rng.uniform(-180, 180)),
+                pitch_deg=float(rng.normal(0, 2)),
+                roll_deg=float(rng.normal(0, 2)),
+            )
+            result = render_frame(
+                cam,
+                pose,
+                render,
+                rng=rng,
+                motion_blur_px=blur,
+                motion_angle_deg=blur_angle,
+                defocus_px=defocus,
+            )
+            name = f"frame_{i:04d}." + ("jpg" if jpeg else "png")
+            params = [cv2.IMWRITE_JPEG_QUALITY, jpeg] if jpeg else []
+            cv2.imwrite(str(out / name), result.image, params)
+            yaw, pitch, roll = pose.ypr()
+            truth = {
+                "image": name,
+                "pose": {
+                    "x": pose.position[0],
+                    "y": pose.position[1],
+                    "z": pose.position[2],
+                    "yaw_deg": yaw,
+                    "pitch_deg": pitch,
+                    "roll_deg": roll,
+                },
+                "gravity_cam": gravity_in_camera(pose.r_wc).tolist(),
+                "lamps": [
+                    {
+                        "uid": t.uid,
+                        "center": t.center_uv.tolist(),
+                        "bbox": list(t.bbox),
+                        "visible_fraction": t.visible_fraction,
+                        "cut_by_border": t.cut_by_border,
+                    }
+                    for t in result.truths
+                    if t.visible_fraction > 0
+                ],
+            }
+            (out / f"frame_{i:04d}.json").write_text(json.dumps(truth, indent=1))
+    typer.echo(f"{count} frames, camera.json and lamps.csv in {out}")
 
 
 @simulate_cli.command("events")

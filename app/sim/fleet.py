@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import math
 import random
@@ -26,6 +27,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from app.sim.frames import lamp_crops
 from app.sim.observe import FloorLamps, NoiseModel, make_observation, position_error
 from app.sim.scenarios import AgentSpec, LampDict, fleet_specs, floor_lamps
 
@@ -45,6 +47,7 @@ class AgentStats:
     floor: str
     agent_id: int | None = None
     posted: int = 0
+    frames_posted: int = 0
     accepted: int = 0
     rejected: int = 0
     errors: int = 0
@@ -271,6 +274,21 @@ async def _setup(
             delay = min(delay * 2, 2.0)
 
 
+async def _frame_request(agent: _Agent, obs: Any) -> dict[str, Any] | None:
+    """Multipart body of rendered crops for the lamps this phone sees (None: nothing to send)."""
+    seen = {lamp["uid"] for lamp in obs.body["lamps"]}
+    lamps = [rec for rec in agent.lamps.records if rec["uid"] in seen]
+    crops, offsets = await asyncio.to_thread(
+        lamp_crops, agent.spec.camera, obs.truth.pose, lamps, agent.rng
+    )
+    if not crops:
+        return None
+    meta = {k: obs.body[k] for k in ("ts", "gravity_cam", "heading_deg") if k in obs.body}
+    meta["crop_offsets"] = offsets
+    files = [("image", (f"lamp{i}.jpg", data, "image/jpeg")) for i, data in enumerate(crops)]
+    return {"data": {"meta": json.dumps(meta)}, "files": files}
+
+
 async def _agent_loop(
     client: httpx.AsyncClient,
     admin_headers: dict[str, str],
@@ -284,8 +302,10 @@ async def _agent_loop(
     include_pose: bool,
     stop: asyncio.Event,
     on_post: Callable[[PostRecord], None] | None,
+    frames_every: int = 0,
 ) -> None:
     st = agent.stats
+    tick = 0
     period = 1.0 / rate_hz if math.isfinite(rate_hz) and rate_hz > 0 else 0.0
     next_tick = t0 + start_offset
     backoff = 0.0
@@ -319,13 +339,23 @@ async def _agent_loop(
                 include_pose=include_pose,
             )
             headers = {"Authorization": f"Bearer {agent.token}"}
+            tick += 1
+            frame_post = None
+            if frames_every and agent.spec.kind == "phone" and tick % frames_every == 0:
+                frame_post = await _frame_request(agent, obs)
             sent_at = time.perf_counter()
             st.posted += 1
             n_lamps = len(obs.body["lamps"])
             st.lamps_sent += n_lamps
-            resp = await client.post(
-                f"{API}/agents/{agent.agent_id}/observations", json=obs.body, headers=headers
-            )
+            if frame_post is not None:
+                st.frames_posted += 1
+                resp = await client.post(
+                    f"{API}/agents/{agent.agent_id}/frames", headers=headers, **frame_post
+                )
+            else:
+                resp = await client.post(
+                    f"{API}/agents/{agent.agent_id}/observations", json=obs.body, headers=headers
+                )
             latency = time.perf_counter() - sent_at
             stats.record_latency(latency)
             status = resp.status_code
@@ -440,6 +470,7 @@ async def run_fleet(
     request_timeout_s: float = 10.0,
     setup_timeout_s: float = 30.0,
     summary_every_s: float = 10.0,
+    frames_every: int = 0,
 ) -> FleetStats:
     """Run the simulated fleet until ``duration_s`` elapses or ``stop_event`` is set.
 
@@ -447,7 +478,9 @@ async def run_fleet(
     ``noise`` overrides the noise model (``pixel_noise_px`` is used when it is None);
     ``include_pose`` sends the true pose as the agent's claim; ``replace_existing`` deletes
     agents with the same names first (their tokens are not recoverable). ``on_post`` is called
-    after every POST; ``on_ready`` once the agents are registered. ``transport`` is for tests
+    after every POST; ``on_ready`` once the agents are registered. With ``frames_every`` N > 0,
+    every Nth post of a phone is a rendered frame (JPEG crops around the lamps in view, to
+    ``/frames``) instead of decoded lamps, so the image path runs too. ``transport`` is for tests
     (``httpx.MockTransport`` / ``httpx.ASGITransport``).
     """
     specs = fleet_specs(
@@ -518,6 +551,7 @@ async def run_fleet(
                         include_pose=include_pose,
                         stop=stop,
                         on_post=on_post,
+                        frames_every=frames_every,
                     ),
                     name=f"sim-agent-{agent.spec.name}",
                 )

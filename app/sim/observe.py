@@ -44,6 +44,7 @@ class FloorLamps:
         self.xyz = np.array([[lamp["x"], lamp["y"], lamp["z"]] for lamp in lamps], dtype=float)
         self.xyz = self.xyz.reshape(-1, 3)
         self.diameter = np.array([float(lamp.get("diameter_m") or 0.175) for lamp in lamps])
+        self.records = [dict(lamp) for lamp in lamps]
 
 
 def visible_lamps(

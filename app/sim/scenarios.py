@@ -39,6 +39,12 @@ WAREHOUSE = "warehouse"
 
 LAMP_DIAMETER_M = 0.175
 UNIT_US = 100.0
+# Stripe timing chosen so that a whole 55-tau code frame fits in a lamp's image for the
+# simulated phones (row time 18 us): 50 us at the test bed, 40 us for the warehouse's larger
+# high-bay lamps (0.45 m).
+TESTBED_UNIT_US = 50.0
+WAREHOUSE_UNIT_US = 40.0
+WAREHOUSE_LAMP_DIAMETER_M = 0.45
 
 
 def _grid(
@@ -50,6 +56,8 @@ def _grid(
     x0: float,
     y0: float,
     z: float,
+    diameter_m: float = LAMP_DIAMETER_M,
+    unit_us: float = UNIT_US,
 ) -> list[LampDict]:
     """Row-major grid from the south-west lamp (x0, y0); UIDs are 4-digit decimals."""
     lamps = []
@@ -62,8 +70,8 @@ def _grid(
                     "x": round(x0 + i * spacing, 6),
                     "y": round(y0 + j * spacing, 6),
                     "z": z,
-                    "diameter_m": LAMP_DIAMETER_M,
-                    "unit_us": UNIT_US,
+                    "diameter_m": diameter_m,
+                    "unit_us": unit_us,
                     "frequency_hz": None,
                     "floor": floor,
                 }
@@ -79,7 +87,17 @@ TESTBED_HEIGHT_M = 2.04
 def testbed_lamps() -> list[LampDict]:
     """Paper A's 3 x 3 test bed: lamps at 0.285 / 0.905 / 1.525 m on both axes, z = 2.04 m."""
     first = TESTBED_SIZE_M / 2.0 - TESTBED_SPACING_M
-    return _grid(TESTBED, 101, 3, 3, TESTBED_SPACING_M, first, first, TESTBED_HEIGHT_M)
+    return _grid(
+        TESTBED,
+        101,
+        3,
+        3,
+        TESTBED_SPACING_M,
+        first,
+        first,
+        TESTBED_HEIGHT_M,
+        unit_us=TESTBED_UNIT_US,
+    )
 
 
 WAREHOUSE_NX, WAREHOUSE_NY = 8, 6
@@ -100,6 +118,8 @@ def warehouse_lamps() -> list[LampDict]:
         half,
         half,
         WAREHOUSE_HEIGHT_M,
+        diameter_m=WAREHOUSE_LAMP_DIAMETER_M,
+        unit_us=WAREHOUSE_UNIT_US,
     )
 
 
@@ -143,7 +163,10 @@ ROBOT_HEIGHT_WAREHOUSE_M = 0.3
 ROBOT_CAMERA_TESTBED = _camera(1600, 1200, 1100.0, row_time_us=15.0, exposure_us=100.0)
 ROBOT_HEIGHT_TESTBED_M = 0.2
 # Phone: 1920 x 1080 front camera, fx 900 (93 x 62 deg), held face-up about 1.3 m high.
-PHONE_CAMERA = _camera(1920, 1080, 900.0, row_time_us=18.0, exposure_us=120.0)
+PHONE_CAMERA = _camera(1920, 1080, 900.0, row_time_us=18.0, exposure_us=20.0)
+# Paper A's sensor with a longer lens for full-frame decoding (`vlp simulate frames`,
+# bench/locate.py): lamps image at ~150 px, a narrow element is 2.5 rows.
+TESTBED_FRAME_CAMERA = _camera(1600, 1200, 1600.0, row_time_us=20.0, exposure_us=10.0)
 PHONE_HEIGHT_M = 1.3
 
 

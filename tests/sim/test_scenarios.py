@@ -95,8 +95,12 @@ def test_robots_see_at_least_three_lamps() -> None:
 def test_phones_see_lamps_most_of_the_time() -> None:
     for spec in fleet_specs(0, 6, seed=6):
         n = _counts(spec)
-        assert (n >= 2).mean() >= 0.9, spec.name
-        assert (n >= 3).mean() >= 0.4, spec.name
+        # One lamp with gravity and heading gives a fix, two lamps with gravity a better one.
+        # The warehouse's 0.45 m high-bay lamps (big enough for a phone to decode their stripes
+        # from 2.7 m) must be wholly in view to count, so fewer are than with small lamps.
+        assert (n >= 1).mean() >= 0.95, spec.name
+        assert (n >= 2).mean() >= 0.8, spec.name
+        assert (n >= 3).mean() >= 0.2, spec.name
 
 
 def test_observation_body_and_noise() -> None:
