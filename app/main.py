@@ -22,6 +22,7 @@ from app.api.routes import (
     audit,
     coop,
     events,
+    floors,
     frames,
     ingest,
     lamps,
@@ -88,7 +89,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
 
-    for module in (misc, lamps, agents, audit, stream, ingest, events, frames, surveys, coop):
+    for module in (
+        misc,
+        lamps,
+        floors,
+        agents,
+        audit,
+        stream,
+        ingest,
+        events,
+        frames,
+        surveys,
+        coop,
+    ):
         app.include_router(module.router)
     Instrumentator(excluded_handlers=["/metrics", "/healthz"]).instrument(app).expose(
         app, include_in_schema=False

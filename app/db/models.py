@@ -17,6 +17,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     MetaData,
     String,
 )
@@ -74,6 +75,11 @@ class Floor(Base):
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
     name: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    # Floor plan image and its image-to-metre transform (see app.schemas.floor.PlanTransform).
+    plan_image: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
+    plan_media_type: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    plan_transform: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    plan_updated_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     site: Mapped[Site] = relationship(back_populates="floors")
 

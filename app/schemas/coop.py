@@ -15,8 +15,9 @@ class ZoneCreate(BaseModel):
 
     name: str = Field(min_length=1, max_length=100)
     floor: str = Field(pattern=r"^[A-Za-z0-9_.\- ]{1,64}$")
-    polygon: list[list[Finite]] = Field(min_length=3, max_length=1000,
-                                        description="[[x, y], ...] in metres, >= 3 vertices")
+    polygon: list[list[Finite]] = Field(
+        min_length=3, max_length=1000, description="[[x, y], ...] in metres, >= 3 vertices"
+    )
     safety_distance_m: Finite = Field(gt=0, le=100)
 
     @field_validator("polygon")

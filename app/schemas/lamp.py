@@ -8,6 +8,7 @@ from datetime import datetime
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app.schemas.common import INPUT, Finite
+from app.schemas.floor import PlanRead
 
 UID_PATTERN = re.compile(r"^[0-9]{4}$")
 FLOOR_PATTERN = r"^[A-Za-z0-9_.\- ]{1,64}$"
@@ -81,3 +82,4 @@ class FloorRead(BaseModel):
     name: str
     lamp_count: int
     bounds: list[float] | None
+    plan: PlanRead | None = None

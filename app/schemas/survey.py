@@ -15,10 +15,12 @@ class SurveyCreate(BaseModel):
 
     agent_id: int
     floor: str = Field(default="0", pattern=r"^[A-Za-z0-9_.\- ]{1,64}$")
-    lamp_height_m: Finite | None = Field(default=None, gt=-100, lt=100,
-                                         description="Known lamp height; estimated when null")
-    center_radius_px: Finite = Field(default=300.0, gt=0, le=20000,
-                                     description="Only detections this close to the centre")
+    lamp_height_m: Finite | None = Field(
+        default=None, gt=-100, lt=100, description="Known lamp height; estimated when null"
+    )
+    center_radius_px: Finite = Field(
+        default=300.0, gt=0, le=20000, description="Only detections this close to the centre"
+    )
     refine_radius_px: Finite | None = Field(default=None, gt=0, le=20000)
     min_observations: int = Field(default=2, ge=1, le=10000)
     min_spacing_m: Finite = Field(default=1.0, ge=0, le=100)
@@ -34,8 +36,7 @@ class SurveyPose(BaseModel):
     yaw_deg: Finite
     pitch_deg: Finite = 0.0
     roll_deg: Finite = 0.0
-    cov: list[list[Finite]] | None = Field(default=None,
-                                           description="4x4 over (x, y, z, yaw_deg)")
+    cov: list[list[Finite]] | None = Field(default=None, description="4x4 over (x, y, z, yaw_deg)")
 
     @model_validator(mode="after")
     def _cov_shape(self) -> SurveyPose:
@@ -109,8 +110,11 @@ class SurveyApply(BaseModel):
     model_config = INPUT
 
     anchors: list[str] | None = Field(
-        default=None, description="UIDs of >= 2 registry lamps whose known positions fix the "
-        "site frame (least-squares similarity); none: the robot's map frame is the site frame")
-    accept: list[str] | None = Field(default=None,
-                                     description="Keys of proposed lamps to write; default all")
+        default=None,
+        description="UIDs of >= 2 registry lamps whose known positions fix the "
+        "site frame (least-squares similarity); none: the robot's map frame is the site frame",
+    )
+    accept: list[str] | None = Field(
+        default=None, description="Keys of proposed lamps to write; default all"
+    )
     with_scale: bool = True

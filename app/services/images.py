@@ -65,11 +65,11 @@ def _jpeg_header(data: bytes) -> ImageHeader:
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
             i += 2
             continue
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
         if marker in _SOF:
             if i + 9 > n:
                 break
-            depth, height, width = struct.unpack(">BHH", data[i + 4:i + 9])
+            depth, height, width = struct.unpack(">BHH", data[i + 4 : i + 9])
             if depth != 8:
                 raise Invalid(f"JPEG sample precision {depth} is not accepted: send 8-bit")
             return ImageHeader("jpeg", width, height, depth)

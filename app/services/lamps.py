@@ -16,6 +16,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.db.models import AuditEntry, Floor, Lamp, Site
+from app.schemas.floor import plan_bounds
 from app.schemas.lamp import ImportResult, LampCreate, LampUpdate
 from app.services.errors import Conflict, Invalid, NotFound
 
@@ -330,13 +331,29 @@ def list_floors(session: Session) -> list[dict[str, Any]]:
         )
     }
     out = []
-    for name in session.scalars(select(Floor.name).order_by(Floor.name)):
-        s = stats.get(name)
+    for floor in session.scalars(select(Floor).order_by(Floor.name)):
+        s = stats.get(floor.name)
         out.append(
             {
-                "name": name,
+                "name": floor.name,
                 "lamp_count": s.n if s else 0,
                 "bounds": [s.x0, s.y0, s.x1, s.y1] if s else None,
+                "plan": plan_read(floor),
             }
         )
     return out
+
+
+def plan_read(floor: Floor) -> dict[str, Any] | None:
+    t = floor.plan_transform
+    if not t:
+        return None
+    return {
+        "origin_px": t["origin_px"],
+        "px_per_m": t["px_per_m"],
+        "width_px": t["width_px"],
+        "height_px": t["height_px"],
+        "media_type": floor.plan_media_type,
+        "bounds_m": plan_bounds(t["origin_px"], t["px_per_m"], t["width_px"], t["height_px"]),
+        "updated_at": floor.plan_updated_at,
+    }

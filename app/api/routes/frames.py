@@ -63,7 +63,7 @@ FRAMES_BODY = {
 }
 
 
-async def _form(request: Request, body: bytes, max_images: int) -> Any:
+async def parse_multipart(request: Request, body: bytes, max_files: int) -> Any:
     """Parse the multipart body already read (and size-checked) into memory."""
     sent = False
 
@@ -78,7 +78,7 @@ async def _form(request: Request, body: bytes, max_images: int) -> Any:
     if not ctype.startswith("multipart/form-data"):
         raise UnsupportedMedia("send multipart/form-data with a 'meta' field and 'image' files")
     try:
-        return await Request(request.scope, receive).form(max_files=max_images, max_fields=4)
+        return await Request(request.scope, receive).form(max_files=max_files, max_fields=4)
     except Exception as exc:  # malformed multipart, too many parts
         raise Invalid(f"unreadable multipart body: {exc}") from exc
 
@@ -121,7 +121,7 @@ async def post_frames(
 ) -> dict[str, Any]:
     s = state.settings
     body = await read_limited(request, s.frames_max_bytes)
-    form = await _form(request, body, s.frames_max_images)
+    form = await parse_multipart(request, body, s.frames_max_images)
     files = [f for f in form.getlist("image") if isinstance(f, UploadFile)]
     if not files:
         raise Invalid("at least one 'image' file is required")
