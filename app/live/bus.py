@@ -75,12 +75,20 @@ return seq
 
 
 class RedisBus:
-    def __init__(self, url: str, deliver: Deliver, *, prefix: str = "vlp",
-                 maxlen: int = 10_000, block_ms: int = 1000) -> None:
+    def __init__(
+        self,
+        url: str,
+        deliver: Deliver,
+        *,
+        prefix: str = "vlp",
+        maxlen: int = 10_000,
+        block_ms: int = 1000,
+    ) -> None:
         import redis.asyncio as aioredis
 
-        self._redis = aioredis.from_url(url, socket_connect_timeout=2, socket_timeout=5,
-                                        health_check_interval=10)
+        self._redis = aioredis.from_url(
+            url, socket_connect_timeout=2, socket_timeout=5, health_check_interval=10
+        )
         self._deliver = deliver
         self._counter = f"{prefix}:live:seq"
         self._stream = f"{prefix}:live:stream"
@@ -116,8 +124,10 @@ class RedisBus:
         if data is not None:
             body["data"] = data
         try:
-            seq = await self._script(keys=[self._counter, self._stream],
-                                     args=[json.dumps(body, separators=(",", ":")), self._maxlen])
+            seq = await self._script(
+                keys=[self._counter, self._stream],
+                args=[json.dumps(body, separators=(",", ":")), self._maxlen],
+            )
         except Exception as exc:  # Redis down: the fix is still stored, only the fan-out fails
             log.warning("live publish failed (%s): %s", type(exc).__name__, exc)
             return None
@@ -148,15 +158,17 @@ class RedisBus:
         backoff = 0.1
         while True:
             try:
-                entries = await self._redis.xread({self._stream: self._last_id},
-                                                  block=self._block_ms, count=1000)
+                entries = await self._redis.xread(
+                    {self._stream: self._last_id}, block=self._block_ms, count=1000
+                )
                 if not self.connected:
                     self.connected = True
                 backoff = 0.1
                 for _stream, items in entries or []:
                     for entry_id, fields in items:
-                        self._last_id = entry_id.decode() if isinstance(entry_id, bytes) \
-                            else entry_id
+                        self._last_id = (
+                            entry_id.decode() if isinstance(entry_id, bytes) else entry_id
+                        )
                         self._deliver_entry(fields)
             except asyncio.CancelledError:
                 raise

@@ -225,8 +225,15 @@ class ProximityMonitor:
             gone = r_id not in floor_of or p_id not in floor_of
             events.append(
                 ProximityEvent(
-                    "proximity_cleared", r_id, p_id, act.distance_m, 0.0, act.zone, ts,
-                    act.clear_m, "agent_missing" if gone else "floor_changed",
+                    "proximity_cleared",
+                    r_id,
+                    p_id,
+                    act.distance_m,
+                    0.0,
+                    act.zone,
+                    ts,
+                    act.clear_m,
+                    "agent_missing" if gone else "floor_changed",
                 )
             )
         return events
@@ -247,9 +254,7 @@ class ProximityMonitor:
         pa = np.array([p.accuracy_m for p in persons], dtype=np.float64)
         r_safe, r_clear, r_zone = self._zone_thresholds(floor, rp)
         p_safe, p_clear, p_zone = self._zone_thresholds(floor, pp)
-        max_clear = max(
-            [self.clear_distance_m, *(self._zone_clear(z) for z in self.zones)]
-        )
+        max_clear = max([self.clear_distance_m, *(self._zone_clear(z) for z in self.zones)])
         events: list[ProximityEvent] = []
         for c0 in range(0, len(robots), self.chunk):
             sl = slice(c0, c0 + self.chunk)
@@ -281,8 +286,15 @@ class ProximityMonitor:
                         seen.add(key)
                         events.append(
                             ProximityEvent(
-                                "proximity", robot.id, person.id, d, closing, zname, ts,
-                                float(safe[i, j]), "entered",
+                                "proximity",
+                                robot.id,
+                                person.id,
+                                d,
+                                closing,
+                                zname,
+                                ts,
+                                float(safe[i, j]),
+                                "entered",
                             )
                         )
                     continue
@@ -293,8 +305,15 @@ class ProximityMonitor:
                     del self._active[key]
                     events.append(
                         ProximityEvent(
-                            "proximity_cleared", robot.id, person.id, d, closing, act.zone, ts,
-                            act.clear_m, "separated",
+                            "proximity_cleared",
+                            robot.id,
+                            person.id,
+                            d,
+                            closing,
+                            act.zone,
+                            ts,
+                            act.clear_m,
+                            "separated",
                         )
                     )
         # Active pairs on this floor beyond every candidate distance: separated.
@@ -312,7 +331,14 @@ class ProximityMonitor:
             closing = -float(dvec @ (pv[pj] - rv[ri])) / d if d > 1e-9 else 0.0
             events.append(
                 ProximityEvent(
-                    "proximity_cleared", key[0], key[1], d, closing, act.zone, ts, act.clear_m,
+                    "proximity_cleared",
+                    key[0],
+                    key[1],
+                    d,
+                    closing,
+                    act.zone,
+                    ts,
+                    act.clear_m,
                     "separated",
                 )
             )

@@ -324,8 +324,8 @@ class AgentTracker:
         self._ikw = self._n - 1  # k_w
         self._follow = (not self._3d) if c.velocity_follows_yaw is None else c.velocity_follows_yaw
         dof = 3 if self._3d else 2
-        self._gate_pos = c.gate_chi2 if c.gate_chi2 is not None else chi2_quantile(
-            c.gate_probability, dof
+        self._gate_pos = (
+            c.gate_chi2 if c.gate_chi2 is not None else chi2_quantile(c.gate_probability, dof)
         )
         self._gate_1 = chi2_quantile(c.gate_probability, 1)
         self._qa = c.accel_sigma_mps2**2
