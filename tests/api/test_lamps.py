@@ -153,7 +153,9 @@ def test_export_round_trip(client: TestClient) -> None:
 def test_floors(client: TestClient) -> None:
     create_lamps(client, grid_lamps(floor="testbed"))
     floors = client.get("/api/v1/floors", headers=H).json()
-    assert floors == [{"name": "testbed", "lamp_count": 9, "bounds": [0.0, 0.0, 1.24, 1.24]}]
+    assert floors == [
+        {"name": "testbed", "lamp_count": 9, "bounds": [0.0, 0.0, 1.24, 1.24], "plan": None}
+    ]
 
 
 def test_every_registry_change_is_audited(client: TestClient) -> None:
