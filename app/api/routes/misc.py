@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from anyio import to_thread
 from fastapi import APIRouter
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, RedirectResponse
 from sqlalchemy import text
 
 from app import __version__
@@ -44,6 +44,12 @@ async def readyz(state: StateDep) -> JSONResponse:
 def _ping_database(state: AppState) -> None:
     with state.engine.connect() as conn:
         conn.execute(text("SELECT 1"))
+
+
+@router.get("/agent", include_in_schema=False)
+def agent_page() -> RedirectResponse:
+    """The phone agent page (short URL for QR codes and typing on a phone)."""
+    return RedirectResponse("/agent.html")
 
 
 @router.get("/api/v1/config", summary="What the dashboard needs to know (no auth)")
