@@ -17,6 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
+from app.api.idempotency import IdempotencyMiddleware
 from app.api.routes import (
     agents,
     audit,
@@ -29,6 +30,7 @@ from app.api.routes import (
     misc,
     stream,
     surveys,
+    tokens,
 )
 from app.core.config import Settings, get_settings
 from app.core.logging import RequestIdMiddleware
@@ -94,6 +96,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lamps,
         floors,
         agents,
+        tokens,
         audit,
         stream,
         ingest,
@@ -106,6 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     Instrumentator(excluded_handlers=["/metrics", "/healthz"]).instrument(app).expose(
         app, include_in_schema=False
     )
+    app.add_middleware(IdempotencyMiddleware)
     app.add_middleware(RequestIdMiddleware)
     if settings.web_dir.is_dir():
         app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")

@@ -214,6 +214,8 @@ class AppState:
                 pose["status"] = message["data"]["status"]
         elif kind == "task":
             self.task_status[message["data"]["task_id"]] = message["data"]
+        elif kind == "tokens_changed":
+            self.verifier.invalidate()
         elif kind == "zones_changed":
             self.coordinator.zones_changed()
         elif kind == "tasks_changed":

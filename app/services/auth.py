@@ -7,6 +7,7 @@ import hmac
 import secrets
 import time
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from typing import Literal
 
 from sqlalchemy import select
@@ -80,12 +81,58 @@ class TokenVerifier:
         digest = hash_token(token)
         row = session.scalar(select(ApiToken).where(ApiToken.token_hash == digest))
         found = None
+        ttl = self._cache_s
         if row is not None and row.revoked_at is None:
-            found = Principal(role=row.role, agent_id=row.agent_id, token_id=row.id)  # type: ignore[arg-type]
+            remaining = (
+                None
+                if row.expires_at is None
+                else (row.expires_at - datetime.now(UTC)).total_seconds()
+            )
+            if remaining is None or remaining > 0:
+                found = Principal(role=row.role, agent_id=row.agent_id, token_id=row.id)  # type: ignore[arg-type]
+                if remaining is not None:
+                    ttl = min(ttl, remaining)
         if len(self._cache) > 10_000:
             self._cache.clear()
-        self._cache[digest] = (found, time.monotonic() + self._cache_s)
+        self._cache[digest] = (found, time.monotonic() + ttl)
         return found
 
     def invalidate(self) -> None:
         self._cache.clear()
+
+
+def list_tokens(session: Session) -> list[ApiToken]:
+    return list(session.scalars(select(ApiToken).order_by(ApiToken.id)))
+
+
+def get_token(session: Session, token_id: int) -> ApiToken:
+    from app.services.errors import NotFound
+
+    row = session.get(ApiToken, token_id)
+    if row is None:
+        raise NotFound(f"token {token_id} not found")
+    return row
+
+
+def revoke_token(session: Session, token_id: int) -> ApiToken:
+    row = get_token(session, token_id)
+    if row.revoked_at is None:
+        row.revoked_at = datetime.now(UTC)
+        session.commit()
+    return row
+
+
+def rotate_token(session: Session, token_id: int, overlap_s: float) -> tuple[ApiToken, str]:
+    """A new token with the same role and agent; the old one keeps working ``overlap_s``."""
+    from app.services.errors import Conflict
+
+    old = get_token(session, token_id)
+    now = datetime.now(UTC)
+    if old.revoked_at is not None or (old.expires_at is not None and old.expires_at <= now):
+        raise Conflict(f"token {token_id} is no longer valid; issue a new one instead")
+    until = now + timedelta(seconds=overlap_s)
+    if old.expires_at is None or old.expires_at > until:
+        old.expires_at = until
+    row, secret = issue_token(session, old.role, old.agent_id)  # type: ignore[arg-type]
+    session.commit()
+    return row, secret

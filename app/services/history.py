@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.models import Agent, PoseRecord
 from app.services.history_query import purge_history
+from app.services.idempotency import purge_idempotency_keys
 
 log = logging.getLogger(__name__)
 
@@ -65,15 +66,16 @@ class HistoryWriter:
 
     async def _purge_if_due(self, every_s: float = 3600.0) -> None:
         now = time.monotonic()
-        if self._retention_days <= 0 or now - self._last_purge < every_s:
+        if now - self._last_purge < every_s:
             return
         self._last_purge = now
 
         def purge() -> int:
             with self._factory() as session:
-                return purge_history(session, self._retention_days)
+                return purge_history(session, self._retention_days)  # 0 days: keeps all
 
         removed = await to_thread.run_sync(purge)
+        await to_thread.run_sync(purge_idempotency_keys, self._factory)
         if removed:
             log.info(
                 "pose history: removed %d poses older than %g days", removed, self._retention_days

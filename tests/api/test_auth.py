@@ -98,3 +98,35 @@ def test_production_refuses_the_default_admin_token() -> None:
 def test_postgres_url_gets_the_psycopg_driver() -> None:
     s = Settings(database_url="postgresql://u@h/db", _env_file=None)
     assert s.sqlalchemy_url == "postgresql+psycopg://u@h/db"
+
+
+def test_tokens_listed_without_secrets_revoked_and_rotated(client: TestClient) -> None:
+    agent_id, headers = create_agent(client)
+    url = f"/api/v1/agents/{agent_id}/observations"
+    body = {"ts": 1.0, "lamps": []}
+    listing = client.get("/api/v1/tokens", headers=ADMIN_HEADERS).json()
+    assert listing and all("token" not in t and "token_hash" not in t for t in listing)
+    # The agent rotates its own token with no overlap: the old one stops at once.
+    r = client.post(f"/api/v1/agents/{agent_id}/token/rotate", json={"overlap_s": 0},
+                    headers=headers)
+    assert r.status_code == 200, r.text
+    new = {"Authorization": f"Bearer {r.json()['token']}"}
+    assert client.post(url, json=body, headers=headers).status_code == 401
+    assert client.post(url, json=body, headers=new).status_code == 422  # valid, no lamps
+    # With an overlap window both work until it ends.
+    r = client.post(f"/api/v1/agents/{agent_id}/token/rotate", json={"overlap_s": 600},
+                    headers=ADMIN_HEADERS)
+    newer = {"Authorization": f"Bearer {r.json()['token']}"}
+    assert r.json()["old_expires_at"] is not None
+    assert client.post(url, json=body, headers=new).status_code == 422
+    assert client.post(url, json=body, headers=newer).status_code == 422
+    # Revocation is immediate.
+    assert client.delete(f"/api/v1/tokens/{r.json()['id']}", headers=ADMIN_HEADERS
+                         ).status_code == 204
+    assert client.post(url, json=body, headers=newer).status_code == 401
+    assert client.post(f"/api/v1/tokens/{r.json()['id']}/rotate", json={},
+                       headers=ADMIN_HEADERS).status_code == 409
+    other_id, other = create_agent(client, "other")
+    assert client.post(f"/api/v1/agents/{agent_id}/token/rotate", json={},
+                       headers=other).status_code == 403
+    assert client.get("/api/v1/tokens", headers=other).status_code == 403

@@ -15,9 +15,8 @@ from app.db.migrate import downgrade, upgrade
 from app.db.models import Base
 
 TABLES = {
-    "zones", "tasks", "events",
     "sites", "floors", "lamps", "agents", "api_tokens", "poses", "audit_log", "surveys",
-    "survey_samples",
+    "survey_samples", "zones", "tasks", "events", "idempotency_keys",
 }
 
 
