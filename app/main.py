@@ -18,6 +18,7 @@ from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
 from app.api.idempotency import IdempotencyMiddleware
+from app.api.ratelimit import RateLimitMiddleware
 from app.api.routes import (
     agents,
     audit,
@@ -110,6 +111,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app, include_in_schema=False
     )
     app.add_middleware(IdempotencyMiddleware)
+    app.add_middleware(
+        RateLimitMiddleware,
+        per_token=settings.rate_limit_per_token,
+        anonymous=settings.rate_limit_anonymous,
+        redis_url=settings.redis_url,
+        prefix=settings.redis_prefix,
+    )
     app.add_middleware(RequestIdMiddleware)
     if settings.web_dir.is_dir():
         app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")

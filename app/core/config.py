@@ -53,6 +53,10 @@ class Settings(BaseSettings):
     coop_period_s: float = Field(default=0.2, gt=0, le=10)
     # Pose history older than this is deleted (0: keep forever).
     history_retention_days: float = Field(default=30.0, ge=0)
+    # Request budgets (the `limits` syntax, e.g. "100/second"): per bearer token, and per
+    # client address without one. A few observations per second per agent is normal.
+    rate_limit_per_token: str = "200/second"
+    rate_limit_anonymous: str = "50/second"
     # Frame uploads: bytes per request, pixels per image, images per request, seconds per frame.
     frames_max_bytes: int = Field(default=40 * 1024 * 1024, ge=1024)
     frame_max_pixels: int = Field(default=40_000_000, ge=1000)

@@ -40,3 +40,22 @@ def test_request_id_is_echoed_or_made(client: TestClient) -> None:
     assert client.get("/healthz", headers={"X-Request-ID": "abc-1"}).headers["x-request-id"] \
         == "abc-1"
     assert len(client.get("/healthz").headers["x-request-id"]) == 32
+
+
+def test_rate_limit_per_token_gives_429_with_retry_after(settings: Settings) -> None:
+    tight = settings.model_copy(update={"rate_limit_per_token": "5/minute",
+                                        "rate_limit_anonymous": "3/minute"})
+    with make_client(tight) as client:
+        from tests.conftest import ADMIN_HEADERS
+
+        codes = [client.get("/api/v1/lamps", headers=ADMIN_HEADERS).status_code
+                 for _ in range(7)]
+        assert codes[:5] == [200] * 5 and codes[5:] == [429, 429]
+        r = client.get("/api/v1/lamps", headers=ADMIN_HEADERS)
+        assert int(r.headers["retry-after"]) >= 1 and "rate limit" in r.json()["detail"]
+        # Another token has its own budget; health checks are never limited.
+        assert client.get("/api/v1/lamps", headers={"Authorization": "Bearer nope"}
+                          ).status_code == 401
+        assert all(client.get("/healthz").status_code == 200 for _ in range(10))
+        anon = [client.get("/api/v1/config").status_code for _ in range(4)]
+        assert anon == [200, 200, 200, 429]
