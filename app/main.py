@@ -17,6 +17,7 @@ from fastapi.staticfiles import StaticFiles
 from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
+from app.api.bodylimit import BodyLimitMiddleware
 from app.api.idempotency import IdempotencyMiddleware
 from app.api.ratelimit import RateLimitMiddleware
 from app.api.routes import (
@@ -111,6 +112,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app, include_in_schema=False
     )
     app.add_middleware(IdempotencyMiddleware)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(
         RateLimitMiddleware,
         per_token=settings.rate_limit_per_token,

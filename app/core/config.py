@@ -53,6 +53,8 @@ class Settings(BaseSettings):
     coop_period_s: float = Field(default=0.2, gt=0, le=10)
     # Pose history older than this is deleted (0: keep forever).
     history_retention_days: float = Field(default=30.0, ge=0)
+    # Largest JSON body, bytes (upload routes have their own limits below).
+    max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024)
     # Request budgets (the `limits` syntax, e.g. "100/second"): per bearer token, and per
     # client address without one. A few observations per second per agent is normal.
     rate_limit_per_token: str = "200/second"

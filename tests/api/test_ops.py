@@ -59,3 +59,25 @@ def test_rate_limit_per_token_gives_429_with_retry_after(settings: Settings) -> 
         assert all(client.get("/healthz").status_code == 200 for _ in range(10))
         anon = [client.get("/api/v1/config").status_code for _ in range(4)]
         assert anon == [200, 200, 200, 429]
+
+
+def test_body_limit_applies_while_streaming(settings: Settings) -> None:
+    small = settings.model_copy(update={"max_body_bytes": 2048})
+    with make_client(small) as client:
+        from tests.conftest import ADMIN_HEADERS
+
+        big = b'{"uid": "0001", "x": 0, "y": 0, "z": 2, "floor": "' + b"a" * 4000 + b'"}'
+        r = client.post("/api/v1/lamps", content=big,
+                        headers=ADMIN_HEADERS | {"Content-Type": "application/json"})
+        assert r.status_code == 413
+
+        def chunks():  # no Content-Length: a chunked body
+            for _ in range(10):
+                yield b" " * 500
+
+        r = client.post("/api/v1/lamps", content=chunks(),
+                        headers=ADMIN_HEADERS | {"Content-Type": "application/json"})
+        assert r.status_code == 413 and "exceeds" in r.json()["detail"]
+        ok = client.post("/api/v1/lamps", json={"uid": "0001", "x": 0, "y": 0, "z": 2},
+                         headers=ADMIN_HEADERS)
+        assert ok.status_code == 201
