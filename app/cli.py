@@ -152,6 +152,50 @@ def lamps_export(
 
 
 @cli.command()
+def backup(
+    output: Annotated[Path, typer.Argument(help="Backup file to write (JSON)")],
+) -> None:
+    """Write lamps, floors and plans, agents (with token hashes), zones and the audit log to a
+    JSON file. Protect it like the database."""
+    import json
+
+    from app.services.backup import make_backup
+
+    with _session() as session:
+        data = make_backup(session)
+    tmp = output.with_suffix(output.suffix + ".tmp")
+    tmp.write_text(json.dumps(data), encoding="utf-8")
+    tmp.replace(output)  # never a half-written backup under the final name
+    typer.echo(
+        f"backup: {len(data['lamps'])} lamps, {len(data['agents'])} agents, "
+        f"{len(data['zones'])} zones -> {output}"
+    )
+
+
+@cli.command()
+def restore(
+    file: Annotated[Path, typer.Argument(exists=True, dir_okay=False, readable=True)],
+    replace: Annotated[bool, typer.Option(help="Overwrite existing lamps and agents")] = False,
+) -> None:
+    """Restore a `vlp backup` file in one transaction (all or nothing)."""
+    import json
+
+    from app.services.backup import restore_backup
+    from app.services.errors import ServiceError
+
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+        with _session() as session:
+            counts = restore_backup(
+                session, data, replace=replace, actor=f"cli:{getpass.getuser()}"
+            )
+    except (json.JSONDecodeError, ServiceError) as exc:
+        typer.echo(f"error: {getattr(exc, 'message', exc)}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo("restored: " + ", ".join(f"{v} {k}" for k, v in counts.items()))
+
+
+@cli.command()
 def demo(
     host: Annotated[str, typer.Option(help="Bind address")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port")] = 8000,

@@ -106,3 +106,50 @@ def test_simulate_events_writes_a_loadable_batch_and_truth(tmp_path: Path) -> No
     assert len(unpack_events(packed.read_bytes())) > 100
     bad = CliRunner().invoke(cli, ["simulate", "events", str(packed), "--duration", "0"])
     assert bad.exit_code != 0
+
+
+def test_backup_and_restore_round_trip(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from fastapi.testclient import TestClient
+
+    from app.core.config import Settings
+    from app.db.migrate import upgrade
+    from app.main import create_app
+
+    src = f"sqlite:///{tmp_path / 'src.db'}"
+    upgrade(src)
+    admin = {"Authorization": "Bearer dev-admin-token"}
+    with TestClient(create_app(Settings(database_url=src, _env_file=None))) as client:
+        client.post("/api/v1/lamps/import", headers=admin, json=[
+            {"uid": "0001", "x": 0, "y": 0, "z": 2, "floor": "A"},
+            {"uid": "F1", "x": 1, "y": 0, "z": 2, "frequency_hz": 2000, "floor": "A"}])
+        agent = client.post("/api/v1/agents", headers=admin, json={
+            "name": "r", "kind": "robot", "camera": {"width": 10, "height": 10, "fx": 5,
+                                                     "fy": 5, "cx": 4.5, "cy": 4.5}}).json()
+        client.post("/api/v1/zones", headers=admin, json={
+            "name": "z", "floor": "A", "polygon": [[0, 0], [1, 0], [1, 1]],
+            "safety_distance_m": 1})
+        before = client.get("/api/v1/lamps/export?format=json", headers=admin).json()
+    out = tmp_path / "backup.json"
+    monkeypatch.setenv("VLP_DATABASE_URL", src)
+    get_settings.cache_clear()
+    assert CliRunner().invoke(cli, ["backup", str(out)]).exit_code == 0
+    dst = f"sqlite:///{tmp_path / 'dst.db'}"
+    monkeypatch.setenv("VLP_DATABASE_URL", dst)
+    get_settings.cache_clear()
+    r = CliRunner().invoke(cli, ["restore", str(out)])
+    assert r.exit_code == 0, r.output
+    assert CliRunner().invoke(cli, ["restore", str(out)]).exit_code == 1  # not empty now
+    assert CliRunner().invoke(cli, ["restore", str(out), "--replace"]).exit_code == 0
+    get_settings.cache_clear()
+    with TestClient(create_app(Settings(database_url=dst, _env_file=None))) as client:
+        assert client.get("/api/v1/lamps/export?format=json", headers=admin).json() == before
+        token = {"Authorization": f"Bearer {agent['token']}"}
+        r2 = client.post(f"/api/v1/agents/{agent['id']}/observations", headers=token,
+                         json={"ts": 1, "lamps": []})
+        assert r2.status_code == 422  # the agent's token still works after the restore
+        assert [z["name"] for z in client.get("/api/v1/zones", headers=admin).json()] == ["z"]
+        actions = [e["action"] for e in client.get("/api/v1/audit", headers=admin).json()]
+        assert actions[0] == "restore"
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "other"}')
+    assert CliRunner().invoke(cli, ["restore", str(bad)]).exit_code == 1

@@ -243,7 +243,11 @@ def _placement_errors(
 
 
 def import_lamps(
-    session: Session, rows: list[dict[str, Any]], replace: bool = False, actor: str = "system"
+    session: Session,
+    rows: list[dict[str, Any]],
+    replace: bool = False,
+    actor: str = "system",
+    commit: bool = True,
 ) -> ImportResult:
     """Upsert every row, or nothing: on any error, 422 with the per-row report."""
     lamps, errors = validate_rows(rows)
@@ -282,7 +286,10 @@ def import_lamps(
                 setattr(current, key, value)
             audit(session, actor, "lamp.update", data.uid, before, data.model_dump())
             updated += 1
-        session.commit()
+        if commit:
+            session.commit()
+        else:
+            session.flush()
     except IntegrityError as exc:
         session.rollback()
         raise Conflict("import conflicts with the registry; nothing was changed") from exc
