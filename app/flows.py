@@ -83,7 +83,10 @@ def _solve(
         heading_deg=obs.heading_deg,
         camera_height_m=_camera_height(obs, agent, state.settings.phone_height_m),
         pixel_sigma=state.settings.pixel_sigma,
+        initial_pose=state.tracks.initial_pose(agent.id),
     )
+    if solution.ok and solution.position is not None and solution.r_wc is not None:
+        state.tracks.remember_pose(agent.id, agent.kind, solution.r_wc, solution.position)
     return solution, used, unknown
 
 

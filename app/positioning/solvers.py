@@ -751,12 +751,37 @@ def _choose(
     return chosen, [c for c in group if c is not chosen]
 
 
+def _warm_pick(
+    p: _Problem,
+    initial: tuple[FloatArray, FloatArray],
+    gravity_cam: FloatArray | None,
+    gravity_sigma_deg: float,
+) -> _Pick | None:
+    """Refine from a pose prior (the agent's previous pose); the pick when it converges to a
+    valid pose that fits the pixels (and gravity), else None (the full search runs)."""
+    cands = _refine_seeds(p, [initial], gravity_cam, math.radians(gravity_sigma_deg), [])
+    gate_deg = _gravity_gate_deg(gravity_sigma_deg)
+    for c in cands:
+        if (
+            c.invalid is None
+            and _fits(c)
+            and (gravity_cam is None or c.gravity_err_deg <= gate_deg)
+        ):
+            return _Pick(c, None, cands, [])
+    return None
+
+
 def _best_pnp(
     p: _Problem,
     gravity_cam: FloatArray | None,
     gravity_sigma_deg: float,
     prefer_upward: bool,
+    initial: tuple[FloatArray, FloatArray] | None = None,
 ) -> _Pick:
+    if initial is not None:
+        warm = _warm_pick(p, initial, gravity_cam, gravity_sigma_deg)
+        if warm is not None:
+            return warm
     gravity_sigma = math.radians(gravity_sigma_deg)
     gate_deg = _gravity_gate_deg(gravity_sigma_deg)
     cands: list[_Candidate] = []
@@ -805,11 +830,12 @@ def _solve_pnp(
     heading_deg: float | None,
     gravity_sigma_deg: float,
     prefer_upward: bool,
+    initial: tuple[FloatArray, FloatArray] | None = None,
 ) -> PoseSolution:
     n = len(p.world)
     mask = np.ones(n, dtype=bool)
     notes: list[str] = []
-    pick = _best_pnp(p, gravity_cam, gravity_sigma_deg, prefer_upward)
+    pick = _best_pnp(p, gravity_cam, gravity_sigma_deg, prefer_upward, initial)
     best, best_invalid, cands = pick.best, pick.best_invalid, pick.cands
     if best is None and best_invalid is not None and best_invalid.invalid is not None:
         return _fail(best_invalid.invalid, best_invalid.detail, METHOD_PNP)
@@ -1121,6 +1147,20 @@ def _finite_positive(x: float) -> bool:
     return bool(np.isfinite(x)) and x > 0
 
 
+def _valid_initial(
+    initial: tuple[FloatArray, FloatArray] | None,
+) -> tuple[FloatArray, FloatArray] | None:
+    if initial is None:
+        return None
+    r_wc, position = (np.asarray(a, dtype=np.float64) for a in initial)
+    ok = (
+        r_wc.shape == (3, 3)
+        and position.shape == (3,)
+        and bool(np.all(np.isfinite(r_wc)) and np.all(np.isfinite(position)))
+    )
+    return (r_wc, position) if ok else None
+
+
 def solve_pose(
     world: FloatArray,
     pixels: FloatArray,
@@ -1135,6 +1175,7 @@ def solve_pose(
     height_sigma_m: float = 0.05,
     lamp_sigma_m: float = 0.0,
     prefer_upward: bool = True,
+    initial_pose: tuple[FloatArray, FloatArray] | None = None,
 ) -> PoseSolution:
     """Camera pose from lamps at ``world`` (N, 3) seen at ``pixels`` (N, 2).
 
@@ -1151,6 +1192,11 @@ def solve_pose(
     coplanar flip ambiguity, P3P's roots): lamps are on the ceiling, the camera looks up at
     them, so the pose whose optical axis is closest to world up wins. The message reports the
     ambiguity and ``accuracy_m`` is widened to cover the alternatives either way.
+
+    ``initial_pose`` ``(r_wc (3, 3), position (3,))``, e.g. the agent's previous pose, starts
+    PnP there: when it converges to a valid pose that fits the pixels (and gravity) the
+    candidate search is skipped (a tracked camera does not jump to its mirror pose between
+    frames), which makes a tracked fix several times cheaper.
     """
     try:
         w = np.asarray(world, dtype=np.float64)
@@ -1209,7 +1255,9 @@ def solve_pose(
                 )
             if sv[2] <= PLANAR_RATIO * sv[0]:
                 prob = prob.with_plane(mean + (centred @ vt[:2].T) @ vt[:2], vt[2])
-            pnp = _solve_pnp(prob, g, heading_deg, gravity_sigma_deg, prefer_upward)
+            pnp = _solve_pnp(
+                prob, g, heading_deg, gravity_sigma_deg, prefer_upward, _valid_initial(initial_pose)
+            )
             if pnp.reason is FailReason.DEGENERATE and g is not None:
                 return _two_lamp_fallback(
                     prob,

@@ -33,6 +33,9 @@ class Track:
     z: float = 0.0
     pitch_deg: float = 0.0
     roll_deg: float = 0.0
+    # The last solved camera pose (r_wc, position) and when: the next solve starts there.
+    last_pose: tuple[np.ndarray, np.ndarray] | None = None
+    last_pose_server_s: float = 0.0
 
 
 def tracker_config(kind: str, degraded_after_s: float, lost_after_s: float) -> TrackerConfig:
@@ -102,6 +105,22 @@ class TrackBook:
             track.last_fix_server_s = now
             track.z, track.pitch_deg, track.roll_deg = float(position[2]), pitch, roll
         return result
+
+    def remember_pose(self, agent_id: int, kind: str, r_wc: np.ndarray, position: np.ndarray
+                      ) -> None:
+        track = self.get(agent_id, kind)
+        track.last_pose = (r_wc, position)
+        track.last_pose_server_s = time.time()
+
+    def initial_pose(self, agent_id: int, max_age_s: float = 2.0
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The agent's last solved pose, if recent enough to seed the next solve."""
+        track = self.tracks.get(agent_id)
+        if track is None or track.last_pose is None:
+            return None
+        if time.time() - track.last_pose_server_s > max_age_s:
+            return None
+        return track.last_pose
 
     def state(self, agent_id: int, now: float | None = None) -> TrackState | None:
         track = self.tracks.get(agent_id)

@@ -643,3 +643,24 @@ def test_solve_is_fast(n: int, gravity: bool, limit_ms: float) -> None:
         times.append(time.perf_counter() - t0)
     assert sol.ok
     assert float(np.median(times)) * 1e3 < limit_ms
+
+
+def test_warm_start_from_the_previous_pose() -> None:
+    cam = CameraModel(1600, 1200, 1000.0, 1000.0, 799.5, 599.5)
+    world = np.array([[i * 0.62, j * 0.62, 2.04] for i in range(3) for j in range(3)])
+    truth = Pose.from_ypr(0.55, 0.7, 0.2, yaw_deg=33, pitch_deg=2, roll_deg=-1)
+    uv, _ = cam.project(world, truth)
+    uv = uv + np.random.default_rng(5).normal(0, 0.5, uv.shape)
+    cold = solve_pose(world, uv, cam)
+    near = Pose.from_ypr(0.57, 0.68, 0.2, yaw_deg=31)
+    warm = solve_pose(world, uv, cam, initial_pose=(near.r_wc, near.position))
+    assert cold.ok and warm.ok
+    assert cold.position is not None and warm.position is not None
+    np.testing.assert_allclose(warm.position, cold.position, atol=1e-6)
+    assert warm.accuracy_m == pytest.approx(cold.accuracy_m, rel=1e-3)
+    far = Pose.from_ypr(40.0, -30.0, 5.0, yaw_deg=-150, pitch_deg=80)
+    rescued = solve_pose(world, uv, cam, initial_pose=(far.r_wc, far.position))
+    assert rescued.ok and rescued.position is not None
+    np.testing.assert_allclose(rescued.position, cold.position, atol=1e-6)
+    garbage = solve_pose(world, uv, cam, initial_pose=(np.full((3, 3), np.nan), np.zeros(3)))
+    assert garbage.ok
