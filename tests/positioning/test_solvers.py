@@ -118,7 +118,8 @@ def _three_good_lamps(world: FloatArray, pose: Pose) -> list[int]:
         for j in range(i + 1, n):
             for k in range(j + 1, n):
                 a, b, c = world[i, :2], world[j, :2], world[k, :2]
-                area = abs(np.cross(b - a, c - a)) / 2
+                u, w = b - a, c - a
+                area = abs(u[0] * w[1] - u[1] * w[0]) / 2
                 if area < 0.1:
                     continue
                 d = 2 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]))
