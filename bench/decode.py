@@ -13,9 +13,10 @@ to the stripes, defocus of radius K. Columns:
 - ``blind-chain``: what ``decode_image`` does blind: classical, then cnn, then ``mf-blind``;
 - ``registry``: the registry-constrained decoder alone, registry of 100 lamps (true UID in it);
 - ``reg-chain``: ``decode_image``'s chain with that registry (classical, cnn, registry);
-- ``zxing`` (zxing-cpp) and ``zbar`` (pyzbar, I25 with ZBar's minimum length set to 4 through
-  ``zbar_image_scanner_set_config(..., ZBAR_CFG_MIN_LEN, 4)``), given the same crop with its
-  bars vertical.
+- ``zxing`` (zxing-cpp, ITF only) and ``zbar`` (pyzbar, I25 only, with ZBar's minimum length
+  set to 4 through ``zbar_image_scanner_set_config(..., ZBAR_CFG_MIN_LEN, 4)``), given the
+  same crop prepared as a barcode (:func:`peer_input`): bars vertical, inverted (ON stripes
+  become dark bars), Otsu-binarised; the first text returned counts.
 
 Success = the right UID; wrong = a wrong UID (not "no result"). Also: ROI time on 1600 x 1200
 frames (sampling detector vs the full-resolution reference, centre errors) and decode time per
@@ -75,12 +76,12 @@ COLORS = [(200, 60, 40), (40, 140, 40), (30, 30, 200), (160, 40, 160), (0, 140, 
 
 def _zxing() -> Callable[[np.ndarray], list[str]] | None:
     try:
-        import zxingcpp  # type: ignore[import-not-found]
+        import zxingcpp
     except ImportError:
         return None
 
     def read(img: np.ndarray) -> list[str]:
-        res = zxingcpp.read_barcodes(img, formats=zxingcpp.BarcodeFormat.ITF)
+        res = zxingcpp.read_barcodes(img, formats=zxingcpp.BarcodeFormat.ITF)  # type: ignore[arg-type]
         return [r.text for r in res]
 
     return read
@@ -88,8 +89,8 @@ def _zxing() -> Callable[[np.ndarray], list[str]] | None:
 
 def _zbar() -> Callable[[np.ndarray], list[str]] | None:
     try:
-        from pyzbar import pyzbar as pz  # type: ignore[import-not-found]
-        from pyzbar import wrapper as zw  # type: ignore[import-not-found]
+        from pyzbar import pyzbar as pz
+        from pyzbar import wrapper as zw
     except (ImportError, OSError):
         return None
 
@@ -106,13 +107,30 @@ def _zbar() -> Callable[[np.ndarray], list[str]] | None:
             with pz._image() as zimg:
                 zw.zbar_image_set_format(zimg, pz._FOURCC["L800"])
                 zw.zbar_image_set_size(zimg, w, h)
-                zw.zbar_image_set_data(zimg, ctypes.cast(data, ctypes.c_void_p), len(data), None)
+                zw.zbar_image_set_data(zimg, ctypes.c_char_p(data), len(data), None)
                 if zw.zbar_scan_image(scanner, zimg) > 0:
                     out = [d.data.decode("ascii", "replace")
                            for d in pz._decode_symbols(pz._symbols_for_image(zimg))]  # fmt: skip
         return out
 
     return read
+
+
+def peer_input(img: np.ndarray, stripes_along_cols: bool, binarise: bool = True) -> np.ndarray:
+    """What the barcode readers get: the crop turned so its bars are vertical (readers scan
+    along rows: bars must cross the scan line), inverted (a barcode's bars are *dark* and its
+    quiet zones light; a lamp's ON stripes are bright on a dark background, so unchanged the
+    readers see the spaces as bars and no valid start / stop), and binarised with Otsu's
+    threshold for ZBar (it reads 0 of 12 clear crops in grey, 12 of 12 binarised); zxing-cpp
+    gets the inverted grey crop (12 of 12; binarised, it misreads some). The lamp's quiet (10
+    tau OFF) becomes the light quiet zone on both sides of one whole frame (the ITF symbol is
+    4 + 36 + 5 = 45 tau) inside the disc."""
+    bars_vertical = img if stripes_along_cols else np.rot90(img)
+    inv = np.ascontiguousarray(255 - bars_vertical)
+    if not binarise:
+        return inv
+    _, binary = cv2.threshold(inv, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return np.ascontiguousarray(binary)
 
 
 # ---- one crop ------------------------------------------------------------------------------
@@ -189,7 +207,8 @@ def run_point(
         rot = bool(rng.integers(2))
         rev = bool(rng.integers(2))
         crop = render_crop(uid, rng=int(rng.integers(1 << 31)), rotate90=rot,
-                           readout_reversed=rev, **_blur_kwargs(sweep, k, rot))  # fmt: skip
+                           readout_reversed=rev,
+                           **_blur_kwargs(sweep, k, rot))  # type: ignore[arg-type]  # fmt: skip
         img = crop.image
         t = time.perf_counter()
         regs = detect_regions(img)
@@ -198,10 +217,9 @@ def run_point(
         for name, fn in decoders.items():
             got, ms = _timed(lambda fn=fn, im=img, rg=reg, u=uid: fn(im, rg, u))  # type: ignore[misc]
             tallies[name].add(got, uid, ms + roi_ms)
-        bars_vertical = img if rot else np.ascontiguousarray(np.rot90(img))
         for name, peer in peers.items():
             t = time.perf_counter()
-            texts = peer(bars_vertical)
+            texts = peer(peer_input(img, rot, binarise=name == "zbar"))
             ms = (time.perf_counter() - t) * 1e3
             got = texts[0] if texts else None
             tallies[name].add(got, uid, ms)
@@ -232,9 +250,11 @@ def roi_bench(frames: int, seed: int) -> dict[str, float]:
                           rotate90=bool(f % 4 == 3))  # fmt: skip
         truth = [t.center_uv for t in fr.truths if t.visible and not t.cut_by_border]
         total += len(truth)
-        for k, (fn, times, errs) in enumerate(
-            ((detect_regions, t_fast, e_fast), (detect_regions_reference, t_ref, e_ref))
-        ):
+        detectors: list[tuple[Callable[..., list[LampRegion]], list[float], list[float]]] = [
+            (detect_regions, t_fast, e_fast),
+            (detect_regions_reference, t_ref, e_ref),
+        ]
+        for k, (fn, times, errs) in enumerate(detectors):
             reps = []
             for _ in range(5):
                 t = time.perf_counter()
@@ -325,7 +345,10 @@ def main(argv: list[str] | None = None) -> int:
     classical = ITFDecoder()
     cnn = _cnn_decoder()
     regdec = RegistryDecoder()
-    mf = RegistryDecoder(name="itf-matched-blind", blind_all=True, top_pairs=96, stage2_max=600)
+    # Blind: every UID is a candidate, so "the true UID is missing" cannot happen and the
+    # margin can stay lower than a registry's (min_ratio 2.0 there).
+    mf = RegistryDecoder(name="itf-matched-blind", blind_all=True, top_pairs=96, stage2_max=600,
+                         min_ratio=1.6)  # fmt: skip
     decoders: dict[str, Callable[[np.ndarray, LampRegion | None, str], str | None]] = {
         "classical": lambda im, r, u: _decode_with(classical, im, r, ctx_blind),
     }
@@ -345,15 +368,15 @@ def main(argv: list[str] | None = None) -> int:
     peers: dict[str, Callable[[np.ndarray], list[str]]] = {}
     if not args.no_peers:
         for name, make in (("zxing", _zxing), ("zbar", _zbar)):
-            fn = make()
-            if fn is not None:
-                peers[name] = fn
+            pfn = make()
+            if pfn is not None:
+                peers[name] = pfn
     # warm caches (templates of all UIDs, kernels)
     warm = render_crop(registry[0], rng=0)
     wreg = detect_regions(warm.image)
     if wreg:
-        for fn in decoders.values():
-            fn(warm.image, wreg[0], registry[0])
+        for dfn in decoders.values():
+            dfn(warm.image, wreg[0], registry[0])
 
     lines: list[str] = []
 

@@ -106,9 +106,9 @@ class StripeProfile:
     widths: FloatArray
 
 
-def _chords(ell: tuple[float, float, float, float, float], rows: FloatArray) -> tuple[
-    FloatArray, FloatArray, NDArray[np.bool_]
-]:
+def _chords(
+    ell: tuple[float, float, float, float, float], rows: FloatArray
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """Vectorised :func:`app.positioning.roi.ellipse_chord` on image rows ``rows`` (n,):
     chord ends ``lo`` (n,), ``hi`` (n,) in u and a mask (n,) of rows the ellipse crosses."""
     cu, cv, a, b, th = ell
@@ -186,9 +186,7 @@ def stripe_profile(
         c0i = np.full(rows.size, c0s, dtype=np.intp)
         c1i = np.full(rows.size, c1s, dtype=np.intp)
     vals = _row_means(img, rows, c0i, c1i)
-    return StripeProfile(
-        rows.astype(np.float64), vals, (c1i - c0i + 1).astype(np.float64)
-    )
+    return StripeProfile(rows.astype(np.float64), vals, (c1i - c0i + 1).astype(np.float64))
 
 
 def fdma_profile(

@@ -23,7 +23,9 @@ their UIDs, which survives blur that destroys the run lengths a self-clocked dec
    magnitudes, one small matrix product for all candidate x kernel pairs) ranks the pairs; the
    full phase search runs on the best pairs, then on every candidate at the best kernels.
 6. Decision: best candidate ``rho1`` against the best *other* UID ``rho2``; the residual ratio
-   ``r = (1 - rho2^2) / (1 - rho1^2)`` must reach ``min_ratio`` and ``rho1`` ``min_rho``;
+   ``r = (1 - rho2^2) / (1 - rho1^2)`` must reach ``min_ratio`` (2.0: with the true UID
+   missing from a registry, blurred profiles of lookalike codes reached 1.8) and ``rho1``
+   ``min_rho``;
    confidence ``= clip(log(r) / log(ratio_full), 0, 1)``. An ambiguous profile gives no result
    rather than a guess.
 
@@ -207,7 +209,7 @@ class RegistryDecoder:
     bins_per_tau: int = 4
     chord_fraction: float = 0.6
     min_rho: float = 0.5
-    min_ratio: float = 1.6
+    min_ratio: float = 2.0
     ratio_full: float = 4.0
     top_pairs: int = 48
     top_kernels: int = 2

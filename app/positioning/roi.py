@@ -32,6 +32,8 @@ Conventions:
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -110,7 +112,9 @@ def image_levels(
     img = np.asarray(image)
     sample = img[::stride, ::stride]
     if sample.dtype == np.uint8:
-        hist = np.bincount(sample.ravel(), minlength=256)
+        hist = np.asarray(
+            cv2.calcHist([np.ascontiguousarray(sample)], [0], None, [256], [0, 256])
+        ).ravel()
         cum = np.cumsum(hist)
         total = int(cum[-1])
         p1, p10 = (float(np.searchsorted(cum, q * total)) for q in (0.01, 0.10))
@@ -129,17 +133,20 @@ def image_levels(
     return bg, peak, thr
 
 
+@functools.lru_cache(maxsize=64)
 def _jittered(n: int, stride: int) -> NDArray[np.intp]:
     """About ``n / stride`` sample indices in [0, n - 2), not periodic (so stripes whose period
     divides the stride cannot alias): ``stride * i`` plus an equidistributed (golden ratio)
-    offset in [0, stride)."""
+    offset in [0, stride). Cached (read-only)."""
     i = np.arange(max((n - 2) // stride, 1))
     off = np.floor(np.mod(i * 0.6180339887498949, 1.0) * stride).astype(np.intp)
-    return np.asarray(np.clip(stride * i + off, 0, max(n - 2, 0)), dtype=np.intp)
+    out = np.asarray(np.clip(stride * i + off, 0, max(n - 2, 0)), dtype=np.intp)
+    out.setflags(write=False)
+    return out
 
 
 def stripe_axis(
-    image: ImageArray, threshold: float, stride: int = 9, max_points: int = 4000
+    image: ImageArray, threshold: float, stride: int = 9, max_points: int = 800
 ) -> StripeAxis:
     """Which image axis the stripes run along: compare grey-level steps to the next row and to
     the next column at (up to ``max_points``) bright pixels of a non-periodic ``stride``
@@ -148,8 +155,15 @@ def stripe_axis(
     h, w = img.shape[:2]
     rows = _jittered(h, stride)
     cols = _jittered(w, stride)
-    base = img[np.ix_(rows, cols)]
-    ri, ci = np.nonzero(base > threshold)
+    base = img[rows][:, cols]
+    if base.dtype == np.uint8 and threshold < 255:
+        nz = cv2.findNonZero((base > threshold).view(np.uint8))
+        if nz is None:
+            return "rows"
+        nz = nz.reshape(-1, 2)
+        ci, ri = nz[:, 0].astype(np.intp), nz[:, 1].astype(np.intp)
+    else:
+        ri, ci = np.nonzero(base > threshold)
     if ri.size == 0:
         return "rows"
     if ri.size > max_points:
@@ -160,72 +174,6 @@ def stripe_axis(
     dv = np.abs(img[r + 1, c].astype(np.float32) - v0)
     du = np.abs(img[r, c + 1].astype(np.float32) - v0)
     return "rows" if float(dv.sum()) >= float(du.sum()) else "cols"
-
-
-def _groups(flags: NDArray[np.bool_], gap: int) -> list[tuple[int, int]]:
-    """Half-open runs of True in ``flags`` (1-D), joining runs separated by <= ``gap`` False."""
-    idx = np.flatnonzero(flags)
-    if idx.size == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(idx) > gap + 1)
-    starts = np.concatenate([[idx[0]], idx[breaks + 1]])
-    ends = np.concatenate([idx[breaks], [idx[-1]]]) + 1
-    return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]
-
-
-def _xy_cut(mask: NDArray[np.bool_], box: Box, ratio: float, depth: int = 0) -> list[Box]:
-    """Split ``box`` of a sampled mask into lamp candidates (rows = across the stripes).
-
-    ``ratio`` = column stride / row stride, to convert a width in column samples to rows.
-    """
-    r0, r1, c0, c1 = box
-    sub = mask[r0:r1, c0:c1]
-    out: list[Box] = []
-    for ca, cb in _groups(np.asarray(sub.any(axis=0)), gap=1):
-        # Across the stripes, dark stripes (a quiet is up to half a small lamp) leave gaps:
-        # tolerate up to 0.8 of the lamp's width.
-        width = cb - ca
-        for ra, rb in _groups(
-            np.asarray(sub[:, ca:cb].any(axis=1)), gap=max(2, int(0.8 * width * ratio))
-        ):
-            out.append((r0 + ra, r0 + rb, c0 + ca, c0 + cb))
-    if (len(out) == 1 and out[0] == box) or depth >= 6:
-        return out
-    result: list[Box] = []
-    for b in out:
-        result.extend(_xy_cut(mask, b, ratio, depth + 1))
-    return result
-
-
-def _refine(img: NDArray[Any], thr: float, box_px: Box, step: int = 9) -> Box:
-    """Exact half-open pixel box of the bright pixels from a sampled one: one full-resolution
-    look at the box widened by ``step`` on every side (widened again, on a side whose outer
-    line is still bright)."""
-    h, w = img.shape
-    r0, r1, c0, c1 = box_px
-    pad = [max(int(step), 1)] * 4  # top, bottom, left, right
-    for _ in range(8):
-        ra, rb = max(r0 - pad[0], 0), min(r1 + pad[1], h)
-        ca, cb = max(c0 - pad[2], 0), min(c1 + pad[3], w)
-        bright = img[ra:rb, ca:cb] > thr
-        rows: NDArray[np.bool_] = np.asarray(bright.any(axis=1))
-        cols: NDArray[np.bool_] = np.asarray(bright.any(axis=0))
-        if not rows.any():
-            return r0, r1, c0, c1
-        grow = False
-        for i, (edge, limit) in enumerate(
-            ((rows[0], ra > 0), (rows[-1], rb < h), (cols[0], ca > 0), (cols[-1], cb < w))
-        ):
-            if edge and limit:
-                pad[i] *= 2
-                grow = True
-        if not grow:
-            break
-    nr0 = ra + int(np.argmax(rows))
-    nr1 = rb - int(np.argmax(rows[::-1]))
-    nc0 = ca + int(np.argmax(cols))
-    nc1 = cb - int(np.argmax(cols[::-1]))
-    return nr0, nr1, nc0, nc1
 
 
 def _edge_points(
@@ -289,26 +237,51 @@ def _measure(
     min_diameter_px: float,
     max_lines: int | None = None,
 ) -> LampRegion:
-    """LampRegion (in original image coordinates) for a working-frame box."""
+    """LampRegion (in original image coordinates) for a working-frame box (OpenCV's ellipse
+    fit to the outline points of :func:`_edge_points`)."""
     h, w = img.shape
-    r0, r1, c0, c1 = box
     pts = _edge_points(img, box, thr, bg, max_lines)
     ellipse: Ellipse | None = None
     if len(pts) >= 8:
         (ecx, ecy), (ew, eh), ang = cv2.fitEllipse(pts)
         if np.isfinite([ecx, ecy, ew, eh]).all() and min(ew, eh) > 1.0:
             ellipse = (float(ecx), float(ecy), ew / 2.0, eh / 2.0, float(np.radians(ang)))
-            # Reject wild fits (e.g. from a one-sided arc): the centre must lie near the box.
-            span = max(r1 - r0, c1 - c0)
-            if not (c0 - span <= ecx <= c1 + span and r0 - span <= ecy <= r1 + span):
-                ellipse = None
+    return _region(box, ellipse, len(pts), h, w, thr, bg, axis, min_diameter_px)
+
+
+def _region(
+    box: Sequence[float],
+    fit: Sequence[float] | None,
+    n_points: int,
+    h: int,
+    w: int,
+    thr: float,
+    bg: float,
+    axis: StripeAxis,
+    min_diameter_px: float,
+) -> LampRegion:
+    """LampRegion (original image coordinates) from a working-frame box and fitted ellipse
+    (``None``: the centre is the box centre); wild fits (centre far outside the box) are
+    dropped; the cut flag uses the box and the fitted outline."""
+    r0, r1, c0, c1 = (int(v) for v in box)
+    ellipse: Ellipse | None = None
+    if fit is not None:
+        ecx, ecy, ea, eb, eth = (float(v) for v in fit)
+        span = max(r1 - r0, c1 - c0)
+        if (
+            all(math.isfinite(v) for v in (ecx, ecy, ea, eb, eth))
+            and min(ea, eb) > 0.5
+            and c0 - span <= ecx <= c1 + span
+            and r0 - span <= ecy <= r1 + span
+        ):
+            ellipse = (ecx, ecy, ea, eb, eth)
     cut = r0 == 0 or c0 == 0 or r1 == h or c1 == w
     if ellipse is not None:
         # The disc may reach the border through a dark stripe: use the fitted outline too.
-        ca, sa = np.cos(ellipse[4]), np.sin(ellipse[4])
-        ext_u = float(np.hypot(ellipse[2] * ca, ellipse[3] * sa))
-        ext_v = float(np.hypot(ellipse[2] * sa, ellipse[3] * ca))
-        cut = cut or bool(
+        ca, sa = math.cos(ellipse[4]), math.sin(ellipse[4])
+        ext_u = math.hypot(ellipse[2] * ca, ellipse[3] * sa)
+        ext_v = math.hypot(ellipse[2] * sa, ellipse[3] * ca)
+        cut = cut or (
             ellipse[0] - ext_u < -1.0
             or ellipse[1] - ext_v < -1.0
             or ellipse[0] + ext_u > w
@@ -323,7 +296,7 @@ def _measure(
         bbox = (r0, c0, r1 - r0, c1 - c0)
         center = (center[1], center[0])
         if ellipse is not None:
-            ellipse = (ellipse[1], ellipse[0], ellipse[2], ellipse[3], np.pi / 2.0 - ellipse[4])
+            ellipse = (ellipse[1], ellipse[0], ellipse[2], ellipse[3], math.pi / 2.0 - ellipse[4])
     else:
         bbox = (c0, r0, c1 - c0, r1 - r0)
     return LampRegion(
@@ -335,7 +308,7 @@ def _measure(
         ellipse=ellipse,
         threshold=thr,
         background=bg,
-        n_edge_points=len(pts),
+        n_edge_points=n_points,
     )
 
 
@@ -357,6 +330,138 @@ def _working(image: ImageArray, axis: StripeAxis) -> NDArray[Any]:
     return img.T if axis == "cols" else img
 
 
+def _starts(sorted_keys: NDArray[np.int64]) -> NDArray[np.intp]:
+    """Indices where a run of equal values starts in a sorted (n,) array (n >= 1)."""
+    return np.concatenate([[0], np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1])
+
+
+def _components(
+    mask: NDArray[np.uint8], bridge: int = 2
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """Stripe pieces of a sampled 0/255 mask, as one record per (piece, sampled line): the
+    piece (0..n-1), the line, and the first and last bright sample on it (4 arrays (R,),
+    sorted by piece, then line). Pieces are the 8-connected components of the mask dilated by
+    ``bridge`` samples across the stripes (stripes separated by a narrow space are one piece:
+    fewer pieces to merge). (``cv2.connectedComponents`` labels; everything else from the
+    bright samples: OpenCV's stats and ``np.nonzero`` are several times slower on these small
+    masks.)"""
+    nz = cv2.findNonZero(mask)
+    if nz is None:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e, e
+    nz = nz.reshape(-1, 2)
+    grown = cv2.dilate(mask, np.ones((2 * bridge + 1, 1), np.uint8)) if bridge > 0 else mask
+    _, labels = cv2.connectedComponents(grown, connectivity=8, ltype=cv2.CV_16U)
+    xs = nz[:, 0].astype(np.int64)
+    ys = nz[:, 1].astype(np.int64)
+    n_rs = mask.shape[0]
+    key = (labels[ys, xs].astype(np.int64) - 1) * n_rs + ys
+    order = np.argsort(key, kind="stable")  # samples are row-major: columns stay sorted
+    key, xs = key[order], xs[order]
+    st = _starts(key)
+    ends = np.concatenate([st[1:], [key.size]]) - 1
+    rec = key[st]
+    piece = rec // n_rs
+    return piece, rec - piece * n_rs, xs[st], xs[ends]
+
+
+def _merge_groups(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.intp]:
+    """Group index (n,) of each stripe piece; ``boxes`` (n, 4) half-open pixel boxes
+    (r0, r1, c0, c1), rows across the stripes.
+
+    Two boxes join when they overlap along the stripes by >= 0.3 of the narrower one and the
+    gap across the stripes is at most ``max(min_gap, 0.8 x`` the wider one's width) (dark
+    stripes, the quiet up to half a small lamp, interrupt a lamp) -- the criterion of the
+    reference detector's merge. It is applied to the pieces, then again to the merged boxes (a
+    lamp's box grows), until nothing changes; every step is a vectorised pairwise test and a
+    transitive closure by boolean matrix squaring (no per-piece Python loop)."""
+    group = np.arange(boxes.shape[0], dtype=np.intp)
+    b = boxes
+    while b.shape[0] > 1:
+        r0, r1, c0, c1 = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+        wid = c1 - c0
+        ov = np.minimum.outer(c1, c1) - np.maximum.outer(c0, c0)
+        gap = np.maximum.outer(r0, r0) - np.minimum.outer(r1, r1)
+        adj = (ov >= 0.3 * np.minimum.outer(wid, wid)) & (
+            gap <= np.maximum(0.8 * np.maximum.outer(wid, wid), min_gap)
+        )
+        a = adj.astype(np.float32)
+        cnt = int(np.count_nonzero(adj))
+        while True:  # transitive closure
+            a = np.minimum(a @ a, 1.0)
+            c = int(np.count_nonzero(a))
+            if c == cnt:
+                break
+            cnt = c
+        lab = np.argmax(a, axis=1)  # smallest member of each component
+        uniq, inv = np.unique(lab, return_inverse=True)
+        if uniq.size == b.shape[0]:
+            break
+        group = inv[group]
+        order = np.argsort(inv, kind="stable")
+        starts = _starts(inv[order])
+        bo = b[order]
+        b = np.stack(
+            [
+                np.minimum.reduceat(bo[:, 0], starts),
+                np.maximum.reduceat(bo[:, 1], starts),
+                np.minimum.reduceat(bo[:, 2], starts),
+                np.maximum.reduceat(bo[:, 3], starts),
+            ],
+            axis=1,
+        )
+    return group
+
+
+def _fit_ellipses(
+    pts_u: NDArray[np.float64], pts_v: NDArray[np.float64], valid: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Batched algebraic ellipse fits to outline points ``(pts_u, pts_v)`` (G, N) where
+    ``valid`` (G, N).
+
+    Least squares for the conic ``A x^2 + B xy + C y^2 + D x + E y = 1`` in coordinates
+    centred on each lamp's mean point (which lies inside the disc, so the constant term cannot
+    vanish; OpenCV's ``fitEllipse`` uses the same normalisation, which is less biased on the
+    partial arcs of a lamp whose top or bottom is dark than ``A + C = 1``); returns (G, 5)
+    ``(cu, cv, a, b, theta)`` (see module conventions) and a mask of fits that are real
+    ellipses from >= 8 points."""
+    w = valid.astype(np.float64)
+    cnt = w.sum(axis=1)
+    safe = np.maximum(cnt, 1.0)[:, None]
+    mu = (pts_u * w).sum(axis=1, keepdims=True) / safe
+    mv = (pts_v * w).sum(axis=1, keepdims=True) / safe
+    x = (pts_u - mu) * w
+    y = (pts_v - mv) * w
+    scale = np.sqrt((x * x + y * y).sum(axis=1, keepdims=True) / safe) + 1e-9
+    x /= scale
+    y /= scale
+    design = np.stack([x * x, x * y, y * y, x, y], axis=2)
+    dt = design.transpose(0, 2, 1)
+    ata = dt @ design
+    ata += 1e-9 * np.eye(5)
+    p = np.linalg.solve(ata, dt @ w[..., None])[..., 0].T
+    ca, cb, cc, cd, ce = p[0], p[1], p[2], p[3], p[4]
+    det = 4.0 * ca * cc - cb * cb
+    ok = (cnt >= 8) & (det > 1e-12)
+    det = np.where(ok, det, 1.0)
+    x0 = (cb * ce - 2.0 * cc * cd) / det
+    y0 = (cb * cd - 2.0 * ca * ce) / det
+    f0 = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 - 1.0
+    mean_l = 0.5 * (ca + cc)
+    half_diff = np.hypot(0.5 * (ca - cc), 0.5 * cb)
+    lam_hi, lam_lo = mean_l + half_diff, mean_l - half_diff  # of [[A, B/2], [B/2, C]]
+    ok &= (f0 < 0) & (lam_lo > 1e-12)
+    neg = np.where(ok, -f0, 1.0)
+    s = scale[:, 0]
+    out = np.empty((pts_u.shape[0], 5))
+    out[:, 0] = mu[:, 0] + x0 * s
+    out[:, 1] = mv[:, 0] + y0 * s
+    out[:, 2] = np.sqrt(neg / np.maximum(lam_hi, 1e-12)) * s  # along theta (larger eigenvalue)
+    out[:, 3] = np.sqrt(neg / np.maximum(lam_lo, 1e-12)) * s
+    out[:, 4] = 0.5 * np.arctan2(cb, ca - cc)
+    return out, ok & np.isfinite(out).all(axis=1)
+
+
 def detect_regions(
     image: ImageArray,
     *,
@@ -366,14 +471,24 @@ def detect_regions(
     min_diameter_px: float = 16.0,
     min_bright_px: int = 2,
     threshold_fraction: float = 0.3,
-    edge_lines: int | None = 48,
+    edge_lines: int = 16,
 ) -> list[LampRegion]:
     """Sampling-based lamp detection; returns regions sorted by (v, u) of their centres.
 
     ``image`` (H, W) (or (H, W, 3) BGR). ``threshold`` / ``stripes_along`` default to
-    :func:`image_levels` and :func:`stripe_axis`. Candidates with fewer than ``min_bright_px``
+    :func:`image_levels` and :func:`stripe_axis`. Groups with fewer than ``min_bright_px``
     bright samples are noise. The disc centre is fitted to the outline points of at most
-    ``edge_lines`` bright lines per lamp (None: every line).
+    ``edge_lines`` bright sampled lines per lamp.
+
+    Steps (rows = across the stripes, in the working frame): a sampled mask (every ``stride``
+    column, every ``stride // 3`` row, so narrow stripes are not skipped); its 8-connected
+    components are stripe pieces, merged into lamps by :func:`_merge_groups`; per lamp and
+    bright sampled line, the first / last bright sample bound the chord's ends, which are found
+    at full resolution in a short window there (the first pixel above the threshold for the
+    bbox, the sub-pixel half-level crossing for the outline); the rows between the first (last)
+    bright sampled line and the one before (after) it are checked at full resolution for the
+    bbox; all ellipses are fitted at once (:func:`_fit_ellipses`). No per-lamp Python loop
+    except building the results.
     """
     image = _grey(image)
     bg, _, thr_auto = image_levels(image, stride, threshold_fraction=threshold_fraction)
@@ -382,22 +497,177 @@ def detect_regions(
         return []
     axis = stripes_along or stripe_axis(image, thr, stride)
     img = _working(image, axis)
+    h, w = img.shape
     s_c = max(stride, 1)  # along the stripes
     s_r = max(stride // 3, 1)  # across the stripes
-    mask = img[::s_r, ::s_c] > thr
-    boxes = _xy_cut(mask, (0, mask.shape[0], 0, mask.shape[1]), s_c / s_r)
-    regions: list[LampRegion] = []
-    seen: list[Box] = []
-    for r0, r1, c0, c1 in boxes:
-        if int(mask[r0:r1, c0:c1].sum()) < min_bright_px:
-            continue
-        px = _refine(
-            img, thr, (r0 * s_r, (r1 - 1) * s_r + 1, c0 * s_c, (c1 - 1) * s_c + 1), s_c
+    sample = img[::s_r, ::s_c]
+    if sample.dtype == np.uint8:
+        mask = np.asarray(cv2.compare(sample, np.array([float(thr)]), cv2.CMP_GT), dtype=np.uint8)
+    else:
+        mask = np.ascontiguousarray(sample > thr).view(np.uint8)
+    piece, line_row, cf, cl = _components(mask, bridge=3)
+    if piece.size == 0:
+        return []
+    ps = _starts(piece)
+    pe = np.concatenate([ps[1:], [piece.size]])
+    boxes = np.empty((ps.size, 4))
+    boxes[:, 0] = line_row[ps] * s_r
+    boxes[:, 1] = (line_row[pe - 1] + 1) * s_r
+    boxes[:, 2] = np.minimum.reduceat(cf, ps) * s_c
+    boxes[:, 3] = (np.maximum.reduceat(cl, ps) + 1) * s_c
+    n_samples = np.add.reduceat(cl - cf + 1, ps)  # an upper bound of the bright samples
+    piece_group = _merge_groups(boxes, min_gap=2.0 * s_r)
+    n_groups = int(piece_group.max()) + 1
+    keep = np.bincount(piece_group, weights=n_samples, minlength=n_groups) >= max(min_bright_px, 1)
+    if not keep.any():
+        return []
+    grp = (np.cumsum(keep) - 1)[piece_group[piece]]  # groups renumbered 0..G-1
+    if not keep.all():
+        sel = keep[piece_group[piece]]
+        grp, line_row, cf, cl = grp[sel], line_row[sel], cf[sel], cl[sel]
+    n_g = int(keep.sum())
+    # Per (group, sampled line): first and last bright sample.
+    n_rs = mask.shape[0]
+    key = grp * n_rs + line_row
+    if n_g < ps.size:  # pieces were merged: combine their records line by line
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        st = _starts(key)
+        cf = np.minimum.reduceat(cf[order], st)
+        cl = np.maximum.reduceat(cl[order], st)
+        key = key[st]
+    line_grp = key // n_rs
+    line_row = key - line_grp * n_rs
+    per = np.bincount(line_grp, minlength=n_g)
+    off = np.concatenate([[0], np.cumsum(per)[:-1]])
+    # Up to ``edge_lines`` lines per group, spread evenly: (G, m).
+    m = max(int(edge_lines), 4)
+    k = np.arange(m)
+    take = np.minimum(per, m)
+    pick_ok = k[None, :] < take[:, None]
+    idx = off[:, None] + ((k[None, :] + 0.5) * (per / take)[:, None]).astype(np.intp)
+    idx = np.where(pick_ok, idx, off[:, None])
+    rows = line_row[idx] * s_r
+    lw = 2 * s_c + 2
+    ar = np.arange(lw)
+    cols = np.empty((n_g, m, 2, lw), dtype=np.intp)  # windows, from outside the disc inwards
+    cols[:, :, 0] = (cf[idx] - 1)[..., None] * s_c + ar
+    cols[:, :, 1] = (cl[idx] + 1)[..., None] * s_c - ar
+    np.clip(cols, 0, w - 1, out=cols)
+    vals = img[rows[..., None, None], cols]
+    level = vals.max(axis=3).astype(np.float32)
+    half = 0.5 * (np.float32(bg) + level)
+    j = np.argmax(vals > half[..., None], axis=3)[..., None]
+    jm = np.maximum(j - 1, 0)
+    v1 = np.take_along_axis(vals, j, 3)[..., 0].astype(np.float32)
+    v0 = np.take_along_axis(vals, jm, 3)[..., 0].astype(np.float32)
+    u1 = np.take_along_axis(cols, j, 3)[..., 0]
+    u0 = np.take_along_axis(cols, jm, 3)[..., 0]
+    frac = np.clip((half - v0) / np.maximum(v1 - v0, np.float32(1e-6)), 0.0, 1.0)
+    edge_u = u0 + (u1 - u0) * frac
+    ok = pick_ok[..., None] & (j[..., 0] > 0) & (u1 != u0) & (level > thr)
+    ell, ell_ok = _fit_ellipses(
+        edge_u.reshape(n_g, 2 * m),
+        np.repeat(rows, 2, axis=1).astype(np.float64),
+        ok.reshape(n_g, 2 * m),
+    )
+    n_pts = ok.reshape(n_g, -1).sum(axis=1)
+    # Bbox along the stripes: first / last pixel above the threshold in the windows.
+    bright = vals > thr
+    ub = np.take_along_axis(cols, np.argmax(bright, axis=3)[..., None], 3)[..., 0]
+    has = bright.any(axis=3) & pick_ok[..., None]
+    bc0 = np.where(has[..., 0], ub[..., 0], w).min(axis=1)
+    bc1 = np.where(has[..., 1], ub[..., 1], -1).max(axis=1) + 1
+    # Bbox across the stripes: the rows between the first (last) bright sampled line and the
+    # sampled line before (after) it, over that line's chord.
+    g_first, g_last = off, off + per - 1
+    r_top, r_bot = line_row[g_first] * s_r, line_row[g_last] * s_r + 1
+    if s_r > 1:
+        gi = np.concatenate([g_first, g_last])
+        dk = np.arange(1, s_r)
+        rr = np.concatenate([r_top[:, None] - dk, r_bot[:, None] - 1 + dk])  # (2G, s_r - 1)
+        span = int((cl[gi] - cf[gi]).max() + 2) * s_c + 1
+        c_all = (cf[gi] - 1)[:, None] * s_c + np.arange(span)
+        c_ok = c_all <= ((cl[gi] + 1) * s_c)[:, None]
+        v = img[np.clip(rr, 0, h - 1)[:, :, None], np.clip(c_all, 0, w - 1)[:, None, :]]
+        lit = ((v > thr) & c_ok[:, None, :]).any(axis=2) & (rr >= 0) & (rr < h)
+        far = np.where(lit, dk, 0).max(axis=1)
+        r_top = r_top - far[:n_g]
+        r_bot = r_bot + far[n_g:]
+    bad_c = bc0 >= bc1
+    bc0 = np.where(bad_c, cf[g_first] * s_c, bc0)
+    bc1 = np.where(bad_c, cl[g_first] * s_c + 1, bc1)
+    return _regions(
+        np.stack([r_top, r_bot, bc0, bc1], axis=1), ell, ell_ok, n_pts, h, w, thr, bg, axis,
+        min_diameter_px,
+    )  # fmt: skip
+
+
+def _regions(
+    boxes: NDArray[np.int64],
+    ell: NDArray[np.float64],
+    ell_ok: NDArray[np.bool_],
+    n_pts: NDArray[np.int64],
+    h: int,
+    w: int,
+    thr: float,
+    bg: float,
+    axis: StripeAxis,
+    min_diameter_px: float,
+) -> list[LampRegion]:
+    """Vectorised :func:`_region` for G lamps: ``boxes`` (G, 4) working-frame (r0, r1, c0,
+    c1), ellipses (G, 5) with their validity (G,), outline point counts (G,); sorted by
+    (v, u) of the centres."""
+    r0, r1, c0, c1 = (boxes[:, i].astype(np.float64) for i in range(4))
+    cu, cv, ea, eb, th = (ell[:, i] for i in range(5))
+    span = np.maximum(r1 - r0, c1 - c0)
+    ok = (
+        ell_ok
+        & (np.minimum(ea, eb) > 0.5)
+        & (cu >= c0 - span) & (cu <= c1 + span) & (cv >= r0 - span) & (cv <= r1 + span)
+    )  # fmt: skip
+    ca, sa = np.cos(th), np.sin(th)
+    ext_u, ext_v = np.hypot(ea * ca, eb * sa), np.hypot(ea * sa, eb * ca)
+    # A plausible disc: its extent along the stripes (well measured: the bright lines' ends)
+    # matches the box's, and it is not much longer across them than along (a tilted disc's
+    # image is a mild ellipse; dark stripes may hide its top or bottom, never widen it).
+    half_w = 0.5 * (c1 - c0)
+    ok &= (np.abs(ext_u - half_w) <= 0.25 * half_w + 2.0) & (ext_v <= 1.4 * half_w + 2.0)
+    ok &= ext_v >= 0.55 * half_w - 2.0  # not a flat cap (e.g. the bright top of a cut lamp)
+    cut = (r0 == 0) | (c0 == 0) | (r1 == h) | (c1 == w)
+    # Without a plausible outline the disc may run out of the image across the stripes
+    # through dark stripes: near that border, call it cut (its centre is unreliable).
+    cut |= ~ok & ((r0 < c1 - c0) | (h - r1 < c1 - c0))
+    cut |= ok & ((cu - ext_u < -1.0) | (cv - ext_v < -1.0) | (cu + ext_u > w) | (cv + ext_v > h))
+    ccu = np.where(ok, cu, 0.5 * (c0 + c1 - 1))
+    ccv = np.where(ok, cv, 0.5 * (r0 + r1 - 1))
+    small = np.where(ok, 2.0 * np.maximum(ea, eb), span) < min_diameter_px
+    if axis == "cols":  # back from the transposed working frame
+        bb = np.stack([boxes[:, 0], boxes[:, 2], boxes[:, 1] - boxes[:, 0],
+                       boxes[:, 3] - boxes[:, 2]], axis=1)  # fmt: skip
+        centres = np.stack([ccv, ccu], axis=1)
+        ells = np.stack([cv, cu, ea, eb, np.pi / 2.0 - th], axis=1)
+    else:
+        bb = np.stack([boxes[:, 2], boxes[:, 0], boxes[:, 3] - boxes[:, 2],
+                       boxes[:, 1] - boxes[:, 0]], axis=1)  # fmt: skip
+        centres = np.stack([ccu, ccv], axis=1)
+        ells = ell
+    bb_l, c_l, e_l = bb.astype(np.int64).tolist(), centres.tolist(), ells.tolist()
+    ok_l, cut_l, small_l, n_l = ok.tolist(), cut.tolist(), small.tolist(), n_pts.tolist()
+    regions = [
+        LampRegion(
+            bbox=(bb_l[g][0], bb_l[g][1], bb_l[g][2], bb_l[g][3]),
+            center=(c_l[g][0], c_l[g][1]),
+            cut_by_border=cut_l[g],
+            too_small=small_l[g],
+            stripes_along=axis,
+            ellipse=(e_l[g][0], e_l[g][1], e_l[g][2], e_l[g][3], e_l[g][4]) if ok_l[g] else None,
+            threshold=thr,
+            background=bg,
+            n_edge_points=n_l[g],
         )
-        if px in seen:
-            continue
-        seen.append(px)
-        regions.append(_measure(img, px, thr, bg, axis, min_diameter_px, edge_lines))
+        for g in range(len(bb_l))
+    ]
     return sorted(regions, key=lambda r: (r.center[1], r.center[0]))
 
 

@@ -127,9 +127,10 @@ def test_registry_constraint_and_chain_order() -> None:
 )
 def test_luxapose_real_photos(name: str, axis: str, expected: set[float]) -> None:
     # Decoded at half resolution by libjpeg (fast); one image line is then two sensor rows.
-    image = cv2.imread(str(LUX / name), cv2.IMREAD_REDUCED_GRAYSCALE_2)
-    assert image is not None
-    regions = detect_regions(image, threshold_fraction=0.12)
+    raw = cv2.imread(str(LUX / name), cv2.IMREAD_REDUCED_GRAYSCALE_2)
+    assert raw is not None
+    image = np.asarray(raw, dtype=np.uint8)
+    regions = detect_regions(image)  # default threshold (was threshold_fraction=0.12)
     assert len(regions) == len(expected)
     assert all(r.stripes_along == axis and not r.cut_by_border for r in regions)
     ctx = DecodeContext(row_time_us=2 * 21.035, frequencies_hz=FREQS)
@@ -139,3 +140,33 @@ def test_luxapose_real_photos(name: str, axis: str, expected: set[float]) -> Non
     for r in results:
         assert r is not None and r.measured_frequency_hz is not None
         assert abs(r.measured_frequency_hz - r.frequency_hz) / r.frequency_hz < 0.03  # type: ignore[operator]
+
+
+def test_decode_image_blind_registry_and_colour() -> None:
+    from app.positioning.decode import RegistryLamp, decode_image
+
+    crop = render_crop("0427", size=480, diameter_px=360, narrow_rows=4.0, rng=2,
+                       motion_blur_px=30.0, motion_angle_deg=45.0)  # fmt: skip
+    others = np.random.default_rng(3).choice(10000, 99, replace=False)
+    registry = [RegistryLamp(f"{int(i):04d}") for i in others if int(i) != 427]
+    registry.append(RegistryLamp("0427"))
+    blind = decode_image(crop.image, row_time_us=crop.row_time_us)
+    assert len(blind.lamps) == 1 and blind.lamps[0].uid in (None, "0427")
+    got = decode_image(crop.image, row_time_us=crop.row_time_us, registry=registry)
+    lamp = got.lamps[0]
+    assert lamp.uid == "0427" and lamp.method == "itf-registry" and lamp.reversed is False
+    assert np.hypot(*(np.asarray(lamp.center) - crop.truths[0].center_uv)) < 1.5
+    off = decode_image(crop.image, row_time_us=crop.row_time_us, registry=registry,
+                       allow_registry=False)  # fmt: skip
+    assert off.lamps[0].method != "itf-registry"
+    clear = render_crop("1357", size=360, diameter_px=300, narrow_rows=4.0, rng=4, rotate90=True)
+    res = decode_image(np.dstack([clear.image] * 3), row_time_us=None)
+    assert [d.uid for d in res.lamps] == ["1357"] and res.elapsed_ms >= res.roi_ms >= 0
+    fdma = render_crop(None, frequency_hz=2500.0, size=200, diameter_px=120, narrow_rows=4.75,
+                       rng=1)  # fmt: skip
+    res = decode_image(fdma.image, row_time_us=None,
+                       registry=[RegistryLamp(None, 2500.0)])  # fmt: skip
+    assert res.lamps[0].uid is None and "no row time" in res.lamps[0].method
+    two = [RegistryLamp(None, 2500.0), RegistryLamp(None, 4000.0)]
+    res = decode_image(fdma.image, row_time_us=100.0 / 4.75, registry=two)
+    assert res.lamps[0].frequency_hz == 2500.0

@@ -27,7 +27,7 @@ def test_tau_table_matches_codec() -> None:
 
 
 def _crop(uid: str, seed: int, **kw: object):  # type: ignore[no-untyped-def]
-    crop = render_crop(uid, size=480, diameter_px=360, narrow_rows=4.0, rng=seed, **kw)
+    crop = render_crop(uid, size=480, diameter_px=360, narrow_rows=4.0, rng=seed, **kw)  # type: ignore[arg-type]
     reg = max(detect_regions(crop.image), key=lambda r: r.bbox[2] * r.bbox[3])
     return crop, reg
 

@@ -143,3 +143,58 @@ def test_ellipse_chord() -> None:
             assert (x / 20) ** 2 + (y / 10) ** 2 == pytest.approx(1.0)
     lo_c, hi_c = ellipse_chord(ell, 50.0, "cols")  # type: ignore[misc]
     assert (lo_c + hi_c) / 2 == pytest.approx(40.0)
+
+
+def _varied_frames() -> list[RenderResult]:
+    """Rotated grids, tilted cameras, motion blur at any angle, defocus, portrait frames, and a
+    dense 20-lamp frame."""
+    rng = np.random.default_rng(0)
+    frames = []
+    for f in range(12):
+        lamps = [
+            RenderLamp(f"{int(rng.integers(10000)):04d}",
+                       [(i - 1.5) * 0.62 + rng.uniform(-0.2, 0.2),
+                        (j - 1) * 0.62 + rng.uniform(-0.2, 0.2), 2.04])
+            for i in range(4) for j in range(3)
+        ]  # fmt: skip
+        pose = Pose.from_ypr(rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), 0.0,
+                             yaw_deg=float(rng.uniform(-180, 180)),
+                             pitch_deg=float(rng.uniform(-12, 12)),
+                             roll_deg=float(rng.uniform(-12, 12)))  # fmt: skip
+        kw: dict[str, float] = {}
+        if f % 3 == 1:
+            kw = {"motion_blur_px": float(rng.uniform(2, 25)),
+                  "motion_angle_deg": float(rng.uniform(0, 180))}  # fmt: skip
+        elif f % 3 == 2:
+            kw = {"defocus_px": float(rng.uniform(1, 8))}
+        frames.append(render_frame(CAM, pose, lamps, row_time_us=100 / 6, exposure_us=20.0,
+                                   rng=f, rotate90=f % 4 == 3,
+                                   **kw))  # type: ignore[arg-type]  # fmt: skip
+    dense = [RenderLamp(f"{i:04d}", [(i % 5 - 2) * 0.45, (i // 5 - 1.5) * 0.45, 2.04])
+             for i in range(20)]  # fmt: skip
+    frames.append(render_frame(CAM, Pose.from_ypr(0.0, 0.0, 0.3, yaw_deg=33.0), dense,
+                               row_time_us=100 / 6, exposure_us=20.0, rng=99))  # fmt: skip
+    return frames
+
+
+def test_sampling_detector_finds_every_lamp_the_reference_finds() -> None:
+    found_ref = found_fast = 0
+    errs: list[float] = []
+    for frame in _varied_frames():
+        fast = [r for r in detect_regions(frame.image) if not r.cut_by_border]
+        ref = [r for r in detect_regions_reference(frame.image) if not r.cut_by_border]
+        for t in frame.truths:
+            if not t.visible or t.cut_by_border:
+                continue
+            if not any(np.hypot(*(np.asarray(r.center) - t.center_uv)) < 8 for r in ref):
+                continue
+            found_ref += 1
+            d = min((float(np.hypot(*(np.asarray(r.center) - t.center_uv))) for r in fast),
+                    default=np.inf)  # fmt: skip
+            found_fast += d < 8
+            errs.append(d)
+    assert found_ref >= 85
+    assert found_fast == found_ref  # recall 100 % of the reference's lamps
+    # Perspective and blur move the fitted centre a little; lamps whose top or bottom is dark
+    # (a partial arc) are the worst.
+    assert float(np.median(errs)) < 0.5 and float(np.percentile(errs, 95)) < 2.5
