@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
 
 from app.core.config import Settings
 from app.db.migrate import upgrade
@@ -18,6 +21,26 @@ ADMIN = "test-admin-token-0123456789abcdef"
 ADMIN_HEADERS = {"Authorization": f"Bearer {ADMIN}"}
 
 CAMERA = {"width": 1600, "height": 1200, "fx": 1100.0, "fy": 1100.0, "cx": 799.5, "cy": 599.5}
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """A fresh, empty schema on the test PostgreSQL (VLP_TEST_POSTGRES_URL), dropped after."""
+    base = os.environ.get("VLP_TEST_POSTGRES_URL")
+    if not base:
+        pytest.skip("VLP_TEST_POSTGRES_URL not set (e.g. postgresql://postgres@127.0.0.1/test)")
+    url = Settings(database_url=base, _env_file=None).sqlalchemy_url
+    schema = f"t_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    sep = "&" if "?" in url else "?"
+    try:
+        yield f"{url}{sep}options=-csearch_path%3D{schema}"
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+        admin.dispose()
 
 
 @pytest.fixture(scope="session")

@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from sqlalchemy import create_engine, inspect, text
+from sqlalchemy import create_engine, inspect
 
-from app.core.config import Settings
 from app.db.migrate import downgrade, upgrade
 from app.db.models import Base
 
@@ -23,25 +19,6 @@ TABLES = {
 @pytest.fixture
 def sqlite_url(tmp_path: Path) -> str:
     return f"sqlite:///{tmp_path / 'm.db'}"
-
-
-@pytest.fixture
-def postgres_url() -> Iterator[str]:
-    base = os.environ.get("VLP_TEST_POSTGRES_URL")
-    if not base:
-        pytest.skip("VLP_TEST_POSTGRES_URL not set (e.g. postgresql://postgres@127.0.0.1/test)")
-    url = Settings(database_url=base, _env_file=None).sqlalchemy_url
-    schema = f"t_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    sep = "&" if "?" in url else "?"
-    try:
-        yield f"{url}{sep}options=-csearch_path%3D{schema}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
 
 
 def _tables(url: str) -> set[str]:

@@ -15,9 +15,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, text
-
-from app.core.config import Settings
 
 ADMIN = "integration-admin-token-0123456789"
 ADMIN_HEADERS = {"Authorization": f"Bearer {ADMIN}"}
@@ -55,25 +52,6 @@ class Replica:
             self.proc.wait(10)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-
-
-@pytest.fixture
-def postgres_url() -> Iterator[str]:
-    base = os.environ.get("VLP_TEST_POSTGRES_URL")
-    if not base:
-        pytest.skip("VLP_TEST_POSTGRES_URL not set (e.g. postgresql://postgres@127.0.0.1/test)")
-    url = Settings(database_url=base, _env_file=None).sqlalchemy_url
-    schema = f"it_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    sep = "&" if "?" in base else "?"
-    try:
-        yield f"{base}{sep}options=-csearch_path%3D{schema}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
 
 
 @pytest.fixture
