@@ -242,6 +242,10 @@ def _placement_errors(
     return errors
 
 
+class _Raced(Exception):
+    """A concurrent transaction created a row this one also created (a floor, a lamp)."""
+
+
 def import_lamps(
     session: Session,
     rows: list[dict[str, Any]],
@@ -249,7 +253,23 @@ def import_lamps(
     actor: str = "system",
     commit: bool = True,
 ) -> ImportResult:
-    """Upsert every row, or nothing: on any error, 422 with the per-row report."""
+    """Upsert every row, or nothing: on any error, 422 with the per-row report.
+
+    Two imports at once may both create the same floor; the loser's transaction is retried
+    against the registry as the winner left it (at most 3 times, then 409)."""
+    for attempt in range(3):
+        try:
+            return _import_once(session, rows, replace, actor, commit)
+        except _Raced as exc:
+            if not commit or attempt == 2:
+                raise Conflict("import conflicts with the registry; nothing was changed"
+                               ) from exc.__cause__
+    raise AssertionError("unreachable")
+
+
+def _import_once(
+    session: Session, rows: list[dict[str, Any]], replace: bool, actor: str, commit: bool
+) -> ImportResult:
     lamps, errors = validate_rows(rows)
     existing = {lp.uid: lp for lp in session.scalars(select(Lamp))}
     incoming = {lp.uid for lp in lamps}
@@ -292,7 +312,7 @@ def import_lamps(
             session.flush()
     except IntegrityError as exc:
         session.rollback()
-        raise Conflict("import conflicts with the registry; nothing was changed") from exc
+        raise _Raced from exc
     except BaseException:
         session.rollback()
         raise

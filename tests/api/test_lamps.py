@@ -176,3 +176,37 @@ def test_every_registry_change_is_audited(client: TestClient) -> None:
     only = client.get("/api/v1/audit?target=0002", headers=H).json()
     assert [e["action"] for e in only] == ["lamp.create"]
     assert client.get("/api/v1/audit", headers={}).status_code == 401
+
+
+def test_concurrent_imports_onto_new_floors_both_succeed(settings: object) -> None:
+    import threading
+
+    from app.core.config import Settings
+    from app.db.session import make_engine, make_session_factory
+    from app.services.lamps import import_lamps
+
+    assert isinstance(settings, Settings)
+    factory = make_session_factory(make_engine(settings.database_url))
+    results: list[object] = []
+
+    def run(floor: str, first: int) -> None:
+        with factory() as session:
+            try:
+                results.append(import_lamps(session, grid_lamps(floor=floor, first_uid=first)))
+            except Exception as exc:  # recorded, asserted below
+                results.append(exc)
+
+    threads = [threading.Thread(target=run, args=(f"F{i}", 1000 + 100 * i)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert all(not isinstance(r, Exception) for r in results), results
+    with factory() as session:
+        from sqlalchemy import func, select
+
+        from app.db.models import Floor, Lamp, Site
+
+        assert session.scalar(select(func.count(Lamp.id))) == 36
+        assert session.scalar(select(func.count(Floor.id))) == 4
+        assert session.scalar(select(func.count(Site.id))) == 1
