@@ -1,7 +1,8 @@
 // Admin page, agents and tokens: list, create (token shown once), delete, viewer tokens.
 
+import { showAgentLink } from "./admin-qr.js";
 import { apiFetch } from "./api.js";
-import { $, el, formatAge } from "./dom.js";
+import { $, confirmDialog, el, formatAge } from "./dom.js";
 import { clearFieldErrors, FLOOR_PATTERN, inputText, parseNumber, showFieldErrors, showSecret } from "./forms.js";
 
 export const DEFAULT_CAMERA = {
@@ -103,7 +104,7 @@ export class AgentsSection {
   row(agent) {
     return el(
       "tr",
-      {},
+      { dataset: { testid: `admin-agent-${agent.id}` } },
       el("td", { class: "num" }, String(agent.id)),
       el("th", { scope: "row" }, agent.name),
       el("td", {}, agent.kind),
@@ -124,7 +125,8 @@ export class AgentsSection {
   }
 
   async remove(agent) {
-    if (!window.confirm(`Delete agent "${agent.name}" (#${agent.id})? Its token stops working.`)) return;
+    const ok = await confirmDialog(`Delete agent "${agent.name}" (#${agent.id})? Its token stops working.`, { title: "Delete agent", confirmLabel: "Delete agent", danger: true });
+    if (!ok) return;
     try {
       await this.call(`agents/${agent.id}`, { method: "DELETE" });
       this.agents = this.agents.filter((a) => a.id !== agent.id);
@@ -154,6 +156,7 @@ export class AgentsSection {
       this.render();
       form.querySelector("#agent-name").value = "";
       showSecret($("#agent-secret"), `Token of agent #${created.id} (${created.agent.name})`, created.token, this.ctx.status);
+      showAgentLink($("#agent-qr"), created.agent, created.token, this.ctx.status);
       this.ctx.status(`Agent ${created.agent.name} created (#${created.id}).`, "ok");
     } catch (error) {
       formError.textContent = error.message;

@@ -1,7 +1,7 @@
 // Admin page, lamp registry: table (sort, filter, inline edit, delete), add, import, export.
 
 import { apiFetch } from "./api.js";
-import { $, el } from "./dom.js";
+import { $, confirmDialog, el } from "./dom.js";
 import { clearFieldErrors, FLOOR_PATTERN, inputText, parseNumber, showFieldErrors } from "./forms.js";
 
 const UID_PATTERN = /^[A-Za-z0-9_-]{1,32}$/;
@@ -145,7 +145,7 @@ export class LampsSection {
     const num = (v) => el("td", { class: "num" }, v == null ? "—" : String(v));
     return el(
       "tr",
-      { dataset: { uid: lamp.uid } },
+      { dataset: { uid: lamp.uid, testid: `admin-lamp-${lamp.uid}` } },
       el("th", { scope: "row" }, lamp.uid),
       num(lamp.x),
       num(lamp.y),
@@ -272,7 +272,8 @@ export class LampsSection {
   }
 
   async remove(uid) {
-    if (!window.confirm(`Delete lamp ${uid}? This cannot be undone.`)) return;
+    const ok = await confirmDialog(`Delete lamp ${uid}? This cannot be undone.`, { title: "Delete lamp", confirmLabel: "Delete lamp", danger: true });
+    if (!ok) return;
     try {
       await this.call(`lamps/${encodeURIComponent(uid)}`, { method: "DELETE" });
       this.lamps = this.lamps.filter((l) => l.uid !== uid);
@@ -327,7 +328,10 @@ export class LampsSection {
       $("#import-file").focus();
       return;
     }
-    if (replace && !window.confirm("Replace the whole registry with this file? Lamps not in it are deleted.")) return;
+    if (replace) {
+      const ok = await confirmDialog("Replace the whole registry with this file? Lamps not in it are deleted.", { title: "Replace the registry", confirmLabel: "Replace", danger: true });
+      if (!ok) return;
+    }
     const text = await file.text();
     const contentType = isJsonFile(file, text) ? "application/json" : "text/csv";
     try {

@@ -2,6 +2,8 @@
 
 import { AgentsSection } from "./admin-agents.js";
 import { LampsSection } from "./admin-lamps.js";
+import { PlansSection } from "./admin-plans.js";
+import { ZonesSection } from "./admin-zones.js";
 import { loadToken, saveToken, TOKEN_KEYS } from "./api.js";
 import { $, announce } from "./dom.js";
 
@@ -28,6 +30,8 @@ function onAuthError(error) {
 const ctx = { token: () => token, status, onAuthError };
 const lamps = new LampsSection(ctx);
 const agents = new AgentsSection(ctx);
+const plans = new PlansSection(ctx);
+const zones = new ZonesSection(ctx, plans);
 
 $("#token-form").addEventListener("submit", (event) => {
   event.preventDefault();
@@ -59,6 +63,7 @@ $("#token-clear").addEventListener("click", () => {
 function reload() {
   lamps.load();
   agents.load();
+  plans.load().then(() => zones.load());
 }
 
 describeToken();

@@ -75,3 +75,35 @@ export async function copyText(text, fallbackInput) {
     return document.execCommand && document.execCommand("copy");
   }
 }
+
+/**
+ * Modal confirmation in a <dialog> (Escape or "Cancel" answers false, focus returns to where it
+ * was). Resolves true when confirmed. options: {title, confirmLabel, cancelLabel, danger}
+ */
+export function confirmDialog(message, options = {}) {
+  const previous = document.activeElement;
+  const titleId = `confirm-title-${Date.now()}`;
+  const ok = el("button", { type: "submit", value: "ok", class: options.danger ? "button-danger" : null }, options.confirmLabel || "OK");
+  const cancel = el("button", { type: "submit", value: "cancel", class: "button-secondary" }, options.cancelLabel || "Cancel");
+  const dialog = el(
+    "dialog",
+    { class: "confirm-dialog", "aria-labelledby": titleId, "data-testid": "confirm-dialog" },
+    el(
+      "form",
+      { method: "dialog", class: "stack" },
+      el("h2", { id: titleId }, options.title || "Please confirm"),
+      ...String(message).split("\n").map((line) => el("p", {}, line)),
+      el("div", { class: "actions" }, ok, cancel),
+    ),
+  );
+  document.body.append(dialog);
+  return new Promise((resolve) => {
+    dialog.addEventListener("close", () => {
+      resolve(dialog.returnValue === "ok");
+      dialog.remove();
+      if (previous && previous.isConnected && typeof previous.focus === "function") previous.focus();
+    });
+    dialog.showModal();
+    cancel.focus(); // the safe answer is the default
+  });
+}

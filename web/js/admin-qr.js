@@ -1,0 +1,51 @@
+// Admin page: the phone agent link (agent id + token in the URL fragment, which never reaches
+// a server log) as a QR code to scan with the phone, with a copy button. Shown once, like the
+// token itself. QR code: vendor/qrcode-generator-1.5.2 (global `qrcode`, MIT).
+
+import { copyText, el } from "./dom.js";
+
+/** `<origin>/agent.html#agent=<id>&token=<token>` */
+export function agentPageUrl(id, token, origin = location.origin) {
+  return `${origin}/agent.html#agent=${encodeURIComponent(id)}&token=${encodeURIComponent(token)}`;
+}
+
+/** SVG markup of a QR code for `text` (error correction M, byte mode). */
+export function qrSvg(text, title) {
+  const qr = window.qrcode(0, "M");
+  qr.addData(text, "Byte");
+  qr.make();
+  return qr.createSvgTag({ cellSize: 4, margin: 16, scalable: true, title });
+}
+
+export function showAgentLink(container, agent, token, announceFn) {
+  const url = agentPageUrl(agent.id, token);
+  const input = el("input", { id: "agent-link", type: "text", readonly: true, value: url, spellcheck: "false", "data-testid": "agent-link" });
+  const figure = el("figure", { class: "qr", "data-testid": "agent-qr-code" });
+  if (typeof window.qrcode === "function") {
+    figure.innerHTML = qrSvg(url, `QR code: phone agent page for agent #${agent.id}`);
+  } else {
+    figure.append(el("p", { class: "form-error" }, "QR code library missing (vendor/qrcode-generator)."));
+  }
+  figure.append(el("figcaption", {}, `Scan with the phone of agent #${agent.id} (${agent.name}) to open the agent page with its token.`));
+  const copy = el("button", { type: "button" }, "Copy link");
+  copy.addEventListener("click", async () => {
+    const ok = await copyText(url, input);
+    announceFn(ok ? "Agent page link copied." : "Copy failed: select the link and copy it.", ok ? "ok" : "error");
+  });
+  const dismiss = el("button", { type: "button", class: "button-secondary" }, "Hide QR code");
+  dismiss.addEventListener("click", () => container.replaceChildren());
+  container.replaceChildren(
+    el(
+      "div",
+      { class: "agent-link", role: "group", "aria-label": `Phone agent link of agent #${agent.id}` },
+      figure,
+      el(
+        "div",
+        { class: "stack" },
+        el("label", { for: "agent-link" }, "Phone agent page link (contains the token — treat it as a secret):"),
+        input,
+        el("div", { class: "actions" }, copy, dismiss),
+      ),
+    ),
+  );
+}
