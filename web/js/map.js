@@ -25,6 +25,9 @@ export function createFloorMap(container) {
     keyboard: true,
   });
   map.setView([0, 0], 3);
+  // Floor plan under the metre grid (tilePane is 200), zones under lamps and tracks (400+).
+  map.createPane("planPane").style.zIndex = 150;
+  map.createPane("zonePane").style.zIndex = 350;
   new MetreGrid({ minZoom: -10, maxZoom: 10 }).addTo(map);
   L.control.scale({ imperial: false, metric: true, maxWidth: 160 }).addTo(map);
   new CursorReadout({ position: "bottomright" }).addTo(map);
@@ -133,9 +136,41 @@ export class LampLayer {
 
   setLamps(lamps) {
     this.group.clearLayers();
-    for (const lamp of lamps) this.group.addLayer(lampCircle(lamp, this.map.getZoom()));
+    this.byUid = new Map();
+    this.lamps = lamps;
+    for (const lamp of lamps) {
+      const circle = lampCircle(lamp, this.map.getZoom());
+      this.group.addLayer(circle);
+      this.byUid.set(String(lamp.uid), circle);
+      const path = circle.getElement();
+      if (path) {
+        path.dataset.testid = `lamp-${lamp.uid}`;
+        path.dataset.uid = String(lamp.uid);
+      }
+    }
     this.labelSpacingM = typicalSpacing(lamps);
     this.updateLabelVisibility();
+  }
+
+  /** The circle of a lamp on the shown floor (uid compared exactly, then case-insensitively). */
+  find(uid) {
+    const key = String(uid);
+    if (this.byUid?.has(key)) return this.byUid.get(key);
+    for (const [other, circle] of this.byUid ?? []) {
+      if (other.toLowerCase() === key.toLowerCase()) return circle;
+    }
+    return null;
+  }
+
+  /** Lamps whose uid starts with `prefix` (case-insensitive), at most `limit`. */
+  matching(prefix, limit = 8) {
+    const p = String(prefix).toLowerCase();
+    return (this.lamps ?? []).filter((l) => String(l.uid).toLowerCase().startsWith(p)).slice(0, limit);
+  }
+
+  /** Move a lamp's circle (not the registry) to x, y metres. */
+  moveCircle(uid, x, y) {
+    this.find(uid)?.setLatLng(toLatLng(x, y));
   }
 
   onZoom() {

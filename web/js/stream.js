@@ -18,7 +18,8 @@ export class PositionStream {
   /**
    * @param {object} opts
    * @param {() => string} opts.url            builds the socket URL (token may change)
-   * @param {(msg: object) => void} opts.onMessage   in-order snapshot/pose/agent_removed/lamps_changed/heartbeat
+   * @param {(msg: object) => void} opts.onMessage   in-order snapshot, pose, status, event, task,
+   *        agent_removed, lamps_changed, zones_changed, tasks_changed, floors_changed, heartbeat
    * @param {(state: string, info?: object) => void} opts.onState
    *        "connecting" | "live" | "reconnecting" {delayMs, code, opened} | "auth" | "stopped"
    * @param {(info: {expected: number, got: number}) => void} [opts.onGap]
