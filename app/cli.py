@@ -225,6 +225,7 @@ def demo(
             f"admin token: {settings.admin_token if settings.env == 'development' else '***'})\n"
             "  Press Ctrl-C to stop.\n"
         )
+        from app.sim.demo_tasks import run_demo_tasks
         from app.sim.event_agent import run_event_agent
         from app.sim.fleet import run_fleet
 
@@ -234,11 +235,9 @@ def demo(
             loop = asyncio.get_running_loop()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, stop.set)
-            extra = (
-                [asyncio.create_task(run_event_agent(base, settings.admin_token, stop))]
-                if event_camera
-                else []
-            )
+            extra = [asyncio.create_task(run_demo_tasks(base, settings.admin_token, stop))]
+            if event_camera:
+                extra.append(asyncio.create_task(run_event_agent(base, settings.admin_token, stop)))
             try:
                 await run_fleet(
                     base,

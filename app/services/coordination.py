@@ -181,14 +181,17 @@ class Coordinator:
                 session.commit()
 
     async def _emit(self, kind: str, data: dict[str, Any]) -> None:
-        """An event goes to the stream and to the events table."""
-        await self.state.bus.publish("event", data | {"kind": kind})
-        await to_thread.run_sync(self._store_event, kind, data)
+        """An event goes to the events table, then to the stream with its id (so clients can
+        de-duplicate and catch up with ``GET /events?after_id=``)."""
+        event_id = await to_thread.run_sync(self._store_event, kind, data)
+        await self.state.bus.publish("event", data | {"kind": kind, "id": event_id})
 
-    def _store_event(self, kind: str, data: dict[str, Any]) -> None:
+    def _store_event(self, kind: str, data: dict[str, Any]) -> int:
         with self.state.session_factory() as session:
-            session.add(EventRecord(kind=kind, data=data))
+            row = EventRecord(kind=kind, data=data)
+            session.add(row)
             session.commit()
+            return int(row.id)
 
 
 def _name(snapshots: dict[int, AgentSnapshot], agent_id: Any, state: AppState) -> str | None:
