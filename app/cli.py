@@ -323,6 +323,8 @@ def decode(
     camera: Annotated[Path | None, typer.Option(help="CAM.json: the agent camera fields")] = None,
     lamps: Annotated[Path | None, typer.Option(help="LAMPS.csv: allows registry decoding")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image")] = False,
+    thorough: Annotated[bool, typer.Option(
+        help="Blind decoding tries all 10,000 UIDs last (slow, strongest under blur)")] = True,
 ) -> None:
     """Find and decode every lamp in each image (blind unless --lamps is given)."""
     import json
@@ -349,6 +351,7 @@ def decode(
             registry=registry or None,
             allow_registry=bool(registry),
             exposure_us=cam.exposure_us if cam else None,
+            thorough=thorough,
         )
         found = [
             {

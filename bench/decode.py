@@ -9,10 +9,10 @@ to the stripes, defocus of radius K. Columns:
 - ``cnn``: the learned decoder, blind (only if ``app.positioning.cnn_decoder`` and its model
   are installed);
 - ``mf-blind``: the matched-filter decoder of ``registry_decoder`` over all 10,000 UIDs (blind;
-  slow, ``--no-mf-blind`` to skip);
-- ``blind-chain``: what ``decode_image`` does blind: classical, then cnn, then ``mf-blind``;
+  ~200 ms per crop, only with ``--mf-blind``, which also appends it to the blind chain);
+- ``blind-chain``: what ``decode_image`` does blind: classical, then cnn;
 - ``registry``: the registry-constrained decoder alone, registry of 100 lamps (true UID in it);
-- ``reg-chain``: ``decode_image``'s chain with that registry (classical, cnn, registry);
+- ``reg-chain``: ``decode_image``'s chain with that registry (classical, registry, cnn);
 - ``zxing`` (zxing-cpp, ITF only) and ``zbar`` (pyzbar, I25 only, with ZBar's minimum length
   set to 4 through ``zbar_image_scanner_set_config(..., ZBAR_CFG_MIN_LEN, 4)``), given the
   same crop prepared as a barcode (:func:`peer_input`): bars vertical, inverted (ON stripes
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -329,7 +330,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="var/bench")
     ap.add_argument("--quick", action="store_true", help="a few points, under a minute")
-    ap.add_argument("--no-mf-blind", action="store_true", help="skip the 10,000-UID matcher")
+    ap.add_argument("--mf-blind", action="store_true",
+                    help="also run the 10,000-UID matched filter (~200 ms per crop), alone and "
+                         "at the end of the blind chain")  # fmt: skip
     ap.add_argument("--no-peers", action="store_true")
     args = ap.parse_args(argv)
     n = args.n if args.n is not None else (6 if args.quick else 25)
@@ -352,19 +355,24 @@ def main(argv: list[str] | None = None) -> int:
     decoders: dict[str, Callable[[np.ndarray, LampRegion | None, str], str | None]] = {
         "classical": lambda im, r, u: _decode_with(classical, im, r, ctx_blind),
     }
+    # The chains of decode_image (image_decoders): blind classical -> cnn; with a registry
+    # classical -> registry -> cnn. The 10,000-UID matched filter only with --mf-blind.
     blind_chain: list[Decoder] = [classical]
-    reg_chain: list[Decoder] = [classical]
+    reg_chain: list[Decoder] = [classical, regdec]
     if cnn is not None:
         decoders["cnn"] = lambda im, r, u: _decode_with(cnn, im, r, ctx_blind)
         blind_chain.append(cnn)
         reg_chain.append(cnn)
-    if not args.no_mf_blind:
+    if args.mf_blind:
         decoders["mf-blind"] = lambda im, r, u: _decode_with(mf, im, r, ctx_blind)
         blind_chain.append(mf)
     decoders["blind-chain"] = lambda im, r, u: _chain(blind_chain, im, r, ctx_blind)
-    reg_chain.append(regdec)
     decoders["registry"] = lambda im, r, u: _decode_with(regdec, im, r, ctx_reg)
     decoders["reg-chain"] = lambda im, r, u: _chain(reg_chain, im, r, ctx_reg)
+    # Open set: the same registry without the lamp in view; any UID returned is wrong.
+    decoders["reg-missing"] = lambda im, r, u: _decode_with(
+        regdec, im, r, DecodeContext(row_time_us=rt, uids=frozenset(registry) - {u},
+                                     exposure_us=25.0))  # fmt: skip
     peers: dict[str, Callable[[np.ndarray], list[str]]] = {}
     if not args.no_peers:
         for name, make in (("zxing", _zxing), ("zbar", _zbar)):
@@ -423,12 +431,14 @@ def main(argv: list[str] | None = None) -> int:
         b, r = tal["blind-chain"].pct, tal["reg-chain"].pct
         emit(f"| {sweep} K={k} | {b:.1f} | >= {gb:g} | {'PASS' if b >= gb else 'FAIL'} "
              f"| {r:.1f} | >= {gr:g} | {'PASS' if r >= gr else 'FAIL'} |")  # fmt: skip
-    for m in ("blind-chain", "reg-chain", "registry", "classical"):
+    for m in ("blind-chain", "reg-chain", "registry", "reg-missing", "classical"):
         emit(f"| wrong UIDs, {m} (max over points) | {wrong_max[m]:.2f} % | < 0.1 % | "
              f"{'PASS' if wrong_max[m] < 0.1 else 'FAIL'} | | | |")  # fmt: skip
     # Decode time per lamp (decode only, on clear and blurred crops of the registry chain).
     dec_t: list[float] = []
     reg_t: list[float] = []
+    dec_c: list[float] = []
+    reg_c: list[float] = []
     for i in range(20):
         uid = registry[i % len(registry)]
         crop = render_crop(uid, rng=1000 + i, motion_blur_px=float(i % 5) * 12,
@@ -436,12 +446,20 @@ def main(argv: list[str] | None = None) -> int:
         regs = detect_regions(crop.image)
         if not regs:
             continue
-        t = time.perf_counter()
-        _chain(reg_chain, crop.image, regs[0], ctx_reg)
-        dec_t.append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter()
-        regdec.decode(crop.image, regs[0], ctx_reg)
-        reg_t.append((time.perf_counter() - t) * 1e3)
+        img, reg0 = crop.image, regs[0]
+        timed: list[tuple[Callable[[], object], list[float], list[float]]] = [
+            (lambda im=img, rg=reg0: _chain(reg_chain, im, rg, ctx_reg), dec_t, dec_c),  # type: ignore[misc]
+            (lambda im=img, rg=reg0: regdec.decode(im, rg, ctx_reg), reg_t, reg_c),  # type: ignore[misc]
+        ]
+        for fn, wall, cpu in timed:
+            best_w, best_c = np.inf, np.inf
+            for _ in range(3):  # best of 3: the machine is shared
+                t, c = time.perf_counter(), time.process_time()
+                fn()
+                best_w = min(best_w, (time.perf_counter() - t) * 1e3)
+                best_c = min(best_c, (time.process_time() - c) * 1e3)
+            wall.append(best_w)
+            cpu.append(best_c)
     roi = roi_bench(6 if args.quick else 20, args.seed)
     emit("")
     emit("## Timing")
@@ -458,9 +476,14 @@ def main(argv: list[str] | None = None) -> int:
          f"{roi['ref_err_max']:.3f} px | | |")  # fmt: skip
     emit(f"| lamps found sampling / reference | {100 * roi['found_fast']:.1f} / "
          f"{100 * roi['found_ref']:.1f} % | | |")  # fmt: skip
-    emit(f"| decode per lamp, reg-chain (median) | {np.median(dec_t):.2f} ms | <= 2 ms | "
+    emit(f"| decode per lamp, reg-chain (median, wall) | {np.median(dec_t):.2f} ms | <= 2 ms | "
          f"{'PASS' if np.median(dec_t) <= 2.0 else 'FAIL'} |")  # fmt: skip
-    emit(f"| decode per lamp, registry decoder alone (median) | {np.median(reg_t):.2f} ms | | |")
+    emit(f"| decode per lamp, reg-chain (median, CPU time) | {np.median(dec_c):.2f} ms | | |")
+    emit(f"| decode per lamp, registry decoder alone (median, wall / CPU) | "
+         f"{np.median(reg_t):.2f} / {np.median(reg_c):.2f} ms | | |")  # fmt: skip
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    emit(f"| load average at the end (1 / 5 / 15 min) | {load[0]:.2f} / {load[1]:.2f} / "
+         f"{load[2]:.2f} on {os.cpu_count()} CPUs | | |")  # fmt: skip
     emit("")
     emit(f"crops per decoder: {total}; peers: {', '.join(peers) or 'none installed'}; "
          f"cnn: {'yes' if cnn is not None else 'not installed'}; "

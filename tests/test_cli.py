@@ -153,3 +153,29 @@ def test_backup_and_restore_round_trip(tmp_path: Path, monkeypatch: pytest.Monke
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "other"}')
     assert CliRunner().invoke(cli, ["restore", str(bad)]).exit_code == 1
+
+
+def test_simulate_frames_then_decode_and_locate(tmp_path: Path) -> None:
+    out = tmp_path / "frames"
+    r = CliRunner().invoke(cli, ["simulate", "frames", str(out), "--count", "2", "--seed", "3"])
+    assert r.exit_code == 0, r.output
+    truth = json.loads((out / "frame_0000.json").read_text())
+    r = CliRunner().invoke(cli, ["decode", str(out / "frame_0000.png"), "--camera",
+                                 str(out / "camera.json"), "--lamps", str(out / "lamps.csv"),
+                                 "--json"])
+    assert r.exit_code == 0, r.output
+    decoded = json.loads(r.output.splitlines()[0])
+    assert {lp["uid"] for lp in decoded["lamps"] if lp["uid"]} <= {
+        lp["uid"] for lp in truth["lamps"]}
+    g = ",".join(str(v) for v in truth["gravity_cam"])
+    r = CliRunner().invoke(cli, ["locate", str(out / "frame_0000.png"), "--camera",
+                                 str(out / "camera.json"), "--lamps", str(out / "lamps.csv"),
+                                 "--gravity", g, "--json"])
+    if r.exit_code == 0:
+        pose = json.loads(r.output)["pose"]
+        assert abs(pose["x"] - truth["pose"]["x"]) < 0.05
+        assert abs(pose["y"] - truth["pose"]["y"]) < 0.05
+    else:  # too few lamps fully in view from this random pose: a clear error, not a crash
+        assert r.exit_code == 2 and "error" in json.loads(r.output)
+    r = CliRunner().invoke(cli, ["decode", str(tmp_path / "missing.png")])
+    assert r.exit_code != 0

@@ -562,18 +562,23 @@ def _cnn_decoder() -> Decoder | None:
     return dec
 
 
-def image_decoders(*, registry: bool) -> list[Decoder]:
-    """The default chain of :func:`decode_image`, in the order tried: classical ITF, the CNN
-    (if installed), the registry-constrained decoder (with a registry), FDMA."""
+def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
+    """The default chain of :func:`decode_image`, in the order tried: classical ITF, then with
+    a registry the registry-constrained decoder (stronger under blur and ~1 ms), then the CNN
+    (if installed; blind, or a UID of the registry), then FDMA. With ``thorough`` and no
+    registry, the blind matched filter over all 10,000 UIDs (``RegistryDecoder(blind_all=
+    True)``, ~200 ms a lamp: for offline tools, not for the service) comes last."""
     from app.positioning.registry_decoder import RegistryDecoder
 
     chain: list[Decoder] = [ITFDecoder()]
+    if registry:
+        chain.append(RegistryDecoder())
     cnn = _cnn_decoder()
     if cnn is not None:
         chain.append(cnn)
-    if registry:
-        chain.append(RegistryDecoder())
     chain.append(FDMADecoder())
+    if thorough and not registry:
+        chain.append(RegistryDecoder(blind_all=True))
     return chain
 
 
@@ -586,8 +591,10 @@ def decode_image(
     decoders: Sequence[Decoder] | None = None,
     max_lamps: int = 64,
     exposure_us: float | None = None,
+    thorough: bool = False,
 ) -> FrameDecode:
     """Detect and decode every lamp of ``image`` (H, W) uint8 grey or (H, W, 3) BGR.
+    ``thorough``: see :func:`image_decoders`.
 
     ``row_time_us``: time between successive sensor lines of *this* image (None if unknown:
     ITF codes still decode, being self-clocked, but FDMA lamps cannot be identified and are
@@ -626,7 +633,11 @@ def decode_image(
             unit_us={r.uid: float(r.unit_us) for r in registry if r.uid is not None},
             exposure_us=exposure_us,
         )
-    chain = list(decoders) if decoders is not None else image_decoders(registry=use_reg)
+    chain = (
+        list(decoders)
+        if decoders is not None
+        else image_decoders(registry=use_reg, thorough=thorough)
+    )
     order = sorted(regions, key=lambda r: -(r.bbox[2] * r.bbox[3]))[: max(int(max_lamps), 0)]
     lamps: list[DecodedLamp] = []
     for reg in order:

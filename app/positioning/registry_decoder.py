@@ -49,6 +49,7 @@ from app.positioning.roi import LampRegion
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
+Float32Array = NDArray[np.float32]
 
 #: Box kernel widths (tau): motion blur projected onto the profile axis (0 = no blur).
 BOX_WIDTHS_TAU: tuple[float, ...] = (
@@ -127,6 +128,74 @@ def _kernel_one(kind: str, size: float, n_freqs: int, exposure_tau: float) -> Fl
     weight /= weight.sum()
     spec = (weight[None, :] * np.cos(2.0 * np.pi * freqs[:, None] * size * y[None, :])).sum(1)
     return np.asarray(spec * expo, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _spec_weights(n_freqs: int, n_bins: int) -> FloatArray:
+    """One-sided rfft weights (F,): 2, except 0 at DC and 1 at Nyquist (even ``n_bins``), so
+    that ``sum(w |X|^2) / n_bins`` is the sum of squares of a zero-mean signal."""
+    w = np.full(n_freqs, 2.0)
+    w[0] = 0.0
+    if n_bins % 2 == 0:
+        w[-1] = 1.0
+    w.setflags(write=False)
+    return w
+
+
+@functools.lru_cache(maxsize=16)
+def _registry_tables(
+    uids: tuple[str, ...], bins_per_tau: int
+) -> tuple[ComplexArray, FloatArray, FloatArray]:
+    """Per registry (the candidate tuple), cached: the templates' rfft (U, F), and their
+    magnitudes times the one-sided spectrum weights ``|G| w`` and ``|G|^2 w`` (U, F)."""
+    idx = np.fromiter((int(u) for u in uids), dtype=np.intp, count=len(uids))
+    g = np.ascontiguousarray(_all_templates(bins_per_tau)[idx])
+    w = _spec_weights(g.shape[1], FRAME_TAU * bins_per_tau)
+    ga = np.abs(g)
+    return g, ga * w, ga * ga * w
+
+
+@functools.lru_cache(maxsize=2)
+def _all_magnitudes(bins_per_tau: int) -> tuple[FloatArray, FloatArray]:
+    """``|G| w`` and ``|G|^2 w`` (10000, F) of every UID's template (see
+    :func:`_registry_tables`), cached."""
+    return _registry_tables(tuple(f"{i:04d}" for i in range(10000)), bins_per_tau)[1:]
+
+
+_OPEN_LOW = 40  # frequencies of the open-set prefilter
+
+
+@functools.lru_cache(maxsize=2)
+def _all_low(bins_per_tau: int, n_low: int) -> tuple[Float32Array, Float32Array, float]:
+    """The first ``n_low`` frequencies of :func:`_all_magnitudes` as float32, and the largest
+    template energy ``max sum |G|^2 w`` (all UIDs have 24 ON tau of 55: nearly equal)."""
+    aw, a2w = _all_magnitudes(bins_per_tau)
+    return (np.ascontiguousarray(aw[:, :n_low], dtype=np.float32),
+            np.ascontiguousarray(a2w[:, :n_low], dtype=np.float32),
+            float(a2w.sum(axis=1).max()))  # fmt: skip
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel_tables(
+    n_freqs: int, exposure_tau: float
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp], FloatArray]:
+    """The kernel family of :func:`_kernel_spectra`, cached with what scoring needs: spectra
+    (J, F), ``|K|^T`` and ``(K^2)^T`` (F, J), kinds (J,) (0 box, 1 disc) and sizes (J,)."""
+    kspec, labels = _kernel_spectra(n_freqs, exposure_tau)
+    kinds = np.array([0 if k == "box" else 1 for k, _ in labels], dtype=np.intp)
+    sizes = np.array([v for _, v in labels], dtype=np.float64)
+    return (kspec, np.ascontiguousarray(np.abs(kspec.T)), np.ascontiguousarray(kspec.T**2),
+            kinds, sizes)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=64)
+def _valid_uids(uids: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(validate_uid(u) for u in uids)
+
+
+@functools.lru_cache(maxsize=64)
+def _sorted_uids(uids: frozenset[str]) -> tuple[str, ...]:
+    return tuple(sorted(uids))
 
 
 @dataclass(frozen=True)
@@ -215,6 +284,13 @@ class RegistryDecoder:
     top_kernels: int = 2
     refine: int = 4
     stage2_max: int = 400
+    exact: bool = True
+    edge_trim: float = 0.04
+    blur_trim: float = 0.8
+    min_kept: float = 0.35
+    open_set: bool = True
+    open_ratio: float = 1.0
+    open_max: int = 1500
     default_unit_us: float = 100.0
 
     # ---- candidate templates ------------------------------------------------------------
@@ -232,37 +308,40 @@ class RegistryDecoder:
         n = y.size
         full = n >= FRAME_TAU * tau_lines
         if full:  # divide by the brightness envelope (a quadratic over the lines)
+            # least squares on the orthogonal basis 1, t, t^2 - mean(t^2) of the symmetric grid
             t = np.linspace(-1.0, 1.0, n)
-            coef = np.polyfit(t, y, 2)
-            env = np.polyval(coef, t)
+            q = t * t
+            q -= q.mean()
+            env = y.mean() + t * (np.dot(t, y) / np.dot(t, t)) + q * (np.dot(q, y) / np.dot(q, q))
             if np.all(env > 1e-6):
                 y = y / env
         return y - y.mean(), full
 
     def _fold(self, y: FloatArray, tau_lines: float) -> _Fold:
+        """Fold ``y`` (n,) onto the code period; the backward reading is the forward fold with
+        its bins reversed (bin ``b`` read backwards is bin ``B - 1 - b``)."""
         nb = FRAME_TAU * self.bins_per_tau
-        pos = np.arange(y.size, dtype=np.float64) / tau_lines * self.bins_per_tau
-        ys = np.zeros((2, nb))
-        ws = np.zeros((2, nb))
-        syy = np.zeros(2)
-        n = np.zeros(2, dtype=np.intp)
-        for d, ph in enumerate((pos, -pos)):
-            b = np.floor(np.mod(ph, nb)).astype(np.intp) % nb
-            tot = np.bincount(b, weights=y, minlength=nb)
-            cnt = np.bincount(b, minlength=nb)
-            seen = cnt > 0
-            mean = np.where(seen, tot / np.maximum(cnt, 1), 0.0)
-            mean[seen] -= mean[seen].mean()
-            ys[d] = mean
-            ws[d] = seen
-            syy[d] = float(np.dot(mean, mean))
-            n[d] = int(seen.sum())
+        pos = np.arange(y.size, dtype=np.float64) * (self.bins_per_tau / tau_lines)
+        b = np.minimum(np.mod(pos, nb).astype(np.intp), nb - 1)
+        tot = np.bincount(b, weights=y, minlength=nb)
+        cnt = np.bincount(b, minlength=nb)
+        seen = cnt > 0
+        mean = np.where(seen, tot / np.maximum(cnt, 1), 0.0)
+        n_seen = int(seen.sum())
+        mean[seen] -= float(mean[seen].sum()) / max(n_seen, 1)
+        rows = np.empty((4, nb))
+        rows[0] = mean
+        rows[1] = mean[::-1]
+        rows[2] = seen
+        rows[3] = seen[::-1]
+        spec = np.fft.rfft(rows, axis=1)
+        syy = float(np.dot(mean, mean))
         return _Fold(
-            y_spec=np.fft.rfft(ys, axis=1),
-            w_spec=np.fft.rfft(ws, axis=1),
-            syy=syy,
-            n=n,
-            full=bool(np.all(n == nb)),
+            y_spec=spec[:2],
+            w_spec=spec[2:],
+            syy=np.array([syy, syy]),
+            n=np.array([n_seen, n_seen], dtype=np.intp),
+            full=n_seen == nb,
         )
 
     # ---- scoring -------------------------------------------------------------------------
@@ -277,11 +356,8 @@ class RegistryDecoder:
             return np.zeros(0), np.zeros(0, dtype=np.intp)
         num = np.fft.irfft(np.conj(fold.y_spec[dirs]) * m_spec, nb, axis=1)
         if fold.full:  # the template's variance over a whole period (Parseval), phase-free
-            wts = np.full(m_spec.shape[1], 2.0)
-            wts[0] = 0.0
-            if nb % 2 == 0:
-                wts[-1] = 1.0
-            var = (np.abs(m_spec) ** 2 * wts).sum(axis=1) / (nb * nb) * nb
+            wts = _spec_weights(m_spec.shape[1], nb)
+            var = (m_spec.real**2 + m_spec.imag**2) @ wts / nb
             den = var[:, None]
         else:
             m = np.fft.irfft(m_spec, nb, axis=1)
@@ -309,22 +385,27 @@ class RegistryDecoder:
         profile is too short or flat; otherwise a :class:`RegistryMatch` whose ``uid`` is set
         only when the decision rule accepts it.
         """
-        cands = tuple(validate_uid(u) for u in uids)
+        cands = _valid_uids(tuple(uids))
         if not cands:
             return None
         taus = np.broadcast_to(np.asarray(tau_lines, dtype=np.float64), (len(cands),))
         groups: dict[float, list[int]] = {}
-        for i, t in enumerate(taus):
-            groups.setdefault(round(float(t), 6), []).append(i)
+        if float(np.ptp(taus)) == 0.0:  # one unit for the whole registry (the usual case)
+            groups[round(float(taus[0]), 6)] = list(range(len(cands)))
+        else:
+            for i, t in enumerate(taus.tolist()):
+                groups.setdefault(round(t, 6), []).append(i)
         results: list[tuple[float, int, bool, tuple[str, float], float, float]] = []
+        folds: dict[float, _Fold] = {}
         scored = 0
         for tau, idx in groups.items():
             if not tau > 0:
                 continue
-            out = self._match_group(values, tuple(cands[i] for i in idx), tau, exposure_tau)
+            sub = cands if len(idx) == len(cands) else tuple(cands[i] for i in idx)
+            out = self._match_group(values, sub, tau, exposure_tau)
             if out is None:
                 continue
-            rows, n_scored = out
+            rows, n_scored, folds[tau] = out
             scored += n_scored
             for rho, j, rev, kern, phase in rows:
                 results.append((rho, idx[j], rev, kern, phase, tau))
@@ -337,6 +418,8 @@ class RegistryDecoder:
         rho2 = second[0] if second is not None else 0.0
         ratio = float((1.0 - max(rho2, 0.0) ** 2) / max(1.0 - rho1**2, 1e-9))
         ok = rho1 >= self.min_rho and ratio >= self.min_ratio
+        if ok and self.open_set and len(cands) < 10000:
+            ok = self._open_check(folds[best[5]], frozenset(cands), exposure_tau, best[3], rho1)
         conf = float(np.clip(np.log(ratio) / np.log(self.ratio_full), 0.0, 1.0)) if ok else 0.0
         return RegistryMatch(
             uid=cands[best[1]] if ok else None,
@@ -353,9 +436,66 @@ class RegistryDecoder:
             pairs_scored=scored,
         )
 
+    def _open_check(
+        self,
+        fold: _Fold,
+        cands: frozenset[str],
+        exposure_tau: float,
+        kernel: tuple[str, float],
+        rho1: float,
+    ) -> bool:
+        """True if no UID *outside* ``cands`` explains the folded profile better than the best
+        candidate (``rho1``) at its kernel, within ``open_ratio``: a lamp missing from the
+        registry is then not mistaken for its closest registered lookalike. Outsiders are
+        scored in order of their phase-free bound (exact for a whole-period fold) and the
+        check stops at the first one that wins."""
+        allg = _all_templates(self.bins_per_tau)
+        n_f = allg.shape[1]
+        nb = FRAME_TAU * self.bins_per_tau
+        k = _kernel_one(kernel[0], round(float(kernel[1]), 4), n_f, round(float(exposure_tau), 3))
+        ya = np.abs(fold.y_spec[0])
+        wts = _spec_weights(n_f, nb)
+        ynorm = np.sqrt(float(np.dot(ya * ya, wts)))
+        lim = 1.0 - self.open_ratio * (1.0 - rho1 * rho1)
+        thr = float(np.sqrt(lim)) if lim > 0 else 0.0
+        aw, a2w, energy = _all_low(self.bins_per_tau, _OPEN_LOW)
+        lo = aw.shape[1]
+        # Prefilter on the low frequencies (float32): an upper bound on the full bound, the
+        # high-frequency part bounded by Cauchy-Schwarz with every template's energy.
+        ka = np.abs(k)
+        tail = float(np.sqrt(np.dot(ya[lo:] ** 2, wts[lo:])) * ka[lo:].max(initial=0.0))
+        tail *= float(np.sqrt(energy))
+        num = aw @ (ya[:lo] * ka[:lo]).astype(np.float32)
+        den = np.sqrt(np.maximum(a2w @ (k[:lo] * k[:lo]).astype(np.float32), 1e-30)) * ynorm
+        pre = (num + tail) / den
+        cand_u = np.flatnonzero(pre > thr * 0.999) if fold.full else np.arange(10000)
+        bw, b2w = _all_magnitudes(self.bins_per_tau)
+        bound = np.full(10000, -np.inf)
+        if cand_u.size:
+            bound[cand_u] = (bw[cand_u] @ (ya * ka)) / np.maximum(
+                np.sqrt(b2w[cand_u] @ (k * k)) * ynorm, 1e-18
+            )
+        inside = np.fromiter((int(u) for u in cands), dtype=np.intp, count=len(cands))
+        bound[inside] = -np.inf
+        if fold.full:
+            order = np.flatnonzero(bound > thr)
+            order = order[np.argsort(-bound[order])]
+        else:  # the bound does not hold for a partial fold: the best bounds only
+            order = np.argsort(-bound)[: self.open_max]
+        if order.size > self.open_max:
+            return False  # too many plausible outsiders: the profile says too little
+        both = np.array([0, 1], dtype=np.intp)
+        for a in range(0, order.size, 128):
+            u = order[a : a + 128].astype(np.intp)
+            uu = np.concatenate([u, u])
+            rho, _ = self._score(fold, allg[uu] * k, np.repeat(both, u.size))
+            if rho.size and float(rho.max()) > thr:
+                return False
+        return True
+
     def _match_group(
         self, values: FloatArray, cands: tuple[str, ...], tau: float, exposure_tau: float
-    ) -> tuple[list[tuple[float, int, bool, tuple[str, float], float]], int] | None:
+    ) -> tuple[list[tuple[float, int, bool, tuple[str, float], float]], int, _Fold] | None:
         y, _ = self._prepare(values, tau)
         if y.size < 8 or not float(np.dot(y, y)) > 1e-12:
             return None
@@ -363,20 +503,15 @@ class RegistryDecoder:
         fold = self._fold(y, tau)
         if int(fold.n.min()) < 8 or float(fold.syy.min()) <= 1e-18:
             return None
-        g = self._templates(cands)  # (U, F)
+        g, ga_w, ga2_w = _registry_tables(cands, self.bins_per_tau)  # (U, F)
         n_f = g.shape[1]
-        kspec, labels = _kernel_spectra(n_f, round(float(exposure_tau), 3))  # (J, F)
+        kspec, kabs_t, k2_t, kinds, sizes = _kernel_tables(n_f, round(float(exposure_tau), 3))
         n_u = g.shape[0]
         # Phase-free bound on rho per (candidate, kernel): |Y| |G K| summed over frequencies.
-        w = np.full(n_f, 2.0)
-        w[0] = 0.0
-        if nb % 2 == 0:
-            w[-1] = 1.0
         ya = np.abs(fold.y_spec[0])
-        ga = np.abs(g)
-        bound_num = (ga * w) @ (ya[:, None] * np.abs(kspec.T))  # (U, J)
-        norm_m = np.sqrt((ga**2 * w) @ (kspec.T**2))  # (U, J)
-        ynorm = np.sqrt(float((ya**2 * w).sum()))
+        bound_num = ga_w @ (ya[:, None] * kabs_t)  # (U, J)
+        norm_m = np.sqrt(ga2_w @ k2_t)  # (U, J)
+        ynorm = np.sqrt(float(np.dot(ya * ya, _spec_weights(n_f, nb))))
         bound = bound_num / np.maximum(norm_m * ynorm, 1e-18)
         # Best so far per candidate: rho, direction, kernel (kind 0 box / 1 disc, size), phase.
         b_rho = np.full(n_u, -np.inf)
@@ -384,8 +519,6 @@ class RegistryDecoder:
         b_kind = np.zeros(n_u, dtype=np.intp)
         b_size = np.zeros(n_u)
         b_phase = np.zeros(n_u)
-        kinds = np.array([0 if k == "box" else 1 for k, _ in labels], dtype=np.intp)
-        sizes = np.array([v for _, v in labels])
         scored = 0
 
         def run(
@@ -398,11 +531,10 @@ class RegistryDecoder:
             nonlocal scored
             rho, ph = self._score(fold, g[u] * spec, d)
             scored += int(u.size)
-            order = np.lexsort((-rho, u))  # per candidate, best first
-            first = order[np.r_[True, u[order][1:] != u[order][:-1]]]
-            uu = u[first]
-            better = rho[first] > b_rho[uu]
-            sel, uu = first[better], uu[better]
+            order = np.argsort(rho, kind="stable")  # ascending: the last write per u wins
+            uo = u[order]
+            keep = rho[order] > b_rho[uo]
+            sel, uu = order[keep], uo[keep]
             b_rho[uu] = rho[sel]
             b_dir[uu] = d[sel]
             b_kind[uu] = kind[sel]
@@ -410,64 +542,97 @@ class RegistryDecoder:
             b_phase[uu] = ph[sel] / self.bins_per_tau
             return rho
 
-        # Stage 1: the pairs with the highest bound, both directions.
-        order = np.argsort(-bound, axis=None)[: self.top_pairs]
-        pu, pj = (np.asarray(a, dtype=np.intp) for a in np.unravel_index(order, bound.shape))
-        u1 = np.concatenate([pu, pu])
-        j1 = np.concatenate([pj, pj])
-        d1 = np.repeat(np.array([0, 1], dtype=np.intp), pu.size)
-        rho1 = run(u1, kspec[j1], kinds[j1], sizes[j1], d1)
-        # Stage 2: every candidate at the best (kernel, direction) combinations.
-        combos: list[tuple[int, int]] = []
-        for t in np.argsort(-rho1):
-            key = (int(j1[t]), int(d1[t]))
-            if key not in combos:
-                combos.append(key)
-            if len(combos) >= self.top_kernels:
-                break
-        all_u = np.arange(n_u, dtype=np.intp)
-        if n_u > self.stage2_max:  # many candidates (blind): those with the best bounds
-            all_u = np.argsort(-bound.max(axis=1))[: self.stage2_max].astype(np.intp)
-        n_s = all_u.size
-        u2 = np.tile(all_u, len(combos))
-        j2 = np.repeat(np.array([j for j, _ in combos], dtype=np.intp), n_s)
-        d2 = np.repeat(np.array([d for _, d in combos], dtype=np.intp), n_s)
-        run(u2, kspec[j2], kinds[j2], sizes[j2], d2)
-        # Stage 3: the best few candidates with finely scaled kernels around their best.
-        top = np.argsort(-b_rho)[: self.refine]
-        eu: list[int] = []
-        specs3: list[FloatArray] = []
-        k3: list[int] = []
-        s3: list[float] = []
-        for u in top:
-            size = float(b_size[u])
-            if size <= 0:
-                continue
-            for sc in (0.9, 0.95, 1.05, 1.1):
-                eu.append(int(u))
-                k3.append(int(b_kind[u]))
-                s3.append(size * sc)
-                specs3.append(
-                    _kernel_one(("box", "disc")[int(b_kind[u])], size * sc, n_f,
-                                round(float(exposure_tau), 3))
-                )  # fmt: skip
-        if eu:
-            eu_a = np.asarray(eu, dtype=np.intp)
-            run(eu_a, np.asarray(specs3), np.asarray(k3, dtype=np.intp), np.asarray(s3),
-                b_dir[eu_a].copy())  # fmt: skip
+        both = np.array([0, 1], dtype=np.intp)
+        if fold.full and self.exact:
+            # Branch and bound over (candidate, kernel) pairs, both directions: the bound is
+            # an upper bound on rho for a whole-period fold, so pairs are scored in order of
+            # their bound until no unscored pair can become the best, or the best other UID
+            # beyond the point where the confidence saturates (the decision is then exact).
+            flat = bound.ravel()
+            order = np.argsort(-flat)
+            pos, chunk = 0, self.top_pairs
+            while pos < order.size:
+                sel = order[pos : pos + chunk]
+                if pos > 0:
+                    srt = np.sort(b_rho[np.isfinite(b_rho)])[::-1]
+                    r1 = float(srt[0]) if srt.size else -1.0
+                    r2 = float(srt[1]) if srt.size > 1 else -1.0
+                    sat = 1.0 - self.ratio_full * (1.0 - r1 * r1)
+                    thr = max(r2, float(np.sqrt(sat)) if sat > 0 else -1.0)
+                    sel = sel[flat[sel] > thr]
+                    if sel.size == 0:
+                        break
+                pu, pj = np.divmod(sel, bound.shape[1])
+                pu, pj = pu.astype(np.intp), pj.astype(np.intp)
+                u1 = np.concatenate([pu, pu])
+                j1 = np.concatenate([pj, pj])
+                d1 = np.repeat(both, pu.size)
+                run(u1, kspec[j1], kinds[j1], sizes[j1], d1)
+                pos += chunk
+                chunk = min(2 * chunk, 1024)
+        else:
+            # Stage 1: the pairs with the highest bound, both directions.
+            order = np.argsort(-bound, axis=None)[: self.top_pairs]
+            pu, pj = (np.asarray(a, dtype=np.intp) for a in np.unravel_index(order, bound.shape))
+            u1 = np.concatenate([pu, pu])
+            j1 = np.concatenate([pj, pj])
+            d1 = np.repeat(np.array([0, 1], dtype=np.intp), pu.size)
+            rho1 = run(u1, kspec[j1], kinds[j1], sizes[j1], d1)
+            # Stage 2: every candidate at the best (kernel, direction) combinations.
+            combos: list[tuple[int, int]] = []
+            for t in np.argsort(-rho1):
+                key = (int(j1[t]), int(d1[t]))
+                if key not in combos:
+                    combos.append(key)
+                if len(combos) >= self.top_kernels:
+                    break
+            all_u = np.arange(n_u, dtype=np.intp)
+            if n_u > self.stage2_max:  # many candidates (blind): those with the best bounds
+                all_u = np.argsort(-bound.max(axis=1))[: self.stage2_max].astype(np.intp)
+            n_s = all_u.size
+            u2 = np.tile(all_u, len(combos))
+            j2 = np.repeat(np.array([j for j, _ in combos], dtype=np.intp), n_s)
+            d2 = np.repeat(np.array([d for _, d in combos], dtype=np.intp), n_s)
+            run(u2, kspec[j2], kinds[j2], sizes[j2], d2)
+        # Stage 3: the best few candidates with finely scaled kernels around their best
+        # (a coarse then a fine step: a near-continuous blur-size search).
+        expo_r = round(float(exposure_tau), 3)
+        for scales in ((0.9, 0.95, 1.05, 1.1), (0.975, 1.025)):
+            top = np.argsort(-b_rho)[: self.refine]
+            eu: list[int] = []
+            specs3: list[FloatArray] = []
+            k3: list[int] = []
+            s3: list[float] = []
+            for u in top:
+                size = float(b_size[u])
+                if size <= 0 or not np.isfinite(b_rho[u]):
+                    continue
+                for sc in scales:
+                    eu.append(int(u))
+                    k3.append(int(b_kind[u]))
+                    s3.append(size * sc)
+                    specs3.append(
+                        _kernel_one(("box", "disc")[int(b_kind[u])], round(size * sc, 4), n_f,
+                                    expo_r)
+                    )  # fmt: skip
+            if eu:
+                eu_a = np.asarray(eu, dtype=np.intp)
+                run(eu_a, np.asarray(specs3), np.asarray(k3, dtype=np.intp), np.asarray(s3),
+                    b_dir[eu_a].copy())  # fmt: skip
         seen = np.flatnonzero(np.isfinite(b_rho))
+        seen = seen[np.argsort(-b_rho[seen])][:4]  # the decision needs the best two UIDs
         rows = [
             (float(b_rho[u]), int(u), bool(b_dir[u]),
              (("box", "disc")[int(b_kind[u])], float(b_size[u])), float(b_phase[u]))
             for u in seen
         ]  # fmt: skip
-        return rows, scored
+        return rows, scored, fold
 
     # ---- Decoder protocol ----------------------------------------------------------------
 
     def candidates(self, context: DecodeContext) -> tuple[str, ...] | None:
         if context.uids is not None:
-            return tuple(sorted(context.uids))
+            return _sorted_uids(context.uids)
         if self.uids is not None:
             return tuple(self.uids)
         if self.blind_all:
@@ -481,11 +646,59 @@ class RegistryDecoder:
         profile's frame period when the row time is unknown."""
         units = context.unit_us or {}
         if context.row_time_us is not None and context.row_time_us > 0:
+            if not units:
+                return [self.default_unit_us / context.row_time_us] * len(tuple(cands))
             return [float(units.get(u, self.default_unit_us)) / context.row_time_us for u in cands]
         period = estimate_frame_period(values)
         if period is None:
             return None
         return [period / FRAME_TAU for _ in cands]
+
+    def blur_lines(self, match: RegistryMatch) -> float:
+        """The blur's extent across the stripes (lines) implied by a match's kernel: a box's
+        width, or a projected disc's diameter."""
+        kind, size = match.kernel
+        return float(size * (1.0 if kind == "box" else 2.0) * match.tau_lines)
+
+    def match_trimmed(
+        self,
+        values: FloatArray,
+        cands: tuple[str, ...],
+        context: DecodeContext,
+    ) -> RegistryMatch | None:
+        """Match a profile that spans the whole fitted disc (``margin`` 1), in two passes.
+
+        Pass 1 drops ``edge_trim`` of the lines at either end (the rim). A blurred disc's rim
+        is a ramp as wide as the blur, where the code is mixed with the dark background (not
+        modelled); so when pass 1 does not decide and its kernel says the blur spans more
+        lines than were dropped, pass 2 drops ``blur_trim`` x that extent at either end and
+        matches again. Pass 2's answer stands on its own (its profile is the better model).
+        """
+        n = values.size
+        base = int(round(self.edge_trim * n))
+        v1 = values[base : n - base] if n - 2 * base >= 16 else values
+        res = self._match_values(v1, cands, context)
+        if res is None or res.uid is not None:
+            return res
+        trim = int(round(self.blur_trim * self.blur_lines(res)))
+        if trim < base + 4:
+            return res
+        trim = min(trim, (n - max(int(self.min_kept * n), 32)) // 2)
+        if trim < base + 4:
+            return res
+        res2 = self._match_values(values[trim : n - trim], cands, context)
+        return res2 if res2 is not None else res
+
+    def _match_values(
+        self, values: FloatArray, cands: tuple[str, ...], context: DecodeContext
+    ) -> RegistryMatch | None:
+        taus = self.tau_for(cands, context, values)
+        if taus is None:
+            return None
+        expo = 0.0
+        if context.exposure_us is not None and context.row_time_us:
+            expo = float(context.exposure_us) / (float(np.median(taus)) * context.row_time_us)
+        return self.match_profile(values, cands, taus, exposure_tau=expo)
 
     def decode(
         self, image: ImageArray, region: LampRegion, context: DecodeContext
@@ -493,15 +706,8 @@ class RegistryDecoder:
         cands = self.candidates(context)
         if not cands:
             return None
-        prof = stripe_profile(image, region, chord_fraction=self.chord_fraction)
-        values = prof.values
-        taus = self.tau_for(cands, context, values)
-        if taus is None:
-            return None
-        expo = 0.0
-        if context.exposure_us is not None and context.row_time_us:
-            expo = float(context.exposure_us) / (float(np.median(taus)) * context.row_time_us)
-        res = self.match_profile(values, cands, taus, exposure_tau=expo)
+        prof = stripe_profile(image, region, chord_fraction=self.chord_fraction, margin=1.0)
+        res = self.match_trimmed(prof.values, cands, context)
         if res is None or res.uid is None:
             return None
         unit_us = res.tau_lines * context.row_time_us if context.row_time_us else None

@@ -157,6 +157,8 @@ def ellipse_from_cov(cov: ArrayLike, k: float = 1.0) -> Ellipse:
     return Ellipse(k * math.sqrt(float(vals[1])), k * math.sqrt(float(vals[0])), angle)
 
 
+MAX_PREDICT_STEPS = 10
+
 # ----------------------------------------------------------------------------- public types
 
 
@@ -724,7 +726,14 @@ class AgentTracker:
         total = ts - core.t
         if total <= 0.0:
             return
-        steps = max(1, math.ceil(total / self.config.max_predict_step_s - 1e-9))
+        # The straight-line model is exact in one step whatever the interval; the turning one
+        # is integrated in steps, at most MAX_PREDICT_STEPS of them, so that an agent heard
+        # from after a long gap costs no more than one that reports often.
+        if self._follow:
+            wanted = math.ceil(total / self.config.max_predict_step_s - 1e-9)
+            steps = max(1, min(MAX_PREDICT_STEPS, wanted))
+        else:
+            steps = 1
         dt = total / steps
         for _ in range(steps):
             self._predict_step(core, dt)

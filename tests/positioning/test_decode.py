@@ -170,3 +170,15 @@ def test_decode_image_blind_registry_and_colour() -> None:
     two = [RegistryLamp(None, 2500.0), RegistryLamp(None, 4000.0)]
     res = decode_image(fdma.image, row_time_us=100.0 / 4.75, registry=two)
     assert res.lamps[0].frequency_hz == 2500.0
+
+
+def test_default_chains_registry_before_cnn_and_no_blind_matched_filter() -> None:
+    from app.positioning.decode import image_decoders
+
+    blind = [d.name for d in image_decoders(registry=False)]
+    assert blind[0] == "itf-classical" and "itf-registry" not in blind
+    assert not any("matched" in n for n in blind)
+    reg = [d.name for d in image_decoders(registry=True)]
+    assert reg[:2] == ["itf-classical", "itf-registry"]
+    if "cnn" in reg:
+        assert reg.index("cnn") > reg.index("itf-registry")

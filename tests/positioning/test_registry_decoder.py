@@ -83,3 +83,38 @@ def test_partial_frame_and_unknown_row_time() -> None:
 def test_no_candidates_no_result() -> None:
     crop, reg = _crop(REG[0], 1)
     assert RegistryDecoder().decode(crop.image, reg, DecodeContext(row_time_us=25.0)) is None
+
+
+def test_heavy_blur_trims_the_rim_and_rejects_missing_lamps() -> None:
+    """Background-D crops (600 px lamp, 6 rows per narrow) under heavy motion blur: the
+    blurred rim is trimmed (pass 2) and the right UID found; with the lamp missing from the
+    registry, the open-set check (a better UID outside the registry) gives no answer."""
+    dec = RegistryDecoder()
+    cases = [(50.0, 90.0), (50.0, 90.0), (100.0, 45.0)]
+    for i, (k, ang) in enumerate(cases):
+        uid = REG[13 * i + 5]
+        crop = render_crop(uid, rng=40 + i, motion_blur_px=k, motion_angle_deg=ang)
+        reg = max(detect_regions(crop.image), key=lambda r: r.bbox[2] * r.bbox[3])
+        ctx = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG), exposure_us=25.0)
+        res = dec.decode(crop.image, reg, ctx)
+        if k == 50.0:  # perpendicular K = 50 decodes reliably; K = 100 diagonal mostly
+            assert res is not None and res.uid == uid, (k, ang)
+        else:
+            assert res is None or res.uid == uid
+        missing = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG) - {uid},
+                                exposure_us=25.0)  # fmt: skip
+        assert dec.decode(crop.image, reg, missing) is None
+
+
+def test_open_set_check_and_exact_search_agree_with_the_staged_one() -> None:
+    crop, reg = _crop(REG[30], 9, motion_blur_px=20.0, motion_angle_deg=45.0)
+    values = stripe_profile(crop.image, reg).values
+    exact = RegistryDecoder().match_profile(values, REG, 4.0, exposure_tau=0.25)
+    staged = RegistryDecoder(exact=False).match_profile(values, REG, 4.0, exposure_tau=0.25)
+    assert exact is not None and staged is not None
+    assert exact.uid == staged.uid == REG[30]
+    assert exact.rho >= staged.rho - 1e-9
+    # without the open-set check the true lamp missing may be mistaken for a lookalike; with
+    # it the decoder never answers here
+    others = [u for u in REG if u != REG[30]]
+    assert RegistryDecoder().match_profile(values, others, 4.0, exposure_tau=0.25).uid is None  # type: ignore[union-attr]
