@@ -117,8 +117,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         RateLimitMiddleware,
         per_token=settings.rate_limit_per_token,
         anonymous=settings.rate_limit_anonymous,
-        redis_url=settings.redis_url,
-        prefix=settings.redis_prefix,
     )
     app.add_middleware(RequestIdMiddleware)
     if settings.web_dir.is_dir():

@@ -176,11 +176,13 @@ class AppState:
             self.settings.offline_after_s,
         )
         if self.settings.redis_url:
-            self.bus = RedisBus(
-                self.settings.redis_url, self.apply_message, prefix=self.settings.redis_prefix
-            )
+            self.bus = RedisBus(self.settings.redis_url, self.apply_message,
+                                prefix=self.settings.redis_prefix, set_seq=self._start_at)
         else:
             self.bus = LocalBus(self.apply_message, lambda: self.hub.seq)
+
+    def _start_at(self, seq: int) -> None:
+        self.hub.seq = seq
 
     def publish_from_thread(self, msg_type: str, data: Any = None) -> None:
         """Publish from a sync route (worker thread) and wait until it is on the bus."""

@@ -1,7 +1,8 @@
 """Per-token rate limits (the ``limits`` library): 429 with ``Retry-After`` when exceeded.
 
 Each bearer token (hashed) or, without one, each client address has a fixed-window budget per
-second. With Redis configured the counters are shared by every replica.
+second, counted in each replica's memory: the reverse proxy sends an agent's requests to one
+replica, and a shared counter would cost a Redis round trip on every request.
 """
 
 from __future__ import annotations
@@ -26,19 +27,11 @@ class RateLimitMiddleware:
         *,
         per_token: str,
         anonymous: str,
-        redis_url: str | None = None,
-        prefix: str = "vlp",
     ) -> None:
         self.app = app
         self.per_token: RateLimitItem = parse(per_token)
         self.anonymous: RateLimitItem = parse(anonymous)
-        if redis_url:
-            uri = "async+" + redis_url if not redis_url.startswith("async+") else redis_url
-            storage = storage_from_string(
-                uri, implementation="redispy", key_prefix=f"{prefix}:ratelimit"
-            )
-        else:
-            storage = storage_from_string("async+memory://")
+        storage = storage_from_string("async+memory://")
         self.limiter = FixedWindowRateLimiter(storage)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:

@@ -42,7 +42,9 @@ class Settings(BaseSettings):
     pixel_sigma: float = Field(default=1.0, gt=0)
     # Default camera height (m) per agent kind for single-lamp fixes when the agent has none.
     phone_height_m: float = 1.3
-    token_cache_s: float = Field(default=5.0, ge=0)
+    # Token look-ups are cached this long; revocations and rotations also clear every
+    # replica's cache at once through the bus, so this only bounds a missed broadcast.
+    token_cache_s: float = Field(default=30.0, ge=0)
     # Track statuses by seconds since the last accepted fix; offline: nothing heard at all.
     degraded_after_s: float = Field(default=1.0, gt=0)
     lost_after_s: float = Field(default=5.0, gt=0)

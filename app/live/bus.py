@@ -83,6 +83,7 @@ class RedisBus:
         prefix: str = "vlp",
         maxlen: int = 10_000,
         block_ms: int = 1000,
+        set_seq: Callable[[int], None] | None = None,
     ) -> None:
         import redis.asyncio as aioredis
 
@@ -90,6 +91,7 @@ class RedisBus:
             url, socket_connect_timeout=2, socket_timeout=5, health_check_interval=10
         )
         self._deliver = deliver
+        self._set_seq = set_seq
         self._counter = f"{prefix}:live:seq"
         self._stream = f"{prefix}:live:stream"
         self._maxlen = maxlen
@@ -103,11 +105,14 @@ class RedisBus:
 
     async def start(self) -> None:
         with contextlib.suppress(Exception):
-            # Start from the newest entry: history before this replica started is not replayed.
-            info = await self._redis.xinfo_stream(self._stream)
-            last = info.get("last-generated-id") or info.get(b"last-generated-id")
-            if last:
-                self._last_id = last.decode() if isinstance(last, bytes) else str(last)
+            # Start after the newest entry (history before this replica started is not
+            # replayed) and at its seq, so this replica's first snapshot numbers like the rest.
+            newest = await self._redis.xrevrange(self._stream, count=1)
+            if newest:
+                entry_id, fields = newest[0]
+                self._last_id = entry_id.decode() if isinstance(entry_id, bytes) else entry_id
+                if self._set_seq is not None:
+                    self._set_seq(int(fields[b"seq"]))
         if self._last_id == "$":
             self._last_id = "0-0"
         self._reader = asyncio.create_task(self._read_forever(), name="redis-bus-reader")

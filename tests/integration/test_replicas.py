@@ -140,3 +140,20 @@ def test_resume_on_another_replica_delivers_every_missed_seq_once(
         assert got == missed
         out = _post(b.base, agent_id, headers)
         assert _recv(ws)["seq"] == out["seq"] == missed[-1] + 1
+
+
+def test_a_replica_started_later_numbers_like_the_others(
+    postgres_url: str, redis_url: str, start_replica: Any, prefix: str
+) -> None:
+    a = start_replica(postgres_url, redis_url, prefix, migrate=True)
+    agent_id, headers = _setup(a.base)
+    last = [_post(a.base, agent_id, headers)["seq"] for _ in range(3)][-1]
+    late = start_replica(postgres_url, redis_url, prefix)
+    with connect(f"{late.ws}/ws/v1/positions?token={ADMIN}") as ws:
+        snap = _recv(ws)["seq"]
+        assert snap >= last  # status changes may have been numbered since
+        out = _post(a.base, agent_id, headers)
+        seqs = []
+        while not seqs or seqs[-1] != out["seq"]:
+            seqs.append(_recv(ws)["seq"])
+        assert seqs == list(range(snap + 1, out["seq"] + 1))  # no gap after the snapshot
