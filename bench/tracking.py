@@ -178,9 +178,7 @@ class RunResult:
     in_gap: FloatArray | None = None
 
 
-def run_one(
-    track: Track, rng: np.random.Generator, gaps: bool, odometry: bool = True
-) -> RunResult:
+def run_one(track: Track, rng: np.random.Generator, gaps: bool, odometry: bool = True) -> RunResult:
     dur = track.duration
     # Fix capture times (15 Hz with jitter) and visibility / gaps.
     t_nom = np.arange(0.05, dur, 1.0 / FIX_HZ)
@@ -222,8 +220,11 @@ def run_one(
 
     # Fixes-only baseline: constant velocity with a low process noise coasts best (a coordinated
     # turn driven by a yaw rate seen only through 1.5 deg yaw fixes drifts more).
-    cfg = TrackerConfig() if odometry else TrackerConfig(velocity_follows_yaw=False,
-                                                         accel_sigma_mps2=0.3)
+    cfg = (
+        TrackerConfig()
+        if odometry
+        else TrackerConfig(velocity_follows_yaw=False, accel_sigma_mps2=0.3)
+    )
     trk = AgentTracker(cfg)
     fused_t: list[float] = []
     fused_xy: list[FloatArray] = []
@@ -231,15 +232,23 @@ def run_one(
         if kind == "fix":
             cov = np.diag([sig[i] ** 2, sig[i] ** 2, 0.03**2])
             trk.update_fix(
-                float(t_fix[i]), np.array([meas[i, 0], meas[i, 1], z_meas[i]]), cov,
-                float(yaw_meas[i]), 1.5,
+                float(t_fix[i]),
+                np.array([meas[i, 0], meas[i, 1], z_meas[i]]),
+                cov,
+                float(yaw_meas[i]),
+                1.5,
             )
         else:
             t = float(t_odo[i])
             if odometry:
                 v = float(v_odo[i])
-                cov_o = np.diag([(0.02 + 0.02 * abs(v)) ** 2, 0.02**2,
-                                 (1.5 + 0.03 * abs(math.degrees(w_odo[i]))) ** 2])
+                cov_o = np.diag(
+                    [
+                        (0.02 + 0.02 * abs(v)) ** 2,
+                        0.02**2,
+                        (1.5 + 0.03 * abs(math.degrees(w_odo[i]))) ** 2,
+                    ]
+                )
                 trk.update_odometry(t, np.array([v, lat_odo[i]]), math.degrees(w_odo[i]), cov_o)
             st = trk.state(t)
             if st is not None and t >= 1.0:
@@ -300,9 +309,11 @@ def gating_stats(track: Track, rng: np.random.Generator) -> tuple[int, int, int]
         t = float(t_odo[i])
         while j < n and t_fix[j] <= t:
             r = trk.update_fix(
-                float(t_fix[j]), np.array([meas[j, 0], meas[j, 1], CAM_Z]),
+                float(t_fix[j]),
+                np.array([meas[j, 0], meas[j, 1], CAM_Z]),
                 np.diag([sig[j] ** 2, sig[j] ** 2, 0.03**2]),
-                float(np.degrees(yaw_fix[j]) + rng.normal(0, 1.5)), 1.5,
+                float(np.degrees(yaw_fix[j]) + rng.normal(0, 1.5)),
+                1.5,
             )
             if not r.accepted:
                 if outlier[j]:
@@ -353,15 +364,19 @@ def draw_png(path: Path, panels: list[tuple[str, RunResult]]) -> None:
         for k in range(1, len(f)):
             col = (230, 120, 0) if gap[k] else (0, 160, 0)
             cv2.line(img, tuple(f[k - 1]), tuple(f[k]), col, 1, cv2.LINE_AA)
-        cv2.putText(img, title, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-        legend = [("truth", (0, 0, 0)), ("raw fixes", (60, 60, 230)), ("fused", (0, 160, 0)),
-                  ("fused in LoS gap", (230, 120, 0))]
+        cv2.putText(img, title, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        legend = [
+            ("truth", (0, 0, 0)),
+            ("raw fixes", (60, 60, 230)),
+            ("fused", (0, 160, 0)),
+            ("fused in LoS gap", (230, 120, 0)),
+        ]
         for k, (name, col) in enumerate(legend):
             y = size - 12 - 16 * (len(legend) - 1 - k)
             cv2.line(img, (10, y - 4), (30, y - 4), col, 2)
-            cv2.putText(img, name, (36, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                        cv2.LINE_AA)
+            cv2.putText(
+                img, name, (36, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA
+            )
         imgs.append(img)
     cv2.imwrite(str(path), np.hstack(imgs))
 
@@ -380,12 +395,19 @@ def main(argv: list[str] | None = None) -> int:
     all_ok = True
     for ti, track in enumerate(tracks()):
         seeds = ss.spawn(3 * args.runs + 1)
-        normal = [run_one(track, np.random.default_rng(seeds[k]), gaps=False)
-                  for k in range(args.runs)]
-        gapped = [run_one(track, np.random.default_rng(seeds[args.runs + k]), gaps=True)
-                  for k in range(args.runs)]
-        no_odo = [run_one(track, np.random.default_rng(seeds[2 * args.runs + k]), gaps=True,
-                          odometry=False) for k in range(args.runs)]
+        normal = [
+            run_one(track, np.random.default_rng(seeds[k]), gaps=False) for k in range(args.runs)
+        ]
+        gapped = [
+            run_one(track, np.random.default_rng(seeds[args.runs + k]), gaps=True)
+            for k in range(args.runs)
+        ]
+        no_odo = [
+            run_one(
+                track, np.random.default_rng(seeds[2 * args.runs + k]), gaps=True, odometry=False
+            )
+            for k in range(args.runs)
+        ]
         injected, g_out, g_in = gating_stats(track, np.random.default_rng(seeds[-1]))
         raw_all = np.concatenate([r.raw_err for r in normal])
         raw_in = np.concatenate([r.raw_err[~r.raw_outlier] for r in normal])
@@ -395,8 +417,7 @@ def main(argv: list[str] | None = None) -> int:
         red = 1.0 - rms(fused) / rms(raw_in)
         gap_end = np.array([e for r in gapped for e in r.gap_end_err])
         gap_end_no = np.array([e for r in no_odo for e in r.gap_end_err])
-        gap_fused = np.concatenate([r.fused_err[r.in_gap] for r in gapped
-                                    if r.in_gap is not None])
+        gap_fused = np.concatenate([r.fused_err[r.in_gap] for r in gapped if r.in_gap is not None])
         p95 = float(np.percentile(gap_end, 95))
         ok = red >= 0.40 and p95 <= 0.10
         all_ok &= ok
@@ -414,8 +435,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{'yes' if ok else 'NO'} |"
         )
         if ti == 2:
-            png_panels = [(f"{track.name}: fixes + odometry", normal[0]),
-                          (f"{track.name}: 2 s LoS gaps", gapped[0])]
+            png_panels = [
+                (f"{track.name}: fixes + odometry", normal[0]),
+                (f"{track.name}: 2 s LoS gaps", gapped[0]),
+            ]
     elapsed = time.perf_counter() - t_start
     head = (
         "| track | raw RMSE all (cm) | raw RMSE inliers (cm) | fused RMSE (cm) | reduction vs "
@@ -445,7 +468,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"all goals met: {all_ok}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "tracking.md").write_text(
-        "# Tracking benchmark (bench/tracking.py)\n\n" + table + "\n\n" + notes
+        "# Tracking benchmark (bench/tracking.py)\n\n"
+        + table
+        + "\n\n"
+        + notes
         + f"\n\nall goals met: {all_ok}\n"
     )
     draw_png(args.out / "tracking.png", png_panels)

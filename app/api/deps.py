@@ -6,12 +6,16 @@ from collections.abc import Iterator
 from typing import Annotated
 
 from anyio import to_thread
-from fastapi import Depends, HTTPException, Request, WebSocket, status
+from fastapi import Depends, HTTPException, Path, Request, WebSocket, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from app.schemas.common import MAX_ID
 from app.services.auth import Principal
 from app.state import AppState
+
+# Object ids in paths (see app.schemas.common.MAX_ID).
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID)]
 
 bearer = HTTPBearer(auto_error=False, description="Admin, agent or viewer token")
 
@@ -96,7 +100,7 @@ async def require_reader(state: StateDep, principal: OptionalPrincipalDep) -> Pr
 ReaderDep = Annotated[Principal | None, Depends(require_reader)]
 
 
-async def require_own_agent(agent_id: int, principal: PrincipalDep) -> Principal:
+async def require_own_agent(agent_id: IdPath, principal: PrincipalDep) -> Principal:
     if principal.role != "agent":
         raise HTTPException(status.HTTP_403_FORBIDDEN, "an agent token is required")
     if principal.agent_id != agent_id:
@@ -120,7 +124,7 @@ async def websocket_viewer(websocket: WebSocket) -> Principal | None | bool:
 
 
 async def require_reader_or_own_agent(
-    agent_id: int, state: StateDep, principal: OptionalPrincipalDep
+    agent_id: IdPath, state: StateDep, principal: OptionalPrincipalDep
 ) -> Principal | None:
     """Viewers and admins (or anyone on a public dashboard) read any agent; an agent token
     reads only its own agent."""

@@ -6,24 +6,16 @@ import math
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float | int) and not isinstance(value, bool) and not math.isfinite(value):
-        raise ValueError("must be a finite number")
-    if isinstance(value, str) and value.strip().lower() in {
-        "nan",
-        "inf",
-        "-inf",
-        "+inf",
-        "infinity",
-    }:
-        raise ValueError("must be a finite number")
-    return value
-
-
-Finite = Annotated[float, BeforeValidator(_finite), Field(allow_inf_nan=False)]
+# Non-finite numbers (NaN, inf, "Infinity", 1e999...) are refused by pydantic itself. The
+# constraint lives on the type, not in a validator, so that ``Finite | None = Field(gt=0)``
+# still shows up in the OpenAPI schema as ``exclusiveMinimum`` (a validator hid it).
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Object ids: positive and within a 32-bit INTEGER column (PostgreSQL), so that a huge id is a
+# 422 rather than an overflow (a 500) in the database driver.
+MAX_ID = 2**31 - 1
+Id = Annotated[int, Field(ge=1, le=MAX_ID)]
 INPUT = ConfigDict(extra="forbid", str_strip_whitespace=True)
 
 
@@ -51,3 +43,32 @@ def parse_timestamp(value: Any) -> datetime:
 
 
 Timestamp = Annotated[datetime, BeforeValidator(parse_timestamp)]
+
+
+class ErrorOut(BaseModel):
+    """Every error answer: ``{"detail": text}``, ``{"detail": {"reason"?, "message", ...}}``
+    or, for validation errors, pydantic's list."""
+
+    detail: str | dict[str, Any] | list[Any]
+
+
+def _error(description: str) -> dict[str, Any]:
+    return {"model": ErrorOut, "description": description}
+
+
+# Answers any /api/v1 route may give besides its own: auth and roles, the body and rate limits
+# (middlewares), Idempotency-Key replays in progress (409), validation (422).
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: _error("Body is not parseable (e.g. malformed JSON)"),
+    401: _error("Missing, invalid or revoked token"),
+    403: _error("Wrong role, or another agent's object"),
+    404: _error("Not found"),
+    409: _error("Conflict (duplicate, collision, or an Idempotency-Key still running)"),
+    413: _error("Request body too large"),
+    422: _error("Invalid input (or, on solving routes, no pose)"),
+    429: _error("Rate limit exceeded; see Retry-After"),
+}
+UPLOAD_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **ERROR_RESPONSES,
+    415: _error("Unsupported media type or image format"),
+}

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from app.schemas.common import INPUT, Finite
+from app.schemas.common import INPUT, Finite, Id
 
 
 class ZoneCreate(BaseModel):
@@ -15,7 +15,7 @@ class ZoneCreate(BaseModel):
 
     name: str = Field(min_length=1, max_length=100)
     floor: str = Field(pattern=r"^[A-Za-z0-9_.\- ]{1,64}$")
-    polygon: list[list[Finite]] = Field(
+    polygon: list[Annotated[list[Finite], Field(min_length=2, max_length=2)]] = Field(
         min_length=3, max_length=1000, description="[[x, y], ...] in metres, >= 3 vertices"
     )
     safety_distance_m: Finite = Field(gt=0, le=100)
@@ -41,8 +41,8 @@ class ZoneRead(BaseModel):
 class TaskCreate(BaseModel):
     model_config = INPUT
 
-    robot: int = Field(description="Robot agent id")
-    target_agent: int = Field(description="Agent (person) to go to")
+    robot: Id = Field(description="Robot agent id")
+    target_agent: Id = Field(description="Agent (person) to go to")
     arrive_tolerance_m: Finite = Field(default=0.5, gt=0, le=50)
 
 

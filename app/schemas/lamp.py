@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from datetime import datetime
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from app.schemas.common import INPUT, Finite
 from app.schemas.floor import PlanRead
@@ -37,24 +37,18 @@ class LampCreate(LampFields):
 
 
 class LampUpdate(BaseModel):
-    """PATCH body: every field optional."""
+    """PATCH body: every field optional (absent: unchanged); only ``frequency_hz`` may be null
+    (null: an ITF lamp)."""
 
     model_config = INPUT
 
-    x: Finite | None = Field(default=None, ge=-1e5, le=1e5)
-    y: Finite | None = Field(default=None, ge=-1e5, le=1e5)
-    z: Finite | None = Field(default=None, ge=-1e3, le=1e3)
-    diameter_m: Finite | None = Field(default=None, gt=0, le=10)
-    unit_us: Finite | None = Field(default=None, ge=10, le=1000)
+    x: Finite = Field(default=None, ge=-1e5, le=1e5)  # type: ignore[assignment]
+    y: Finite = Field(default=None, ge=-1e5, le=1e5)  # type: ignore[assignment]
+    z: Finite = Field(default=None, ge=-1e3, le=1e3)  # type: ignore[assignment]
+    diameter_m: Finite = Field(default=None, gt=0, le=10)  # type: ignore[assignment]
+    unit_us: Finite = Field(default=None, ge=10, le=1000)  # type: ignore[assignment]
     frequency_hz: Finite | None = Field(default=None, gt=0, le=1e6)
-    floor: str | None = Field(default=None, pattern=FLOOR_PATTERN)
-
-    @field_validator("x", "y", "z", "diameter_m", "unit_us", "floor")
-    @classmethod
-    def _not_null(cls, v: object) -> object:
-        if v is None:
-            raise ValueError("may not be null")
-        return v
+    floor: str = Field(default=None, pattern=FLOOR_PATTERN)  # type: ignore[assignment]
 
 
 class LampRead(BaseModel):

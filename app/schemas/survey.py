@@ -7,13 +7,13 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
-from app.schemas.common import INPUT, Finite
+from app.schemas.common import INPUT, Finite, Id
 
 
 class SurveyCreate(BaseModel):
     model_config = INPUT
 
-    agent_id: int
+    agent_id: Id
     floor: str = Field(default="0", pattern=r"^[A-Za-z0-9_.\- ]{1,64}$")
     lamp_height_m: Finite | None = Field(
         default=None, gt=-100, lt=100, description="Known lamp height; estimated when null"

@@ -15,6 +15,9 @@ from app.services.errors import Invalid, TooLarge, UnsupportedMedia
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
 # JPEG start-of-frame markers (baseline, progressive, lossless...), not DHT/DAC/JPG.
+# Smallest side accepted: the lamp finder compares each pixel with its neighbours below and to
+# the right (a 1-pixel-wide image made it fail with an IndexError, a 500).
+MIN_SIDE = 2
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -87,6 +90,10 @@ def decode_checked(data: bytes, *, max_bytes: int, max_pixels: int) -> np.ndarra
     header = read_header(data)
     if header.width == 0 or header.height == 0:
         raise Invalid("image has zero width or height")
+    if header.width < MIN_SIDE or header.height < MIN_SIDE:
+        raise Invalid(
+            f"image {header.width} x {header.height} is smaller than {MIN_SIDE} x {MIN_SIDE}"
+        )
     if header.width * header.height > max_pixels:
         raise TooLarge(f"image {header.width} x {header.height} exceeds {max_pixels} pixels")
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)

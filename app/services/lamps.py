@@ -43,16 +43,31 @@ def get_lamp(session: Session, uid: str) -> Lamp:
 
 
 def ensure_floor(session: Session, name: str) -> None:
-    """Create the floor (in the default site) the first time it is referenced."""
+    """Create the floor (in the default site) the first time it is referenced.
+
+    Concurrent first references race (each reads "no floor", both insert; it was a 500 under
+    16 concurrent writers on a fresh database): the inserts are ``ON CONFLICT DO NOTHING``, so
+    the loser takes the winner's row. Plain DML, so that SQLite takes its write lock with the
+    busy timeout (a savepoint opened first would hold a stale read snapshot instead)."""
     if session.scalar(select(Floor.id).where(Floor.name == name)) is not None:
         return
-    site = session.scalar(select(Site).where(Site.name == DEFAULT_SITE))
-    if site is None:
-        site = Site(name=DEFAULT_SITE)
-        session.add(site)
-        session.flush()
-    session.add(Floor(name=name, site_id=site.id))
+    dialect = session.get_bind().dialect.name
+    if dialect == "sqlite":
+        from sqlalchemy.dialects.sqlite import insert
+    elif dialect == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:  # pragma: no cover - the hub runs on SQLite or PostgreSQL
+        raise Invalid(f"unsupported database {dialect!r}")
     session.flush()
+    session.execute(
+        insert(Site).values(name=DEFAULT_SITE).on_conflict_do_nothing(index_elements=["name"])
+    )
+    site_id = session.scalar(select(Site.id).where(Site.name == DEFAULT_SITE))
+    session.execute(
+        insert(Floor)
+        .values(name=name, site_id=site_id)
+        .on_conflict_do_nothing(index_elements=["name"])
+    )
 
 
 def _too_close(a: Any, b: Any) -> float | None:

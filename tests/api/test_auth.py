@@ -130,3 +130,11 @@ def test_tokens_listed_without_secrets_revoked_and_rotated(client: TestClient) -
     assert client.post(f"/api/v1/agents/{agent_id}/token/rotate", json={},
                        headers=other).status_code == 403
     assert client.get("/api/v1/tokens", headers=other).status_code == 403
+
+
+def test_who_am_i(client: TestClient) -> None:
+    agent_id, headers = create_agent(client)
+    assert client.get("/api/v1/auth/me", headers=ADMIN_HEADERS).json()["role"] == "admin"
+    me = client.get("/api/v1/auth/me", headers=headers).json()
+    assert me["role"] == "agent" and me["agent_id"] == agent_id
+    assert client.get("/api/v1/auth/me").status_code == 401

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from app.api.deps import AdminDep, OwnAgentDep, ReaderDep, SessionDep, StateDep
+from app.api.deps import AdminDep, IdPath, OwnAgentDep, ReaderDep, SessionDep, StateDep
 from app.db.models import Agent
 from app.flows import process_observation
 from app.schemas.agent import (
@@ -16,11 +16,12 @@ from app.schemas.agent import (
     TokenCreate,
     TokenCreated,
 )
+from app.schemas.common import ERROR_RESPONSES
 from app.schemas.observation import ObservationIn, ObservationOut
 from app.services import agents as service
 from app.state import AppState
 
-router = APIRouter(prefix="/api/v1", tags=["agents"])
+router = APIRouter(prefix="/api/v1", tags=["agents"], responses=ERROR_RESPONSES)
 
 
 def _read(agent: Agent, state: AppState) -> AgentRead:
@@ -50,13 +51,13 @@ def list_agents(session: SessionDep, state: StateDep, _: ReaderDep) -> list[Agen
 
 
 @router.get("/agents/{agent_id}", response_model=AgentRead, summary="Get one agent")
-def get_agent(agent_id: int, session: SessionDep, state: StateDep, _: ReaderDep) -> AgentRead:
+def get_agent(agent_id: IdPath, session: SessionDep, state: StateDep, _: ReaderDep) -> AgentRead:
     return _read(service.get_agent(session, agent_id), state)
 
 
 @router.patch("/agents/{agent_id}", response_model=AgentRead, summary="Change an agent")
 def update_agent(
-    agent_id: int, data: AgentUpdate, session: SessionDep, state: StateDep, _: AdminDep
+    agent_id: IdPath, data: AgentUpdate, session: SessionDep, state: StateDep, _: AdminDep
 ) -> AgentRead:
     agent = service.update_agent(session, agent_id, data)
     state.registry.invalidate_agent(agent_id)
@@ -69,7 +70,7 @@ def update_agent(
     status_code=status.HTTP_204_NO_CONTENT,
     summary="Delete an agent, its tokens and its pose history",
 )
-def delete_agent(agent_id: int, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
+def delete_agent(agent_id: IdPath, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
     service.delete_agent(session, agent_id)
     state.registry.invalidate_agent(agent_id)
     state.verifier.invalidate()
@@ -95,6 +96,6 @@ def create_token(data: TokenCreate, session: SessionDep, _: AdminDep) -> TokenCr
     responses={422: {"description": "Invalid input or no pose could be solved"}},
 )
 async def post_observation(
-    agent_id: int, obs: ObservationIn, state: StateDep, _: OwnAgentDep
+    agent_id: IdPath, obs: ObservationIn, state: StateDep, _: OwnAgentDep
 ) -> ObservationOut:
     return await process_observation(state, agent_id, obs)

@@ -7,8 +7,8 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
-from app.api.deps import AdminDep, AgentReaderDep, ReaderDep, SessionDep, StateDep
-from app.schemas.common import Timestamp
+from app.api.deps import AdminDep, AgentReaderDep, IdPath, ReaderDep, SessionDep, StateDep
+from app.schemas.common import ERROR_RESPONSES, MAX_ID, Timestamp
 from app.schemas.coop import EventRead, TaskCreate, TaskRead, ZoneCreate, ZoneRead
 from app.services import coop_admin as service
 from app.services import history_query
@@ -16,11 +16,11 @@ from app.services.agents import get_agent
 from app.services.tracking import track_json
 from app.state import AppState
 
-router = APIRouter(prefix="/api/v1", tags=["tracking and cooperation"])
+router = APIRouter(prefix="/api/v1", tags=["tracking and cooperation"], responses=ERROR_RESPONSES)
 
 
 @router.get("/agents/{agent_id}/track", summary="The agent's fused track now")
-def get_track(agent_id: int, state: StateDep, _: AgentReaderDep) -> dict[str, Any]:
+def get_track(agent_id: IdPath, state: StateDep, _: AgentReaderDep) -> dict[str, Any]:
     fused = state.tracks.state(agent_id)
     if fused is None:
         latest = state.latest.get(agent_id)
@@ -47,7 +47,7 @@ def get_track(agent_id: int, state: StateDep, _: AgentReaderDep) -> dict[str, An
 
 @router.get("/agents/{agent_id}/goal", summary="The robot's current rendezvous goal")
 def get_goal(
-    agent_id: int, session: SessionDep, state: StateDep, _: AgentReaderDep
+    agent_id: IdPath, session: SessionDep, state: StateDep, _: AgentReaderDep
 ) -> dict[str, Any]:
     task = service.active_task_of(session, agent_id)
     if task is None:
@@ -86,7 +86,7 @@ def list_zones(
 @router.delete(
     "/zones/{zone_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Remove a safety zone"
 )
-def delete_zone(zone_id: int, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
+def delete_zone(zone_id: IdPath, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
     service.delete_zone(session, zone_id)
     state.publish_from_thread("zones_changed")
     return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -125,12 +125,12 @@ def list_tasks(
 
 
 @router.get("/tasks/{task_id}", response_model=TaskRead, summary="One task and its progress")
-def get_task(task_id: int, session: SessionDep, state: StateDep, _: ReaderDep) -> TaskRead:
+def get_task(task_id: IdPath, session: SessionDep, state: StateDep, _: ReaderDep) -> TaskRead:
     return _task_read(service.get_task(session, task_id), state)
 
 
 @router.delete("/tasks/{task_id}", response_model=TaskRead, summary="Cancel an active task")
-def cancel_task(task_id: int, session: SessionDep, state: StateDep, _: AdminDep) -> TaskRead:
+def cancel_task(task_id: IdPath, session: SessionDep, state: StateDep, _: AdminDep) -> TaskRead:
     task = service.cancel_task(session, task_id)
     state.publish_from_thread("tasks_changed")
     return _task_read(task, state)
@@ -145,7 +145,7 @@ def list_events(
     session: SessionDep,
     _: ReaderDep,
     kind: Annotated[Literal["proximity", "task"] | None, Query()] = None,
-    after_id: Annotated[int | None, Query(ge=0)] = None,
+    after_id: Annotated[int | None, Query(ge=0, le=MAX_ID)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> list[EventRead]:
     rows = service.list_events(session, kind=kind, after_id=after_id, limit=limit)
@@ -158,7 +158,7 @@ def list_events(
     responses={200: {"content": {"text/csv": {}, "application/geo+json": {}}}},
 )
 def get_history(
-    agent_id: int,
+    agent_id: IdPath,
     session: SessionDep,
     _: AgentReaderDep,
     from_: Annotated[Timestamp | None, Query(alias="from", description="unix s or ISO")] = None,

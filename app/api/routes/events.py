@@ -7,13 +7,13 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Request
 from pydantic import TypeAdapter, ValidationError
 
-from app.api.deps import OwnAgentDep, StateDep
+from app.api.deps import IdPath, OwnAgentDep, StateDep
 from app.api.limits import read_limited
 from app.flows import EventMeta, process_events
-from app.schemas.common import Timestamp
+from app.schemas.common import UPLOAD_RESPONSES, Timestamp
 from app.services.errors import Invalid
 
-router = APIRouter(prefix="/api/v1", tags=["events"])
+router = APIRouter(prefix="/api/v1", tags=["events"], responses=UPLOAD_RESPONSES)
 _TS = TypeAdapter(Timestamp)
 
 EVENTS_BODY = {
@@ -72,7 +72,7 @@ def _is_number(text: str) -> bool:
     },
 )
 async def post_events(
-    agent_id: int,
+    agent_id: IdPath,
     request: Request,
     state: StateDep,
     _: OwnAgentDep,

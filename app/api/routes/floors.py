@@ -12,13 +12,14 @@ from starlette.datastructures import UploadFile
 from app.api.deps import AdminDep, ReaderDep, SessionDep, StateDep
 from app.api.limits import read_limited
 from app.api.routes.frames import parse_multipart
+from app.schemas.common import UPLOAD_RESPONSES
 from app.schemas.floor import PlanTransform, PlanTransformUpdate
 from app.schemas.lamp import FloorRead
 from app.services import floors as service
 from app.services.errors import Invalid
 from app.services.lamps import list_floors
 
-router = APIRouter(prefix="/api/v1", tags=["floors"])
+router = APIRouter(prefix="/api/v1", tags=["floors"], responses=UPLOAD_RESPONSES)
 
 PLAN_BODY = {
     "requestBody": {

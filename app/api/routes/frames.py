@@ -10,13 +10,13 @@ from pydantic import BaseModel, Field, ValidationError
 from starlette.datastructures import UploadFile
 from starlette.types import Message
 
-from app.api.deps import OwnAgentDep, StateDep
+from app.api.deps import IdPath, OwnAgentDep, StateDep
 from app.api.limits import read_limited
 from app.flows import FrameMeta, process_frames
-from app.schemas.common import INPUT, Finite, Timestamp
+from app.schemas.common import INPUT, UPLOAD_RESPONSES, Finite, Timestamp
 from app.services.errors import Invalid, UnsupportedMedia
 
-router = APIRouter(prefix="/api/v1", tags=["frames"])
+router = APIRouter(prefix="/api/v1", tags=["frames"], responses=UPLOAD_RESPONSES)
 
 
 class FrameMetaIn(BaseModel):
@@ -117,7 +117,7 @@ def _meta(raw: Any, n_images: int) -> FrameMeta:
     },
 )
 async def post_frames(
-    agent_id: int, request: Request, state: StateDep, _: OwnAgentDep
+    agent_id: IdPath, request: Request, state: StateDep, _: OwnAgentDep
 ) -> dict[str, Any]:
     s = state.settings
     body = await read_limited(request, s.frames_max_bytes)

@@ -8,11 +8,12 @@ from fastapi import APIRouter, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import AdminDep, ReaderDep, SessionDep, StateDep
+from app.schemas.common import UPLOAD_RESPONSES
 from app.schemas.lamp import FloorRead, ImportResult, LampCreate, LampRead, LampUpdate
 from app.services import lamps as service
 from app.services.errors import Invalid, TooLarge, UnsupportedMedia
 
-router = APIRouter(prefix="/api/v1", tags=["lamps"])
+router = APIRouter(prefix="/api/v1", tags=["lamps"], responses=UPLOAD_RESPONSES)
 MAX_IMPORT_BYTES = 20 * 1024 * 1024
 
 
@@ -34,7 +35,18 @@ def create_lamp(
     return LampRead.model_validate(lamp)
 
 
-@router.get("/lamps/export", summary="Export the registry as CSV or JSON")
+@router.get(
+    "/lamps/export",
+    summary="Export the registry as CSV or JSON",
+    responses={
+        200: {
+            "content": {
+                "text/csv": {"schema": {"type": "string"}},
+                "application/json": {"schema": {"type": "array", "items": {"type": "object"}}},
+            }
+        }
+    },
+)
 def export_lamps(
     session: SessionDep, _: ReaderDep, format: Literal["csv", "json"] = "csv"
 ) -> Response:
@@ -60,7 +72,12 @@ def export_lamps(
         "requestBody": {
             "content": {
                 "text/csv": {"schema": {"type": "string"}},
-                "application/json": {"schema": {"type": "array", "items": {"type": "object"}}},
+                "application/json": {
+                    "schema": {
+                        "type": "array",
+                        "items": {"$ref": "#/components/schemas/LampCreate"},
+                    }
+                },
                 "multipart/form-data": {
                     "schema": {
                         "type": "object",

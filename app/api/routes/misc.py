@@ -9,6 +9,7 @@ from sqlalchemy import text
 
 from app import __version__
 from app.api.deps import StateDep
+from app.schemas.common import ErrorOut
 from app.state import AppState
 
 router = APIRouter(tags=["misc"])
@@ -52,6 +53,10 @@ def agent_page() -> RedirectResponse:
     return RedirectResponse("/agent.html")
 
 
-@router.get("/api/v1/config", summary="What the dashboard needs to know (no auth)")
+@router.get(
+    "/api/v1/config",
+    summary="What the dashboard needs to know (no auth)",
+    responses={429: {"model": ErrorOut, "description": "Rate limit exceeded; see Retry-After"}},
+)
 def client_config(state: StateDep) -> dict[str, object]:
     return {"public_dashboard": state.settings.public_dashboard, "version": __version__}

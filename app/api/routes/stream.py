@@ -61,35 +61,54 @@ async def positions(websocket: WebSocket) -> None:
 async def _pump(
     websocket: WebSocket, state: AppState, sub: Subscriber, receiver: asyncio.Task[None]
 ) -> None:
-    while True:
-        getter = asyncio.ensure_future(sub.queue.get())
-        done, _ = await asyncio.wait(
-            {getter, receiver},
-            timeout=state.settings.ws_heartbeat_s,
-            return_when=asyncio.FIRST_COMPLETED,
-        )
-        if receiver in done:
-            getter.cancel()
-            return
-        if getter in done:
-            batch = [getter.result()]
-            # Everything already queued goes out now: one wake-up per burst, not per message.
-            while not sub.queue.empty():
-                batch.append(sub.queue.get_nowait())
-        else:
-            getter.cancel()
-            batch = [state.hub.heartbeat()]
-        if sub.overflowed.is_set():
-            await websocket.close(
-                code=status.WS_1013_TRY_AGAIN_LATER,
-                reason="client too slow; reconnect for a fresh snapshot",
+    # Set when the hub drops this client for being too slow; watched while a send is pending,
+    # since a client that stopped reading leaves that send blocked for good.
+    overflow = asyncio.ensure_future(sub.overflowed.wait())
+    try:
+        while True:
+            getter = asyncio.ensure_future(sub.queue.get())
+            done, _ = await asyncio.wait(
+                {getter, receiver},
+                timeout=state.settings.ws_heartbeat_s,
+                return_when=asyncio.FIRST_COMPLETED,
             )
-            return
-        for text in batch:
-            await websocket.send_text(text)
-        if sub.must_resync and sub.queue.empty():
-            await websocket.close(code=1012, reason="resync: reconnect for a fresh snapshot")
-            return
+            if receiver in done:
+                getter.cancel()
+                return
+            if getter in done:
+                batch = [getter.result()]
+                # Everything already queued goes out now: one wake-up per burst, not per message.
+                while not sub.queue.empty():
+                    batch.append(sub.queue.get_nowait())
+            else:
+                getter.cancel()
+                batch = [state.hub.heartbeat()]
+            if sub.overflowed.is_set():
+                await websocket.close(
+                    code=status.WS_1013_TRY_AGAIN_LATER,
+                    reason="client too slow; reconnect for a fresh snapshot",
+                )
+                return
+            sender = asyncio.ensure_future(_send_all(websocket, batch))
+            done, _ = await asyncio.wait(
+                {sender, overflow, receiver}, return_when=asyncio.FIRST_COMPLETED
+            )
+            if sender not in done:
+                # Dropped (or gone) while the send is stuck: give the connection up without
+                # waiting on a socket nobody reads; the server closes it when this returns.
+                sender.cancel()
+                return
+            sender.result()
+            if sub.must_resync and sub.queue.empty():
+                await websocket.close(code=1012, reason="resync: reconnect for a fresh snapshot")
+                return
+    finally:
+        overflow.cancel()
+
+
+async def _send_all(websocket: WebSocket, batch: list[str]) -> None:
+    for text in batch:
+        await websocket.send_text(text)
 
 
 async def _drain_client(websocket: WebSocket) -> None:

@@ -7,7 +7,8 @@ from typing import Any
 from anyio import to_thread
 from fastapi import APIRouter, HTTPException, status
 
-from app.api.deps import AdminDep, PrincipalDep, SessionDep, StateDep
+from app.api.deps import AdminDep, IdPath, PrincipalDep, SessionDep, StateDep
+from app.schemas.common import ERROR_RESPONSES
 from app.schemas.survey import (
     SurveyApply,
     SurveyCreate,
@@ -19,7 +20,7 @@ from app.services import surveys as service
 from app.services.auth import Principal
 from app.state import AppState
 
-router = APIRouter(prefix="/api/v1", tags=["surveys"])
+router = APIRouter(prefix="/api/v1", tags=["surveys"], responses=ERROR_RESPONSES)
 
 
 def _may_use(principal: Principal, agent_id: int | None) -> None:
@@ -51,7 +52,7 @@ def list_surveys(session: SessionDep, _: AdminDep) -> list[SurveyRead]:
     response_model=SurveyRead,
     summary="A survey and its proposed map, compared with the registry",
 )
-def get_survey(survey_id: int, session: SessionDep, principal: PrincipalDep) -> SurveyRead:
+def get_survey(survey_id: IdPath, session: SessionDep, principal: PrincipalDep) -> SurveyRead:
     survey = service.get_survey(session, survey_id)
     _may_use(principal, survey.agent_id)
     return service.survey_read(session, survey)
@@ -59,7 +60,7 @@ def get_survey(survey_id: int, session: SessionDep, principal: PrincipalDep) -> 
 
 @router.post("/surveys/{survey_id}/samples", summary="Post one sample or {samples: [...]}")
 def post_samples(
-    survey_id: int,
+    survey_id: IdPath,
     body: SurveySampleIn | SurveySamplesIn,
     session: SessionDep,
     principal: PrincipalDep,
@@ -76,7 +77,7 @@ def post_samples(
     response_model=SurveyRead,
     summary="Run the calibration pipeline over the samples",
 )
-async def solve_survey(survey_id: int, state: StateDep, _: AdminDep) -> SurveyRead:
+async def solve_survey(survey_id: IdPath, state: StateDep, _: AdminDep) -> SurveyRead:
     def run() -> SurveyRead:
         with state.session_factory() as session:
             survey = service.solve_survey(session, service.get_survey(session, survey_id))
@@ -90,7 +91,7 @@ async def solve_survey(survey_id: int, state: StateDep, _: AdminDep) -> SurveyRe
     summary="Write the proposed lamps into the registry (one transaction, audited)",
 )
 def apply_survey(
-    survey_id: int, body: SurveyApply, session: SessionDep, state: StateDep, admin: AdminDep
+    survey_id: IdPath, body: SurveyApply, session: SessionDep, state: StateDep, admin: AdminDep
 ) -> dict[str, Any]:
     survey = service.get_survey(session, survey_id)
     result = service.apply_survey(session, survey, body, admin.actor)

@@ -5,18 +5,24 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException, Response, status
 from sqlalchemy import select
 
-from app.api.deps import AdminDep, PrincipalDep, SessionDep, StateDep
+from app.api.deps import AdminDep, IdPath, PrincipalDep, SessionDep, StateDep
 from app.db.models import ApiToken
+from app.schemas.common import ERROR_RESPONSES
 from app.schemas.token import TokenRead, TokenRotate, TokenRotated
 from app.services import auth as service
 from app.state import AppState
 
-router = APIRouter(prefix="/api/v1", tags=["tokens"])
+router = APIRouter(prefix="/api/v1", tags=["tokens"], responses=ERROR_RESPONSES)
 
 
 def _changed(state: AppState) -> None:
     state.verifier.invalidate()
     state.publish_from_thread("tokens_changed")
+
+
+@router.get("/auth/me", summary="Who the presented token is: role and agent id")
+def who_am_i(principal: PrincipalDep) -> dict[str, object]:
+    return {"role": principal.role, "agent_id": principal.agent_id, "token_id": principal.token_id}
 
 
 @router.get("/tokens", response_model=list[TokenRead], summary="All tokens (never secrets)")
@@ -27,7 +33,7 @@ def list_tokens(session: SessionDep, _: AdminDep) -> list[TokenRead]:
 @router.delete(
     "/tokens/{token_id}", status_code=status.HTTP_204_NO_CONTENT, summary="Revoke a token now"
 )
-def revoke_token(token_id: int, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
+def revoke_token(token_id: IdPath, session: SessionDep, state: StateDep, _: AdminDep) -> Response:
     service.revoke_token(session, token_id)
     _changed(state)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -53,7 +59,7 @@ def _rotate(session: SessionDep, state: AppState, token_id: int, body: TokenRota
     summary="New secret for a token; the old one works for overlap_s more",
 )
 def rotate_token(
-    token_id: int, body: TokenRotate, session: SessionDep, state: StateDep, _: AdminDep
+    token_id: IdPath, body: TokenRotate, session: SessionDep, state: StateDep, _: AdminDep
 ) -> TokenRotated:
     return _rotate(session, state, token_id, body)
 
@@ -64,7 +70,11 @@ def rotate_token(
     summary="An agent rotates its own token (or an admin does it for the agent)",
 )
 def rotate_agent_token(
-    agent_id: int, body: TokenRotate, session: SessionDep, state: StateDep, principal: PrincipalDep
+    agent_id: IdPath,
+    body: TokenRotate,
+    session: SessionDep,
+    state: StateDep,
+    principal: PrincipalDep,
 ) -> TokenRotated:
     if principal.role == "agent" and principal.agent_id == agent_id:
         token_id = principal.token_id
