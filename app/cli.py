@@ -62,8 +62,8 @@ def serve(
         host=host or settings.host,
         port=port or settings.port,
         log_level="warning",
-        ws_ping_interval=20,
-        ws_ping_timeout=20,
+        ws_ping_interval=settings.ws_ping_interval_s,
+        ws_ping_timeout=settings.ws_ping_timeout_s,
     )
 
 
@@ -323,8 +323,10 @@ def decode(
     camera: Annotated[Path | None, typer.Option(help="CAM.json: the agent camera fields")] = None,
     lamps: Annotated[Path | None, typer.Option(help="LAMPS.csv: allows registry decoding")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per image")] = False,
-    thorough: Annotated[bool, typer.Option(
-        help="Blind decoding tries all 10,000 UIDs last (slow, strongest under blur)")] = True,
+    thorough: Annotated[
+        bool,
+        typer.Option(help="Blind decoding tries all 10,000 UIDs last (slow, strongest under blur)"),
+    ] = True,
 ) -> None:
     """Find and decode every lamp in each image (blind unless --lamps is given)."""
     import json

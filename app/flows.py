@@ -545,7 +545,11 @@ def _decode_frames(
     registry = state.registry.registry_lamps()
     found: list[dict[str, Any]] = []
     for index, data in enumerate(images):
-        image = decode_checked(data, max_bytes=s.frames_max_bytes, max_pixels=s.frame_max_pixels)
+        # No image may hold more pixels than the agent's own sensor (nor the global limit).
+        sensor = agent.camera.width * agent.camera.height
+        image = decode_checked(
+            data, max_bytes=s.frames_max_bytes, max_pixels=min(s.frame_max_pixels, sensor)
+        )
         dx, dy = meta.crop_offsets[index]
         result = decode_image(
             image,

@@ -36,6 +36,9 @@ class Settings(BaseSettings):
     # Live stream: per-client queue bound and heartbeat period (seconds).
     ws_queue_size: int = Field(default=1000, ge=10)
     ws_heartbeat_s: float = Field(default=10.0, gt=0, le=15.0)
+    # WebSocket protocol pings: a peer that answers none within the timeout is disconnected.
+    ws_ping_interval_s: float = Field(default=20.0, gt=0)
+    ws_ping_timeout_s: float = Field(default=20.0, gt=0)
     # Pose history is written in batches by a background writer.
     history_flush_s: float = Field(default=0.5, gt=0)
     # Pixel noise assumed by the solvers when estimating accuracy.

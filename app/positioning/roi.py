@@ -153,7 +153,9 @@ def stripe_axis(
     sample."""
     img = np.asarray(image)
     h, w = img.shape[:2]
-    rows = _jittered(h, stride)
+    if h < 2 or w < 2:  # no neighbour to compare with: a one-line image has no stripe axis
+        return "rows" if w < 2 else "cols"
+    rows = _jittered(h, stride)  # in [0, h - 2]: each point is compared with the next row
     cols = _jittered(w, stride)
     base = img[rows][:, cols]
     if base.dtype == np.uint8 and threshold < 255:

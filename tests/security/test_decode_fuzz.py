@@ -17,7 +17,6 @@ import zlib
 from collections.abc import Callable
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -252,12 +251,7 @@ def test_decode_image_raises_only_value_errors() -> None:
     _fuzz(run)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=IndexError,
-    reason="app/positioning/roi.py stripe_axis indexes r + 1 / c + 1: a 1-pixel-wide "
-    "image raises IndexError (the API refuses such images in decode_checked)",
-)
 def test_decode_image_takes_a_one_pixel_wide_image() -> None:
     image = np.where(np.arange(45) % 4 < 2, 248, 4).astype(np.uint8).reshape(45, 1)
     decode_image(image, row_time_us=20.0)
+    decode_image(image.reshape(1, 45), row_time_us=20.0)
