@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from app.positioning.decode import DecodeContext, LampDecode, runs_from_profile
+from app.positioning.decode import DecodeContext, LampDecode, itf_decode, runs_from_profile
 from app.positioning.itf import DIGIT_PATTERNS, DecodeResult, decode_linear
 from app.positioning.roi import LampRegion
 
@@ -525,25 +525,7 @@ class CnnDecoder:
         conf = res.confidence
         if conf < self._threshold:
             return None
-        if context.uids is not None and res.uid not in context.uids:
-            return None
-        unit_us = None
-        if context.row_time_us is not None:
-            unit_us = res.tau_lines * context.row_time_us
-            lo, hi = context.unit_us_range
-            if not lo * 0.8 <= unit_us <= hi * 1.25:
-                return None
-        return LampDecode(
-            kind="itf",
-            uid=res.uid,
-            frequency_hz=None,
-            confidence=conf,
-            decoder=self.name,
-            reversed=res.reversed,
-            tau_lines=res.tau_lines,
-            unit_us=unit_us,
-            votes=res.votes,
-        )
+        return itf_decode(self.name, res.uid, conf, res.reversed, res.tau_lines, res.votes, context)
 
 
 def confidence(res: DecodeResult, certainty: float) -> float:

@@ -85,6 +85,38 @@ class LampDecode:
     votes: int = 1
 
 
+def itf_decode(
+    decoder: str,
+    uid: str,
+    confidence: float,
+    reversed_: bool,
+    tau_lines: float,
+    votes: int,
+    context: DecodeContext,
+) -> LampDecode | None:
+    """An ITF read as a :class:`LampDecode`, or None when the context rules it out: a UID
+    outside the registry, or a unit (``tau_lines * row_time_us``) outside the lamps' range."""
+    if context.uids is not None and uid not in context.uids:
+        return None
+    unit_us = None
+    if context.row_time_us is not None:
+        unit_us = tau_lines * context.row_time_us
+        lo, hi = context.unit_us_range
+        if not lo * 0.8 <= unit_us <= hi * 1.25:
+            return None
+    return LampDecode(
+        kind="itf",
+        uid=uid,
+        frequency_hz=None,
+        confidence=confidence,
+        decoder=decoder,
+        reversed=reversed_,
+        tau_lines=tau_lines,
+        unit_us=unit_us,
+        votes=votes,
+    )
+
+
 class Decoder(Protocol):
     """A lamp decoder; ``cost`` orders a chain (cheapest first)."""
 
@@ -298,24 +330,8 @@ class ITFDecoder:
         res = self.decode_profile(prof.values)
         if res is None:
             return None
-        if context.uids is not None and res.uid not in context.uids:
-            return None
-        unit_us = None
-        if context.row_time_us is not None:
-            unit_us = res.tau * context.row_time_us
-            lo, hi = context.unit_us_range
-            if not lo * 0.8 <= unit_us <= hi * 1.25:
-                return None
-        return LampDecode(
-            kind="itf",
-            uid=res.uid,
-            frequency_hz=None,
-            confidence=res.confidence,
-            decoder=self.name,
-            reversed=res.reversed,
-            tau_lines=res.tau,
-            unit_us=unit_us,
-            votes=res.votes,
+        return itf_decode(
+            self.name, res.uid, res.confidence, res.reversed, res.tau, res.votes, context
         )
 
 
