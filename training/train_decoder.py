@@ -26,6 +26,7 @@ import argparse
 import datetime as dt
 import json
 import math
+import pickle
 import platform
 import sys
 import time
@@ -94,8 +95,9 @@ def disc_marginal(radius: float) -> np.ndarray:
     return w / w.sum()
 
 
-def draw_params(rng: np.random.Generator) -> dict[str, float | str]:
-    """Random scene parameters for one training profile."""
+def draw_params(rng: np.random.Generator, heavy: float = 0.0) -> dict[str, float | str]:
+    """Random scene parameters for one training profile; a fraction ``heavy`` of them is drawn
+    from the heavy-blur regime (across-stripe motion 25..95 lines, defocus radius 10..32 px)."""
     kind = "itf"
     u = rng.random()
     if u < 0.04:
@@ -107,7 +109,20 @@ def draw_params(rng: np.random.Generator) -> dict[str, float | str]:
     narrow = float(rng.uniform(3.5, max(max_narrow, 3.6)))
     mode = rng.random()
     k_motion, angle, radius = 0.0, 0.0, 0.0
-    if mode < 0.12:
+    if rng.random() < heavy:
+        h = rng.random()
+        if h < 0.7:
+            a = rng.random()
+            angle = 45.0 if a < 0.35 else 90.0 if a < 0.7 else float(rng.uniform(20.0, 90.0))
+            ky = float(rng.uniform(25.0, 95.0))
+            k_motion = ky / math.sin(math.radians(angle))
+        elif h < 0.92:
+            radius = float(rng.uniform(10.0, 32.0))
+        else:
+            k_motion = float(rng.uniform(20.0, 80.0))
+            angle = float(rng.uniform(30.0, 90.0))
+            radius = float(rng.uniform(5.0, 20.0))
+    elif mode < 0.12:
         pass
     elif mode < 0.62:
         k_motion = float(rng.uniform(0.0, 120.0))
@@ -209,21 +224,34 @@ def simulate(
     return prof, labels.astype(np.float32), frame_pos.astype(np.float32)
 
 
-def make_dataset(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inputs (n, IN_CHANNELS, L) float16, ON labels (n, L) uint8, frame positions (n, L)."""
+def blur_weight(p: dict[str, float | str]) -> float:
+    """Loss weight of a training profile: heavy blur (across-stripe extent in lines) counts more."""
+    ky = float(p["k_motion"]) * math.sin(math.radians(float(p["angle"])))
+    extent = ky + 2.0 * float(p["radius"])
+    return 1.0 + min(extent, 80.0) / 40.0
+
+
+def make_dataset(
+    n: int, seed: int, heavy: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Inputs (n, IN_CHANNELS, L) float16, ON labels (n, L) uint8, frame positions (n, L),
+    loss weights (n,)."""
     rng = np.random.default_rng(seed)
     xs = np.empty((n, IN_CHANNELS, PROFILE_LENGTH), dtype=np.float16)
     ys = np.empty((n, PROFILE_LENGTH), dtype=np.uint8)
     fs = np.empty((n, PROFILE_LENGTH), dtype=np.float16)
+    ws = np.empty(n, dtype=np.float32)
     t0 = time.time()
     for i in range(n):
-        prof, lab, fpos = simulate(draw_params(rng), rng)
+        p = draw_params(rng, heavy)
+        ws[i] = blur_weight(p)
+        prof, lab, fpos = simulate(p, rng)
         xs[i] = network_input(prof)
         ys[i] = lab > 0.5
         fs[i] = fpos
         if (i + 1) % 20000 == 0:
             log(f"  simulated {i + 1}/{n} ({time.time() - t0:.0f} s)")
-    return xs, ys, fs
+    return xs, ys, fs, ws
 
 
 # ----------------------------------------------------------------------------------------------
@@ -440,6 +468,12 @@ def main() -> None:
         help="load these torch weights, skip training: validate, calibrate, export",
     )
     ap.add_argument("--dump", type=Path, default=None, help="write the validation rows (JSON)")
+    ap.add_argument("--init", type=Path, default=None, help="fine-tune from these torch weights")
+    ap.add_argument("--heavy", type=float, default=0.0,
+                    help="fraction of training profiles drawn from the heavy-blur regime")
+    ap.add_argument("--val-cache", type=Path, default=None,
+                    help="pickle of the rendered validation sweep (read if present, else written)")
+    ap.add_argument("--no-epoch-val", action="store_true", help="validate only at the end")
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -447,9 +481,15 @@ def main() -> None:
     t_start = time.time()
     n_sim = args.samples if args.eval_only is None else 0
     log(f"simulating {n_sim} training profiles")
-    xs, ys, fs = make_dataset(n_sim, args.seed)
-    log(f"rendering validation crops ({args.val_per_level} per level)")
-    sweep = render_sweep(args.val_per_level, args.seed + 1000)
+    xs, ys, fs, ws = make_dataset(n_sim, args.seed, args.heavy)
+    if args.val_cache is not None and args.val_cache.is_file():
+        log(f"validation crops from {args.val_cache}")
+        sweep = pickle.loads(args.val_cache.read_bytes())
+    else:
+        log(f"rendering validation crops ({args.val_per_level} per level)")
+        sweep = render_sweep(args.val_per_level, args.seed + 1000)
+        if args.val_cache is not None:
+            args.val_cache.write_bytes(pickle.dumps(sweep))
 
     model = StripeUNet()
     n_params = sum(p.numel() for p in model.parameters())
@@ -457,6 +497,9 @@ def main() -> None:
     if args.eval_only is not None:
         model.load_state_dict(torch.load(args.eval_only))
         args.epochs = 0
+    elif args.init is not None:
+        log(f"fine-tuning from {args.init}")
+        model.load_state_dict(torch.load(args.init))
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     steps_per_epoch = args.samples // args.batch
     total = max(steps_per_epoch * args.epochs, 1)
@@ -469,7 +512,7 @@ def main() -> None:
             return float(args.lr * (0.1 + 0.9 * f / 0.05))
         return float(args.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(f, 1.0)))))
 
-    bce = nn.BCEWithLogitsLoss()
+    bce = nn.BCEWithLogitsLoss(reduction="none")
     gen = np.random.default_rng(args.seed + 7)
     t_train = time.time()
     step = 0
@@ -483,17 +526,19 @@ def main() -> None:
             x = torch.from_numpy(xs[idx].astype(np.float32))
             y = torch.from_numpy(ys[idx].astype(np.float32))
             f = torch.from_numpy(fs[idx].astype(np.float32))
+            w = torch.from_numpy(ws[idx])
+            w = w / w.mean()
             flip = torch.from_numpy(gen.random(idx.size) < 0.5)
             x[flip] = torch.flip(x[flip], dims=[2])
             x[flip, 1] = -x[flip, 1]
             y[flip] = torch.flip(y[flip], dims=[1])
             f[flip] = torch.flip(f[flip], dims=[1])
             out = model(x[:, :, None, :]).reshape(idx.size, OUT_CHANNELS, -1)
-            loss_on = bce(out[:, 0], y)
+            loss_on = (bce(out[:, 0], y).mean(dim=1) * w).mean()
             ok = torch.isfinite(f)
             ang = torch.nan_to_num(f) * (2.0 * math.pi / 55.0)
             err = (out[:, 1] - torch.cos(ang)) ** 2 + (out[:, 2] - torch.sin(ang)) ** 2
-            loss_ph = (err * ok).sum() / ok.sum().clamp(min=1)
+            loss_ph = (err * ok * w[:, None]).sum() / (ok * w[:, None]).sum().clamp(min=1)
             loss = loss_on + 0.3 * loss_ph
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, time.time() - t_train)
@@ -512,6 +557,10 @@ def main() -> None:
                 log("time limit reached")
                 stop = True
                 break
+        if args.no_epoch_val:  # validated once, after training
+            if stop:
+                break
+            continue
         rows = evaluate(model, sweep)
         tab = table(rows, 0.0)
         log(f"epoch {epoch + 1} validation (no threshold): " + ", ".join(
@@ -560,6 +609,9 @@ def main() -> None:
         "batch": args.batch,
         "lr": args.lr,
         "seed": args.seed,
+        "init": None if args.init is None else "fine-tuned from the previous run's weights",
+        "heavy_blur_fraction": args.heavy,
+        "loss_weight": "1 + min(across-stripe blur lines + 2 x defocus radius, 80) / 40",
         "train_minutes": round(train_min, 1),
         "total_minutes": round((time.time() - t_start) / 60.0, 1),
         "torch": torch.__version__,
