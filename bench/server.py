@@ -90,10 +90,6 @@ class PhaseResult:
         return f"{self.agents} agents, back-to-back"
 
 
-def _pct(a: np.ndarray, q: float) -> str:
-    return pct(a, q)
-
-
 async def run_phase(
     server: Server,
     workdir: Path,
@@ -182,8 +178,8 @@ def table(results: list[PhaseResult]) -> str:
         s = r.stats
         rows.append(
             f"| {r.name} | {r.offered} | {s.accepted / r.duration_s:.1f} | {s.rejected} "
-            f"| {s.errors} | {_pct(r.post_ms, 50)} / {_pct(r.post_ms, 99)} "
-            f"| {_pct(r.ws_ms, 50)} / {_pct(r.ws_ms, 99)} | {r.server_cpu_pct:.0f} "
+            f"| {s.errors} | {pct(r.post_ms, 50)} / {pct(r.post_ms, 99)} "
+            f"| {pct(r.ws_ms, 50)} / {pct(r.ws_ms, 99)} | {r.server_cpu_pct:.0f} "
             f"| {r.client_cpu_pct:.0f} |"
         )
     return head + "\n".join(rows) + "\n"
