@@ -145,7 +145,7 @@ def reject(state: AppState, reason: str | None, message: str, **extra: Any) -> I
 
 
 def _fix_cov(fix: Fix) -> np.ndarray:
-    if fix.cov is not None and np.all(np.isfinite(fix.cov)):
+    if fix.cov is not None and np.isfinite(fix.cov).all():
         return np.asarray(fix.cov, dtype=np.float64)
     sigma = max(fix.accuracy_m, 0.01) / math.sqrt(2.0)
     return np.diag([sigma**2, sigma**2, (2 * sigma) ** 2])

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import uuid
 from collections.abc import Callable
 from typing import Any, Protocol
+
+import orjson
+
+from app.live.hub import encode
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +69,21 @@ class LocalBus:
         return True
 
 
-# KEYS[1] counter, KEYS[2] stream; ARGV[1] body (JSON without seq), ARGV[2] approximate maxlen.
+# KEYS[1] counter, KEYS[2] stream; ARGV[1] approximate maxlen, ARGV[2..] bodies (JSON without
+# seq). Numbers them consecutively, atomically for the whole batch; returns the first seq.
 _PUBLISH_LUA = """
-local seq = redis.call('INCR', KEYS[1])
-redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[2], '*', 'seq', seq, 'body', ARGV[1])
-return seq
+local n = #ARGV - 1
+local last = redis.call('INCRBY', KEYS[1], n)
+local first = last - n + 1
+for i = 1, n do
+  redis.call('XADD', KEYS[2], 'MAXLEN', '~', ARGV[1], '*',
+             'seq', first + i - 1, 'body', ARGV[i + 1])
+end
+return first
 """
+
+#: Most messages one round trip to Redis carries (a bound on the script's run time).
+PUBLISH_BATCH_MAX = 256
 
 
 class RedisBus:
@@ -97,6 +109,8 @@ class RedisBus:
         self._maxlen = maxlen
         self._block_ms = block_ms
         self._script = self._redis.register_script(_PUBLISH_LUA)
+        self._pending: list[tuple[str, asyncio.Future[int | None]]] = []
+        self._flusher: asyncio.Task[None] | None = None
         self._reader: asyncio.Task[None] | None = None
         self._last_id = "$"
         self.connected = False
@@ -118,6 +132,9 @@ class RedisBus:
         self._reader = asyncio.create_task(self._read_forever(), name="redis-bus-reader")
 
     async def stop(self) -> None:
+        if self._flusher is not None and not self._flusher.done():
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(self._flusher), timeout=2.0)
         if self._reader is not None:
             self._reader.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -125,18 +142,44 @@ class RedisBus:
         await self._redis.aclose()
 
     async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int | None:
+        """Number and append one message; its seq, or None when Redis is unreachable.
+
+        Group commit: messages published while a round trip is in flight wait for it and then
+        go together in the next one, so under load one script call carries many fixes (the
+        per-call client cost was a tenth of a fix's CPU) while an idle bus adds no delay.
+        """
         body: dict[str, Any] = {"type": msg_type, **fields}
         if data is not None:
             body["data"] = data
-        try:
-            seq = await self._script(
-                keys=[self._counter, self._stream],
-                args=[json.dumps(body, separators=(",", ":")), self._maxlen],
-            )
-        except Exception as exc:  # Redis down: the fix is still stored, only the fan-out fails
-            log.warning("live publish failed (%s): %s", type(exc).__name__, exc)
-            return None
-        return int(seq)
+        done: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
+        self._pending.append((encode(body), done))
+        if self._flusher is None or self._flusher.done():
+            self._flusher = asyncio.create_task(self._flush(), name="redis-bus-publish")
+        return await done
+
+    async def _flush(self) -> None:
+        while self._pending:
+            batch = self._pending[:PUBLISH_BATCH_MAX]
+            del self._pending[:PUBLISH_BATCH_MAX]
+            try:
+                first = int(
+                    await self._script(
+                        keys=[self._counter, self._stream],
+                        args=[self._maxlen, *(text for text, _ in batch)],
+                    )
+                )
+                results: list[int | None] = [first + i for i in range(len(batch))]
+            except asyncio.CancelledError:
+                for _, done in batch:
+                    if not done.done():
+                        done.set_result(None)
+                raise
+            except Exception as exc:  # Redis down: fixes are still stored, only fan-out fails
+                log.warning("live publish failed (%s): %s", type(exc).__name__, exc)
+                results = [None] * len(batch)
+            for (_, done), seq in zip(batch, results, strict=True):
+                if not done.done():
+                    done.set_result(seq)
 
     async def ping(self) -> bool:
         try:
@@ -189,7 +232,7 @@ class RedisBus:
 
     def _deliver_entry(self, fields: dict[bytes, bytes]) -> None:
         try:
-            message = json.loads(fields[b"body"])
+            message = orjson.loads(fields[b"body"])
             seq = int(fields[b"seq"])
         except (KeyError, ValueError) as exc:
             log.error("bad live stream entry %r: %s", fields, exc)

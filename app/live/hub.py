@@ -10,18 +10,24 @@ what it missed.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+import orjson
+
 log = logging.getLogger(__name__)
 
 
+_OPTIONS = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
+
+
 def encode(message: dict[str, Any]) -> str:
-    return json.dumps(message, separators=(",", ":"))
+    """Compact JSON of a live message (orjson: every fix is encoded on its way out, and again
+    for Redis; non-finite floats become null, which browsers can parse, unlike NaN)."""
+    return orjson.dumps(message, option=_OPTIONS).decode()
 
 
 class Subscriber:

@@ -48,6 +48,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from app.positioning import smallmat
 from app.positioning.camera import CameraModel
 from app.positioning.geometry import (
     GRAVITY_WORLD,
@@ -176,6 +177,14 @@ def _kabsch(p_c: FloatArray, p_w: FloatArray) -> tuple[FloatArray, FloatArray]:
     d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
     r_wc = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
     return np.asarray(r_wc, dtype=np.float64), np.asarray(mw - r_wc @ mc, dtype=np.float64)
+
+
+def _principal_axes(centred: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Singular values (descending) and right singular vectors (rows) of ``centred`` (N, 3),
+    from the 3 x 3 scatter matrix: a fraction of an SVD's cost, and the ratios tested against
+    them (1e-3 and more) are far above the precision lost by squaring."""
+    vals, vt = smallmat.eigh(centred.T @ centred)
+    return np.sqrt(np.clip(vals[::-1], 0.0, None)), vt.T[::-1]
 
 
 def _unit_rows(xn: FloatArray) -> FloatArray:
@@ -349,7 +358,7 @@ def _heading_info(r_wc: FloatArray, sigma: float) -> FloatArray:
 
 def _covariance(info: FloatArray) -> tuple[FloatArray, float]:
     """(cov6, condition number) of an information matrix, from one eigendecomposition."""
-    eig, vec = np.linalg.eigh(0.5 * (info + info.T))
+    eig, vec = smallmat.eigh(0.5 * (info + info.T))
     if not eig[0] > 0:
         return np.asarray(np.linalg.pinv(info), dtype=np.float64), math.inf
     return np.asarray((vec / eig) @ vec.T, dtype=np.float64), float(eig[-1] / eig[0])
@@ -404,10 +413,10 @@ def _refine(
     for it in range(max_iter):
         h = info + lam * np.diag(np.diag(info) + 1e-12) if lam > 0.0 else info
         try:
-            step = np.asarray(np.linalg.solve(h, grad), dtype=np.float64)
+            step = smallmat.solve(h, grad)
         except np.linalg.LinAlgError:
             break
-        if not np.all(np.isfinite(step)):
+        if not np.isfinite(step).all():
             break
         r_new = _so3_exp(step[3:]) @ r_wc
         c_new = position + step[:3]
@@ -552,7 +561,7 @@ def _p3p(bearings: FloatArray, world: FloatArray) -> list[tuple[FloatArray, Floa
     poly += d13 * np.convolve(num, num)
     poly[:4] -= 2.0 * d13 * c12 * np.convolve(num, den)
     poly -= d12 * np.convolve(q, dd)
-    if not np.all(np.isfinite(poly)) or float(np.max(np.abs(poly))) == 0.0:
+    if not np.isfinite(poly).all() or float(np.max(np.abs(poly))) == 0.0:
         return []
     roots = np.roots(poly[::-1])
     out: list[tuple[FloatArray, FloatArray]] = []
@@ -684,7 +693,7 @@ def _refine_seeds(
     dof = 2 * len(p.world) - 6
     start: list[tuple[float, FloatArray, FloatArray, _Lin]] = []
     for r_wc, position in seeds:
-        if not (np.all(np.isfinite(r_wc)) and np.all(np.isfinite(position))):
+        if not (np.isfinite(r_wc).all() and np.isfinite(position).all()):
             continue
         lin = _linearize(p, r_wc, position)
         cost = lin.chi2
@@ -702,7 +711,7 @@ def _refine_seeds(
             give_up = best.cost + _SKIP_CHI2 * scale
         found = [c.position for c in (*known, *out)]
         ref = _refine(p, r_wc, position, start=lin, known=found, give_up=give_up)
-        if ref.dropped or not (np.all(np.isfinite(ref.r_wc)) and np.all(np.isfinite(ref.position))):
+        if ref.dropped or not (np.isfinite(ref.r_wc).all() and np.isfinite(ref.position).all()):
             continue
         if any(
             np.linalg.norm(ref.position - c.position) < 1e-5
@@ -1156,7 +1165,7 @@ def _valid_initial(
     ok = (
         r_wc.shape == (3, 3)
         and position.shape == (3,)
-        and bool(np.all(np.isfinite(r_wc)) and np.all(np.isfinite(position)))
+        and bool(np.isfinite(r_wc).all() and np.isfinite(position).all())
     )
     return (r_wc, position) if ok else None
 
@@ -1210,7 +1219,7 @@ def solve_pose(
             FailReason.INVALID_INPUT,
             f"world must be (N, 3) and pixels (N, 2); got {w.shape} and {px.shape}",
         )
-    if not (np.all(np.isfinite(w)) and np.all(np.isfinite(px))):
+    if not (np.isfinite(w).all() and np.isfinite(px).all()):
         return _fail(FailReason.INVALID_INPUT, "world and pixels must be finite")
     sigmas = (pixel_sigma, gravity_sigma_deg, heading_sigma_deg, height_sigma_m)
     if not all(_finite_positive(float(s)) for s in sigmas) or not (
@@ -1237,7 +1246,7 @@ def solve_pose(
         if n >= 3:
             mean = w.mean(axis=0)
             centred = w - mean
-            _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+            sv, vt = _principal_axes(centred)
             if sv[0] < 1e-6 or sv[1] < COLLINEAR_RATIO * sv[0]:
                 if g is None:
                     return _fail(
@@ -1321,7 +1330,7 @@ def validate_pose(
         why = solution.reason.value if solution.reason is not None else "unknown"
         return Validation(False, math.nan, f"no solved pose to compare with ({why})")
     claim = np.asarray(claimed_position, dtype=np.float64).reshape(-1)
-    if claim.size < 2 or not np.all(np.isfinite(claim[:3])):
+    if claim.size < 2 or not np.isfinite(claim[:3]).all():
         return Validation(False, math.nan, "claimed position is not a finite (3,) vector")
     error = float(np.linalg.norm(claim[:2] - solution.position[:2]))
     acc = solution.accuracy_m if np.isfinite(solution.accuracy_m) else 0.0

@@ -61,6 +61,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from app.positioning import smallmat
+
 FloatArray = NDArray[np.float64]
 Mode = Literal["2d", "3d"]
 Status = Literal["ok", "degraded", "lost"]
@@ -143,18 +145,16 @@ def ellipse_from_cov(cov: ArrayLike, k: float = 1.0) -> Ellipse:
     degrees, CCW from +x. Use :func:`ellipse_k_for_confidence` for a confidence level.
     """
     c = np.asarray(cov, dtype=np.float64).reshape(2, 2)
-    c = 0.5 * (c + c.T)
-    vals, vecs = np.linalg.eigh(c)
-    vals = np.clip(vals, 0.0, None)
-    major = vecs[:, 1]
-    angle = math.degrees(math.atan2(float(major[1]), float(major[0])))
+    # Closed form for the symmetric 2 x 2 (every pose message has one: eigh costs more).
+    a, b, d = float(c[0, 0]), 0.5 * (float(c[0, 1]) + float(c[1, 0])), float(c[1, 1])
+    mean, half = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
+    hi, lo = max(mean + half, 0.0), max(mean - half, 0.0)
+    angle = 0.5 * math.degrees(math.atan2(2.0 * b, a - d))  # major axis, in (-90, 90]
     if angle <= -90.0:
         angle += 180.0
-    elif angle > 90.0:
-        angle -= 180.0
-    if vals[1] - vals[0] <= 1e-15 * max(float(vals[1]), 1e-30):
+    if hi - lo <= 1e-15 * max(hi, 1e-30):
         angle = 0.0  # circle: the angle is arbitrary
-    return Ellipse(k * math.sqrt(float(vals[1])), k * math.sqrt(float(vals[0])), angle)
+    return Ellipse(k * math.sqrt(hi), k * math.sqrt(lo), angle)
 
 
 MAX_PREDICT_STEPS = 10
@@ -296,13 +296,22 @@ class _Entry:
 
 
 def _finite(a: FloatArray) -> bool:
-    return bool(np.all(np.isfinite(a)))
+    return bool(np.isfinite(a).all())
 
 
 def _valid_cov(c: FloatArray) -> bool:
-    if not _finite(c) or not np.allclose(c, c.T, rtol=1e-6, atol=1e-12):
+    """Finite, symmetric (to float noise) and positive definite.
+
+    Runs for every fix: a Cholesky attempt and one elementwise test cost a fraction of
+    ``np.allclose`` + ``eigvalsh``.
+    """
+    if not _finite(c) or not (np.abs(c - c.T) <= 1e-12 + 1e-6 * np.abs(c.T)).all():
         return False
-    return bool(np.linalg.eigvalsh(0.5 * (c + c.T))[0] > 0.0)
+    try:
+        np.linalg.cholesky(0.5 * (c + c.T))
+    except np.linalg.LinAlgError:
+        return False
+    return True
 
 
 class AgentTracker:
@@ -317,6 +326,7 @@ class AgentTracker:
         c = self.config
         self._3d = c.mode == "3d"
         self._n = 11 if self._3d else 9
+        self._eye = np.eye(self._n)
         self._ip = [0, 1, 2] if self._3d else [0, 1]
         self._iv = [3, 4, 5] if self._3d else [2, 3]
         self._iyaw = self._n - 5
@@ -649,7 +659,7 @@ class AgentTracker:
         h[np.arange(k), self._ip] = 1.0
         y = m.z[:k] - core.x[self._ip]
         s = h @ core.p @ h.T + m.r[:k, :k]
-        d2 = float(y @ np.linalg.solve(s, y))
+        d2 = float(y @ smallmat.solve(s, y))
         dist = math.sqrt(max(d2, 0.0))
         lost = core.last_fix_ts is None or m.ts - core.last_fix_ts > self.config.lost_after_s
         if lost:
@@ -710,14 +720,16 @@ class AgentTracker:
         Joseph form for the covariance; returns the squared Mahalanobis distance.
         """
         p = core.p
-        s = h @ p @ h.T + r
-        s = 0.5 * (s + s.T)
         pht = p @ h.T
-        k_gain = np.linalg.solve(s, pht.T).T
-        d2 = float(y @ np.linalg.solve(s, y))
+        s = h @ pht + r
+        # One inverse of the small (m <= 3) innovation covariance serves the gain and the
+        # distance: cheaper than two solves, and as accurate for these well-conditioned S.
+        s_inv = smallmat.inv(0.5 * (s + s.T))
+        k_gain = pht @ s_inv
+        d2 = float(y @ s_inv @ y)
         core.x = core.x + k_gain @ y
         core.x[self._iyaw] = _wrap(float(core.x[self._iyaw]))
-        i_kh = np.eye(self._n) - k_gain @ h
+        i_kh = self._eye - k_gain @ h
         p_new = i_kh @ p @ i_kh.T + k_gain @ r @ k_gain.T
         core.p = 0.5 * (p_new + p_new.T)
         return d2

@@ -3,9 +3,9 @@ request per fix. Same payloads as ``POST /api/v1/agents/{id}/observations``."""
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
+import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
@@ -37,19 +37,17 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
     try:
         while True:
             text = await websocket.receive_text()
-            await websocket.send_text(
-                json.dumps(await _handle(state, agent_id, text), separators=(",", ":"))
-            )
+            await websocket.send_text(await _handle(state, agent_id, text))
     except WebSocketDisconnect:
         return
 
 
-async def _handle(state: AppState, agent_id: int, text: str) -> dict[str, Any]:
+async def _handle(state: AppState, agent_id: int, text: str) -> str:
     if len(text) > MAX_MESSAGE_BYTES:
         return _error(None, 413, f"message larger than {MAX_MESSAGE_BYTES} bytes")
     try:
-        payload = json.loads(text)
-    except json.JSONDecodeError as exc:
+        payload = orjson.loads(text)
+    except orjson.JSONDecodeError as exc:
         return _error(None, 422, f"invalid JSON: {exc.msg}")
     if not isinstance(payload, dict):
         return _error(None, 422, "each message must be a JSON object")
@@ -63,8 +61,13 @@ async def _handle(state: AppState, agent_id: int, text: str) -> dict[str, Any]:
         result = await process_observation(state, agent_id, obs)
     except ServiceError as exc:
         return _error(msg_id, exc.status_code, exc.detail())
-    return {"type": "ack", "id": msg_id, "seq": result.seq, "result": result.model_dump()}
+    # The result is serialised by pydantic straight to JSON and spliced in: no dict round trip.
+    head = orjson.dumps({"type": "ack", "id": msg_id, "seq": result.seq}).decode()
+    return f'{head[:-1]},"result":{result.model_dump_json()}}}'
 
 
-def _error(msg_id: Any, code: int, detail: Any) -> dict[str, Any]:
-    return {"type": "error", "id": msg_id, "status": code, "detail": detail}
+def _error(msg_id: Any, code: int, detail: Any) -> str:
+    return orjson.dumps(
+        {"type": "error", "id": msg_id, "status": code, "detail": detail},
+        option=orjson.OPT_NON_STR_KEYS,
+    ).decode()
