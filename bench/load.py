@@ -81,6 +81,7 @@ class _AgentStats:
     sent: int = 0
     accepted: int = 0
     rejected: int = 0
+    skipped: int = 0  # WS: answered "skipped" (stale behind a newer message: server behind)
     errors: int = 0
     missed: int = 0
     lat_ms: list[float] = field(default_factory=list)
@@ -218,6 +219,8 @@ async def _ws_agent(
                     st.accepted += 1
                     st.ok.append((aid, ts))
                     st.lat_ms.append((now - t0) * 1e3)
+                elif text.startswith('{"type":"skipped"'):
+                    st.skipped += 1
                 else:
                     try:
                         msg = json.loads(text)
@@ -338,6 +341,7 @@ async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any
         "sent": st.sent,
         "accepted": st.accepted,
         "rejected": st.rejected,
+        "skipped": st.skipped,
         "errors": st.errors,
         "missed": st.missed,
         "reasons": dict(st.reasons),
@@ -538,6 +542,7 @@ class PhaseResult:
     sent: int
     accepted: int
     rejected: int
+    skipped: int
     errors: int
     missed: int
     reasons: dict[str, int]
@@ -900,6 +905,7 @@ class Phase:
             sent=sum(r["sent"] for r in results),
             accepted=sum(r["accepted"] for r in results),
             rejected=sum(r["rejected"] for r in results),
+            skipped=sum(r["skipped"] for r in results),
             errors=sum(r["errors"] for r in results),
             missed=sum(r["missed"] for r in results),
             reasons=dict(reasons),
@@ -925,11 +931,12 @@ class Phase:
 
 def table(results: list[PhaseResult]) -> str:
     head = (
-        "| phase | rep | transport | offered | accepted/s | rejected | errors | missed ticks "
+        "| phase | rep | transport | offered | accepted/s | rejected | skipped | errors "
+        "| missed ticks "
         "| POST/ack p50 / p99 ms | ingest->dashboard p50 / p99 ms | on stream | server CPU % "
         "| server CPU s / 1k fixes | pg + redis CPU s / 1k | 2-core capacity est. /s "
         "| client CPU % | load avg start -> end |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for r in results:
@@ -939,7 +946,7 @@ def table(results: list[PhaseResult]) -> str:
         cap = f"{2.0 / per_fix:.0f}" if per_fix > 0 else "-"
         rows.append(
             f"| {r.name} | {r.replicas} | {r.transport} | {r.offered} | {r.accepted_per_s:.0f} "
-            f"| {r.rejected} | {r.errors} | {r.missed} "
+            f"| {r.rejected} | {r.skipped} | {r.errors} | {r.missed} "
             f"| {pct(r.lat_ms, 50)} / {pct(r.lat_ms, 99)} "
             f"| {pct(r.e2e_ms, 50)} / {pct(r.e2e_ms, 99)} | {on_stream} "
             f"| {r.server_cpu_s / r.wall_s * 100:.0f} | {r.per_1k(r.server_cpu_s):.2f} "
@@ -1285,7 +1292,10 @@ def main(argv: list[str] | None = None) -> int:
         "pose message at the listener on replica 0. on stream: accepted fixes whose pose "
         "message reached the listener. CPU: 100 % = one core; pg + redis is machine-wide "
         "(other work using them counts too). Missed ticks: sends skipped because the previous "
-        "answer (HTTP) or too many acks (WS) were outstanding.\n"
+        "answer (HTTP) or too many acks (WS) were outstanding. Skipped (WS): observations the "
+        "server answered `skipped` because they had waited `VLP_INGEST_STALE_MS` behind a "
+        "newer one from the same agent (the server was behind; not solved, not counted as "
+        "accepted).\n"
         + ("\n" + "\n".join(log) + "\n" if log else "")
     )
     (args.out / "load.md").write_text(report)

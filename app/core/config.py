@@ -39,6 +39,11 @@ class Settings(BaseSettings):
     # WebSocket protocol pings: a peer that answers none within the timeout is disconnected.
     ws_ping_interval_s: float = Field(default=20.0, gt=0)
     ws_ping_timeout_s: float = Field(default=20.0, gt=0)
+    # WebSocket ingest under overload: a message that has waited this long behind a newer one
+    # from the same agent is answered "skipped" instead of solved (the newest fix wins), and
+    # at most ingest_backlog messages per socket are read ahead (then TCP backpressure).
+    ingest_stale_ms: float = Field(default=200.0, gt=0)
+    ingest_backlog: int = Field(default=64, ge=1, le=10_000)
     # Pose history is written in batches by a background writer.
     history_flush_s: float = Field(default=0.5, gt=0)
     # Pixel noise assumed by the solvers when estimating accuracy.

@@ -352,6 +352,7 @@ class AgentTracker:
                 c.odo_omega_scale_walk_per_sqrt_s**2 if c.odo_omega_scale_sigma > 0.0 else 0.0,
             ]
         )
+        self._q_terms = self._process_noise_terms()
         self._core = _Core(-math.inf, np.zeros(self._n), np.eye(self._n))
         self._base = self._core.copy()  # checkpoint before the oldest buffered entry
         self._entries: list[_Entry] = []
@@ -751,10 +752,32 @@ class AgentTracker:
             self._predict_step(core, dt)
         core.t = ts
 
-    def _predict_step(self, core: _Core, dt: float) -> None:
+    def _process_noise_terms(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(Q3, Q2, Q1) with the process noise of a step ``Q(dt) = dt^3 Q3 + dt^2 Q2 + dt Q1``.
+
+        White-noise acceleration on each (position, velocity) pair and on (yaw, yaw rate), a
+        random walk on the odometry calibration states; built once, scaled per step.
+        """
         n = self._n
+        q3, q2, q1 = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
+        pairs: Sequence[tuple[int, int, float]] = [
+            (self._ip[0], self._iv[0], self._qa),
+            (self._ip[1], self._iv[1], self._qa),
+            (self._iyaw, self._iw, self._qw),
+        ]
+        if self._3d:
+            pairs = [*pairs, (2, 5, self._qz)]
+        for i, j, qq in pairs:
+            q3[i, i] += qq / 3.0
+            q2[i, j] += qq / 2.0
+            q2[j, i] += qq / 2.0
+            q1[j, j] += qq
+        q1[self._ik :, self._ik :] += np.diag(self._qcal)
+        return q3, q2, q1
+
+    def _predict_step(self, core: _Core, dt: float) -> None:
         x = core.x.copy()
-        f = np.eye(n)
+        f = self._eye.copy()
         ipx, ipy = self._ip[0], self._ip[1]
         ivx, ivy = self._iv[0], self._iv[1]
         iyaw, iw = self._iyaw, self._iw
@@ -783,21 +806,8 @@ class AgentTracker:
             f[2, 5] = dt
         x[iyaw] = _wrap(float(x[iyaw]) + dt * w)
         f[iyaw, iw] = dt
-        q = np.zeros((n, n))
-        q11, q12, q22 = dt**3 / 3.0, dt**2 / 2.0, dt
-        pairs: Sequence[tuple[int, int, float]] = [
-            (ipx, ivx, self._qa),
-            (ipy, ivy, self._qa),
-            (iyaw, iw, self._qw),
-        ]
-        if self._3d:
-            pairs = [*pairs, (2, 5, self._qz)]
-        for i, j, qq in pairs:
-            q[i, i] += qq * q11
-            q[i, j] += qq * q12
-            q[j, i] += qq * q12
-            q[j, j] += qq * q22
-        q[self._ik :, self._ik :] += np.diag(self._qcal * dt)
+        q3, q2, q1 = self._q_terms
+        q = (dt**3) * q3 + (dt**2) * q2 + dt * q1
         p = f @ core.p @ f.T + q
         core.x = x
         core.p = 0.5 * (p + p.T)

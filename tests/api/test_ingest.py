@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 
 import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
+from app.api.routes import ingest
+from app.core.config import Settings
 from app.positioning.geometry import Pose
 from tests.api.test_observations import LAMPS, sightings
-from tests.conftest import ADMIN, create_agent, create_lamps
+from tests.conftest import ADMIN, create_agent, create_lamps, make_client
 
 
 def test_observations_over_websocket_are_acked_and_streamed(client: TestClient) -> None:
@@ -45,3 +48,50 @@ def test_ingest_needs_the_agents_own_token(client: TestClient) -> None:
                 client.websocket_connect(f"/ws/v1/agents/{a_id}{query}") as ws:
             ws.receive_json()
         assert exc.value.code == 1008
+
+
+def _ingest_client(settings: Settings, **overrides: object) -> TestClient:
+    return make_client(settings.model_copy(update=overrides))
+
+
+def test_a_server_that_is_behind_skips_stale_messages_and_solves_the_newest(
+    settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = ingest.process_observation
+
+    async def slow(*args: object, **kwargs: object) -> object:
+        await asyncio.sleep(0.15)  # the server is behind: each solve takes 150 ms
+        return await real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ingest, "process_observation", slow)
+    with _ingest_client(settings, ingest_stale_ms=50.0) as client:
+        create_lamps(client, LAMPS)
+        agent_id, headers = create_agent(client)
+        token = headers["Authorization"].split()[1]
+        lamps = sightings(Pose.from_ypr(0.6, 0.6, 0.2))
+        with client.websocket_connect(f"/ws/v1/agents/{agent_id}?token={token}") as ws:
+            for i in range(5):
+                ws.send_json({"id": i, "ts": time.time() + i * 0.1, "lamps": lamps})
+            replies = [ws.receive_json() for _ in range(5)]
+    assert [r["id"] for r in replies] == [0, 1, 2, 3, 4]  # in order, one reply each
+    assert replies[0]["type"] == "ack" and replies[-1]["type"] == "ack"
+    skipped = [r for r in replies if r["type"] == "skipped"]
+    assert len(skipped) == 3
+    assert all(r["reason"] == "superseded" and r["waited_ms"] >= 50.0 for r in skipped)
+
+
+def test_a_burst_is_solved_in_full_when_the_server_keeps_up(client: TestClient) -> None:
+    create_lamps(client, LAMPS)
+    agent_id, headers = create_agent(client)
+    token = headers["Authorization"].split()[1]
+    lamps = sightings(Pose.from_ypr(0.6, 0.6, 0.2))
+    t0 = time.time()
+    with client.websocket_connect(f"/ws/v1/agents/{agent_id}?token={token}") as ws:
+        for i in range(8):  # e.g. buffered during a radio gap, sent at once
+            ws.send_json({"id": i, "ts": t0 + i * 0.1, "lamps": lamps})
+        replies = [ws.receive_json() for _ in range(8)]
+        ws.send_bytes(b'{"id": "bin", "ts": 1, "lamps": []}')  # JSON in a binary frame
+        assert ws.receive_json()["id"] == "bin"
+        ws.send_bytes(b"\xff\xfe")
+        assert ws.receive_json()["status"] == 422
+    assert [(r["type"], r["id"]) for r in replies] == [("ack", i) for i in range(8)]

@@ -3,6 +3,9 @@ request per fix. Same payloads as ``POST /api/v1/agents/{id}/observations``."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import time
 from typing import Any
 
 import orjson
@@ -10,6 +13,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
 from app.api.deps import resolve_token_async
+from app.core.metrics import OBSERVATIONS
 from app.flows import process_observation
 from app.schemas.observation import ObservationIn
 from app.services.errors import ServiceError
@@ -22,8 +26,10 @@ MAX_MESSAGE_BYTES = 256 * 1024
 @router.websocket("/ws/v1/agents/{agent_id}")
 async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
     """Each text message is one observation (JSON; an optional ``"id"`` is echoed back).
-    Replies, in order: ``{"type": "ack", "id", "seq", "result": ObservationOut}`` or
-    ``{"type": "error", "id", "status": 4xx, "detail"}``."""
+    Replies, in order: ``{"type": "ack", "id", "seq", "result": ObservationOut}``,
+    ``{"type": "error", "id", "status": 4xx, "detail"}``, or, when the server is behind,
+    ``{"type": "skipped", "id", "reason": "superseded", "waited_ms"}`` for a message that
+    waited ``VLP_INGEST_STALE_MS`` behind a newer one from the same agent (not solved)."""
     state: AppState = websocket.app.state.vlp
     token = websocket.query_params.get("token", "")
     principal = await resolve_token_async(state, token) if token else None
@@ -34,12 +40,64 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
         )
         return
     await websocket.accept()
+    inbox: asyncio.Queue[tuple[float, str] | None] = asyncio.Queue(state.settings.ingest_backlog)
+    reader = asyncio.create_task(_read_ahead(websocket, inbox), name=f"ingest-{agent_id}")
+    stale_s = state.settings.ingest_stale_ms / 1000.0
     try:
         while True:
-            text = await websocket.receive_text()
-            await websocket.send_text(await _handle(state, agent_id, text))
-    except WebSocketDisconnect:
-        return
+            batch = await _take_waiting(inbox)
+            items = [item for item in batch if item is not None]
+            skip = _superseded(items, stale_s)
+            for i, (arrived, text) in enumerate(items):
+                if i in skip:
+                    reply = _skipped(text, time.monotonic() - arrived)
+                else:
+                    reply = await _handle(state, agent_id, text)
+                await websocket.send_text(reply)
+            if batch[-1] is None:
+                return
+    except (WebSocketDisconnect, RuntimeError):
+        return  # the client went away while we answered
+    finally:
+        reader.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await reader
+
+
+async def _read_ahead(websocket: WebSocket, inbox: asyncio.Queue[tuple[float, str] | None]) -> None:
+    """Move messages from the socket into ``inbox`` as they arrive, stamped, so that the
+    handler can see how long each has waited; None marks the end of the connection."""
+    try:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            text = message.get("text")
+            if text is None:  # a binary frame: JSON in it is accepted, anything else is a 422
+                text = (message.get("bytes") or b"").decode("utf-8", "replace")
+            await inbox.put((time.monotonic(), text))
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        await inbox.put(None)
+
+
+async def _take_waiting(
+    inbox: asyncio.Queue[tuple[float, str] | None],
+) -> list[tuple[float, str] | None]:
+    """The next message and every one already waiting behind it (in arrival order)."""
+    batch = [await inbox.get()]
+    while batch[-1] is not None and not inbox.empty():
+        batch.append(inbox.get_nowait())
+    return batch
+
+
+def _superseded(items: list[tuple[float, str]], stale_s: float) -> set[int]:
+    """Indices of ``items`` to skip: every message with a newer one behind it that has already
+    waited ``stale_s`` or more (the server is behind; the newest fix is what counts). A burst
+    that arrives at once (say, after a radio gap) is still solved in full."""
+    now = time.monotonic()
+    return {i for i, (arrived, _) in enumerate(items[:-1]) if now - arrived >= stale_s}
 
 
 async def _handle(state: AppState, agent_id: int, text: str) -> str:
@@ -64,6 +122,23 @@ async def _handle(state: AppState, agent_id: int, text: str) -> str:
     # The result is serialised by pydantic straight to JSON and spliced in: no dict round trip.
     head = orjson.dumps({"type": "ack", "id": msg_id, "seq": result.seq}).decode()
     return f'{head[:-1]},"result":{result.model_dump_json()}}}'
+
+
+def _skipped(text: str, waited_s: float) -> str:
+    """Reply to a superseded message: its id (when it has one), never solved."""
+    state_id = None
+    with contextlib.suppress(orjson.JSONDecodeError, AttributeError):
+        payload = orjson.loads(text)
+        state_id = payload.get("id") if isinstance(payload, dict) else None
+    OBSERVATIONS.labels("skipped", "superseded").inc()
+    return orjson.dumps(
+        {
+            "type": "skipped",
+            "id": state_id,
+            "reason": "superseded",
+            "waited_ms": round(waited_s * 1000.0, 1),
+        }
+    ).decode()
 
 
 def _error(msg_id: Any, code: int, detail: Any) -> str:
