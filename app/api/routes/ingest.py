@@ -10,7 +10,7 @@ from typing import Any
 
 import orjson
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 
 from app.api.deps import resolve_token_async
 from app.core.metrics import OBSERVATIONS
@@ -100,28 +100,44 @@ def _superseded(items: list[tuple[float, str]], stale_s: float) -> set[int]:
     return {i for i, (arrived, _) in enumerate(items[:-1]) if now - arrived >= stale_s}
 
 
+class IngestMessage(ObservationIn):
+    """One ingest message: an observation plus an optional ``id`` echoed in its reply."""
+
+    id: int | str | None = Field(default=None, description="echoed in the reply")
+
+
 async def _handle(state: AppState, agent_id: int, text: str) -> str:
     if len(text) > MAX_MESSAGE_BYTES:
         return _error(None, 413, f"message larger than {MAX_MESSAGE_BYTES} bytes")
+    try:
+        # One pass from text to model (pydantic's JSON parser) on the path every fix takes.
+        msg = IngestMessage.model_validate_json(text)
+    except ValidationError:
+        return _invalid(text)
+    try:
+        result = await process_observation(state, agent_id, msg)
+    except ServiceError as exc:
+        return _error(msg.id, exc.status_code, exc.detail())
+    # The result is serialised by pydantic straight to JSON and spliced in: no dict round trip.
+    head = orjson.dumps({"type": "ack", "id": msg.id, "seq": result.seq}).decode()
+    return f'{head[:-1]},"result":{result.model_dump_json()}}}'
+
+
+def _invalid(text: str) -> str:
+    """The 422 reply to a message that is not a valid observation, saying why."""
     try:
         payload = orjson.loads(text)
     except orjson.JSONDecodeError as exc:
         return _error(None, 422, f"invalid JSON: {exc.msg}")
     if not isinstance(payload, dict):
         return _error(None, 422, "each message must be a JSON object")
-    msg_id = payload.pop("id", None)
+    msg_id = payload.get("id")
     try:
-        obs = ObservationIn.model_validate(payload)
+        IngestMessage.model_validate(payload)
     except ValidationError as exc:
         errors = [{"loc": e["loc"], "msg": e["msg"]} for e in exc.errors()]
-        return _error(msg_id, 422, errors)
-    try:
-        result = await process_observation(state, agent_id, obs)
-    except ServiceError as exc:
-        return _error(msg_id, exc.status_code, exc.detail())
-    # The result is serialised by pydantic straight to JSON and spliced in: no dict round trip.
-    head = orjson.dumps({"type": "ack", "id": msg_id, "seq": result.seq}).decode()
-    return f'{head[:-1]},"result":{result.model_dump_json()}}}'
+        return _error(msg_id if isinstance(msg_id, int | str) else None, 422, errors)
+    return _error(msg_id, 422, "invalid observation")  # unreachable: JSON and dict agree
 
 
 def _skipped(text: str, waited_s: float) -> str:
