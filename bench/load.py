@@ -1,6 +1,7 @@
 """Multi-replica load benchmark: PostgreSQL + Redis fan-out, HTTP and WebSocket ingest.
 
-    .venv/bin/python bench/load.py [--agents 50,200,1000] [--replicas 1,2] [--transport http,ws]
+    .venv/bin/python bench/load.py [--agents 50,200,1000] [--replicas 1,2]
+                                   [--transport http,http-batch,ws] [--batch 10]
                                    [--duration 15] [--rate 10] [--max-duration 10] [--quick]
 
 One PostgreSQL schema (fresh, dropped at the end) and one Redis key prefix (unique, deleted at
@@ -12,6 +13,7 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
   ``start + phase + k / rate``; a tick more than one period late is skipped and counted as
   *missed*, never bunched up). HTTP: one keep-alive connection per agent (a raw asyncio HTTP/1.1
   client: cheaper than httpx, so the client is less of a bottleneck), one request in flight.
+  HTTP batch: the same, but one POST to ``/observations/batch`` per ``--batch`` ticks.
   WS: one ingest socket per agent, sends on schedule without waiting for acks (at most
   ``--max-inflight`` unacked), acks matched in order.
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
@@ -131,19 +133,30 @@ def _schedule_wait(
 
 
 async def _http_agent(
-    a: dict[str, Any], mode: str, rate: float, t_start: float, t_end: float, st: _AgentStats
+    a: dict[str, Any],
+    mode: str,
+    rate: float,
+    t_start: float,
+    t_end: float,
+    st: _AgentStats,
+    batch: int = 1,
 ) -> None:
+    """One agent over HTTP: one POST per fix, or (``batch`` > 1) one POST of ``batch`` fixes
+    to ``/observations/batch`` once that many ticks have passed (back-to-back: at once)."""
     host, port, aid = "127.0.0.1", a["port"], a["id"]
+    path = f"{API}/agents/{aid}/observations" + ("/batch" if batch > 1 else "")
     head = (
-        f"POST {API}/agents/{aid}/observations HTTP/1.1\r\nhost: {host}:{port}\r\n"
+        f"POST {path} HTTP/1.1\r\nhost: {host}:{port}\r\n"
         f"authorization: Bearer {a['token']}\r\ncontent-type: application/json\r\n"
         "content-length: "
     ).encode()
     rests = [r.encode() for r in a["rests"]]
     period = 1.0 / rate if rate > 0 else 0.0
-    phase = random.random() * period
+    # Spread the agents' batches over a whole batch period, not only their ticks.
+    phase = random.random() * period * batch
     conn: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = a.pop("_conn", None)
     k, i = 0, 0
+    held: list[tuple[float, bytes]] = []  # (ts, body) waiting for the batch to fill
     while True:
         if mode == "rated":
             k, wait = _schedule_wait(k, t_start, phase, period, t_end, st)
@@ -154,28 +167,42 @@ async def _http_agent(
         elif time.time() >= t_end:
             break
         k += 1
+        while True:
+            # Distinct to the listener's 10 us matching even when a batch is made at once.
+            ts = max(round(time.time(), 6), round(held[-1][0] + 2e-5, 6) if held else 0.0)
+            held.append((ts, b'{"ts":%.6f,' % ts + rests[i % len(rests)]))
+            i += 1
+            if len(held) >= batch or mode == "rated":
+                break
+        if len(held) < batch:
+            continue
+        sending, held = held, []
+        if batch > 1:
+            body = b'{"observations":[' + b",".join(b for _, b in sending) + b"]}"
+        else:
+            body = sending[0][1]
+        ts = sending[0][0]
         try:
             if conn is None:
                 conn = await asyncio.open_connection(host, port)
             reader, writer = conn
-            ts = round(time.time(), 6)
-            body = b'{"ts":%.6f,' % ts + rests[i % len(rests)]
-            i += 1
             t0 = time.perf_counter()
             writer.write(head + b"%d\r\n\r\n" % len(body) + body)
-            st.sent += 1
+            st.sent += len(sending)
             async with asyncio.timeout(10.0):
                 status, resp = await _read_http_response(reader)
             st.lat_ms.append((time.perf_counter() - t0) * 1e3)
         except (OSError, TimeoutError, asyncio.IncompleteReadError, ValueError) as exc:
-            st.errors += 1
-            st.reasons[f"client:{type(exc).__name__}"] += 1
+            st.errors += len(sending)
+            st.reasons[f"client:{type(exc).__name__}"] += len(sending)
             if conn is not None:
                 conn[1].close()
             conn = None
             await asyncio.sleep(0.05)
             continue
-        if status == 200:
+        if status == 200 and batch > 1:
+            _count_batch(resp, aid, [t for t, _ in sending], st)
+        elif status == 200:
             st.accepted += 1
             st.ok.append((aid, ts))
         elif status == 422:
@@ -186,6 +213,21 @@ async def _http_agent(
             st.reasons[f"{status}:{_reason_of(resp)}"] += 1
     if conn is not None:
         conn[1].close()
+
+
+def _count_batch(resp: bytes, aid: int, stamps: list[float], st: _AgentStats) -> None:
+    """Tally the per-observation results of a batch answer."""
+    for ts, item in zip(stamps, json.loads(resp)["results"], strict=True):
+        code = int(item["status"])
+        if code == 200:
+            st.accepted += 1
+            st.ok.append((aid, ts))
+        elif code == 422:
+            st.rejected += 1
+            st.reasons[f"422:{_reason_of(json.dumps({'detail': item['detail']}))}"] += 1
+        else:
+            st.errors += 1
+            st.reasons[f"{code}:?"] += 1
 
 
 async def _ws_agent(
@@ -297,7 +339,7 @@ async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any
     async def open_one(a: dict[str, Any]) -> None:
         async with sem:
             try:
-                if transport == "http":
+                if transport.startswith("http"):
                     a["_conn"] = await asyncio.open_connection("127.0.0.1", a["port"])
                 else:
                     url = f"ws://127.0.0.1:{a['port']}/ws/v1/agents/{a['id']}?token={a['token']}"
@@ -320,8 +362,9 @@ async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any
     for a in agents:
         if "_conn" not in a:
             continue
-        if transport == "http":
-            tasks.append(_http_agent(a, mode, spec["rate"], t_start, t_end, st))
+        if transport.startswith("http"):
+            batch = spec["batch"] if transport == "http-batch" else 1
+            tasks.append(_http_agent(a, mode, spec["rate"], t_start, t_end, st, batch))
         else:
             tasks.append(
                 _ws_agent(
@@ -798,6 +841,7 @@ class Phase:
                 "rate": rate,
                 "duration": duration,
                 "max_inflight": args.max_inflight,
+                "batch": args.batch,
                 "drain_s": args.drain,
                 "agents": [],
             }
@@ -1003,7 +1047,7 @@ def goals(results: list[PhaseResult]) -> str:
             )
     else:
         lines.append("- 1,000 agents x 10 Hz over WS ingest: not run in this configuration")
-    http = [r for r in results if r.transport == "http"]
+    http = [r for r in results if r.transport.startswith("http")]
     if http:
         best = max(http, key=lambda r: r.accepted_per_s)
         met = best.accepted_per_s >= 2000
@@ -1135,7 +1179,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents", type=_csv(int), default=None, help="e.g. 50,200,1000")
     ap.add_argument("--replicas", type=_csv(int), default=None, help="e.g. 1,2")
-    ap.add_argument("--transport", type=_csv(str), default=None, help="http,ws")
+    ap.add_argument(
+        "--transport", type=_csv(str), default=None, help="http,http-batch,ws (default http,ws)"
+    )
+    ap.add_argument("--batch", type=int, default=10, help="http-batch: fixes per POST")
     ap.add_argument("--duration", type=float, default=None, help="rated phase, s")
     ap.add_argument("--rate", type=float, default=10.0, help="per agent, Hz")
     ap.add_argument("--max-duration", type=float, default=None, help="max phase, s (0: skip)")
@@ -1153,7 +1200,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     quick = {
         "agents": [20],
         "replicas": [2],
-        "transport": ["http", "ws"],
+        "transport": ["http", "http-batch", "ws"],
         "duration": 3.0,
         "max_duration": 3.0,
         "max_agents": 20,
@@ -1161,7 +1208,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     full = {
         "agents": [50, 200, 1000],
         "replicas": [1, 2],
-        "transport": ["http", "ws"],
+        "transport": ["http", "http-batch", "ws"],
         "duration": 15.0,
         "max_duration": 10.0,
         "max_agents": 100,
@@ -1169,7 +1216,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     for key, value in (quick if args.quick else full).items():
         if getattr(args, key) is None:
             setattr(args, key, value)
-    bad = [t for t in args.transport if t not in ("http", "ws")]
+    bad = [t for t in args.transport if t not in ("http", "http-batch", "ws")]
     if bad:
         ap.error(f"unknown transport {bad}")
     return args

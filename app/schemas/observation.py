@@ -74,3 +74,29 @@ class ObservationOut(BaseModel):
         "whether the filter accepted the fix",
     )
     fix_error: dict[str, Any] | None = None
+
+
+#: Most observations one batch may carry.
+BATCH_MAX = 200
+
+
+class ObservationBatchIn(BaseModel):
+    model_config = INPUT
+
+    observations: list[ObservationIn] = Field(
+        min_length=1,
+        max_length=BATCH_MAX,
+        description="processed in the order given (oldest first tracks best)",
+    )
+
+
+class BatchItemOut(BaseModel):
+    status: int = Field(description="200, or the status one POST of this observation would get")
+    result: ObservationOut | None = None
+    detail: Any = Field(default=None, description="why it was refused (status >= 400)")
+
+
+class ObservationBatchOut(BaseModel):
+    accepted: int
+    rejected: int
+    results: list[BatchItemOut] = Field(description="one per observation, in order")

@@ -82,6 +82,7 @@ ROUTES: dict[str, str] = {
     "POST /api/v1/tokens/{token_id}/rotate": "admin",
     "POST /api/v1/agents/{agent_id}/token/rotate": "own_agent_or_admin",
     "POST /api/v1/agents/{agent_id}/observations": "own_agent",
+    "POST /api/v1/agents/{agent_id}/observations/batch": "own_agent",
     "POST /api/v1/agents/{agent_id}/events": "own_agent",
     "POST /api/v1/agents/{agent_id}/frames": "own_agent",
     "GET /api/v1/audit": "admin",

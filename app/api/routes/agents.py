@@ -17,8 +17,15 @@ from app.schemas.agent import (
     TokenCreated,
 )
 from app.schemas.common import ERROR_RESPONSES
-from app.schemas.observation import ObservationIn, ObservationOut
+from app.schemas.observation import (
+    BatchItemOut,
+    ObservationBatchIn,
+    ObservationBatchOut,
+    ObservationIn,
+    ObservationOut,
+)
 from app.services import agents as service
+from app.services.errors import ServiceError
 from app.state import AppState
 
 router = APIRouter(prefix="/api/v1", tags=["agents"], responses=ERROR_RESPONSES)
@@ -99,3 +106,30 @@ async def post_observation(
     agent_id: IdPath, obs: ObservationIn, state: StateDep, _: OwnAgentDep
 ) -> ObservationOut:
     return await process_observation(state, agent_id, obs)
+
+
+@router.post(
+    "/agents/{agent_id}/observations/batch",
+    response_model=ObservationBatchOut,
+    summary="Post several observations at once (store-and-forward, high-rate agents)",
+    responses={422: {"description": "The body is not a valid batch (nothing was processed)"}},
+)
+async def post_observation_batch(
+    agent_id: IdPath, batch: ObservationBatchIn, state: StateDep, _: OwnAgentDep
+) -> ObservationBatchOut:
+    """Each observation goes through the same pipeline as a single POST (solved, fused into the
+    track, streamed, stored); one that cannot be solved is reported in its slot and the rest
+    still go through. For an agent that buffered fixes while offline, or one that reports
+    faster than one request per fix is worth."""
+    results: list[BatchItemOut] = []
+    for obs in batch.observations:
+        try:
+            out = await process_observation(state, agent_id, obs)
+        except ServiceError as exc:
+            results.append(BatchItemOut(status=exc.status_code, detail=exc.detail()))
+        else:
+            results.append(BatchItemOut(status=200, result=out))
+    accepted = sum(1 for r in results if r.status == 200)
+    return ObservationBatchOut(
+        accepted=accepted, rejected=len(results) - accepted, results=results
+    )
