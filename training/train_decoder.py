@@ -308,6 +308,49 @@ class StripeUNet(nn.Module):
         return self.head(h)
 
 
+def load_folded_onnx(model: StripeUNet, path: Path) -> None:
+    """Start from a shipped ONNX model, whose export folded every BatchNorm into its conv.
+
+    The folded conv weights go back into the convs and the folded biases into the BatchNorms,
+    set to the identity (mean 0, variance 1 - eps, scale 1), so the torch model computes what
+    the ONNX one does in eval mode; train it with ``freeze_bn`` to keep it that way.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(path)).graph
+    init = {i.name: np.array(numpy_helper.to_array(i)) for i in graph.initializer}
+    named = {k for k, _ in model.named_parameters()}
+    folded = [
+        (init[n.input[1]], init[n.input[2]])
+        for n in graph.node
+        if n.op_type == "Conv" and n.input[1] not in named
+    ]
+    blocks = [m for _, m in model.named_modules() if isinstance(m, Block)]
+    if len(folded) != len(blocks):
+        raise ValueError(f"{path}: {len(folded)} folded convs for {len(blocks)} blocks")
+    with torch.no_grad():
+        for block, (w, b) in zip(blocks, folded, strict=True):
+            want = tuple(block.conv.weight.shape)
+            if want != w.shape:
+                raise ValueError(f"{path}: conv shape {w.shape}, the model has {want}")
+            block.conv.weight.copy_(torch.from_numpy(w))
+            block.bn.weight.fill_(1.0)
+            block.bn.bias.copy_(torch.from_numpy(b))
+            block.bn.running_mean.zero_()
+            block.bn.running_var.fill_(1.0 - block.bn.eps)
+        for name, param in model.named_parameters():
+            if name in init:
+                param.copy_(torch.from_numpy(init[name]))
+
+
+def freeze_batchnorm(model: nn.Module) -> None:
+    """BatchNorms in eval mode (fixed statistics) while the rest trains."""
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.eval()
+
+
 # ----------------------------------------------------------------------------------------------
 # Validation on real rendered crops
 # ----------------------------------------------------------------------------------------------
@@ -469,6 +512,8 @@ def main() -> None:
     )
     ap.add_argument("--dump", type=Path, default=None, help="write the validation rows (JSON)")
     ap.add_argument("--init", type=Path, default=None, help="fine-tune from these torch weights")
+    ap.add_argument("--init-onnx", type=Path, default=None,
+                    help="fine-tune from a shipped ONNX model (BatchNorm statistics frozen)")
     ap.add_argument("--heavy", type=float, default=0.0,
                     help="fraction of training profiles drawn from the heavy-blur regime")
     ap.add_argument("--val-cache", type=Path, default=None,
@@ -500,6 +545,9 @@ def main() -> None:
     elif args.init is not None:
         log(f"fine-tuning from {args.init}")
         model.load_state_dict(torch.load(args.init))
+    elif args.init_onnx is not None:
+        log(f"fine-tuning from {args.init_onnx} (BatchNorm frozen)")
+        load_folded_onnx(model, args.init_onnx)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     steps_per_epoch = args.samples // args.batch
     total = max(steps_per_epoch * args.epochs, 1)
@@ -519,6 +567,8 @@ def main() -> None:
     stop = False
     for epoch in range(args.epochs) if args.eval_only is None else []:
         model.train()
+        if args.init_onnx is not None:
+            freeze_batchnorm(model)
         order = gen.permutation(args.samples)
         run = [0.0, 0.0]
         for b in range(steps_per_epoch):
