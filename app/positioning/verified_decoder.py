@@ -1,0 +1,51 @@
+"""Blind decoding under heavy blur: the CNN proposes a UID, the matched filter confirms it.
+
+The learned decoder (:mod:`app.positioning.cnn_decoder`) reads any of the 10,000 UIDs in a
+few milliseconds, but under heavy blur its own confidence separates right from wrong reads
+poorly: its calibrated threshold drops most correct heavy-blur reads to keep the rare
+confident wrong one out (wrong reads there are one-digit confusions: 5086 for 5096, 6716 for
+6715). The registry-constrained matched filter (:mod:`app.positioning.registry_decoder`)
+models the blur physically and has an open-set check: given one candidate it accepts only if
+that candidate explains the profile and no other UID of the 10,000 comes close. So every CNN
+proposal, whatever its confidence, is put to the matched filter as a one-lamp registry; what
+it confirms is returned. On fresh background-D crops (`bench/decode.py`) this more than
+doubles blind recall at diagonal K = 50..100 and perpendicular K = 50 without a wrong UID,
+for 2..15 ms a lamp (the full 10,000-UID matched filter costs about 200 ms).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from app.positioning.cnn_decoder import CnnDecoder
+from app.positioning.decode import DecodeContext, ImageArray, LampDecode
+from app.positioning.registry_decoder import RegistryDecoder
+from app.positioning.roi import LampRegion
+
+
+def _proposer() -> CnnDecoder:
+    return CnnDecoder(min_confidence=0.0)
+
+
+@dataclass
+class VerifiedCnnDecoder:
+    """Decoder (see :class:`app.positioning.decode.Decoder`): CNN proposal, matched-filter
+    confirmation. ``confidence`` is the verifier's (its log-likelihood-ratio margin)."""
+
+    name: str = "cnn+mf"
+    cost: float = 2.5
+    proposer: CnnDecoder = field(default_factory=_proposer)
+    verifier: RegistryDecoder = field(default_factory=RegistryDecoder)
+
+    def decode(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext
+    ) -> LampDecode | None:
+        proposal = self.proposer.decode(image, region, context)
+        if proposal is None or proposal.uid is None:
+            return None
+        check = self.verifier.decode(
+            image, region, replace(context, uids=frozenset({proposal.uid}))
+        )
+        if check is None or check.uid != proposal.uid or check.confidence <= 0.0:
+            return None
+        return replace(proposal, decoder=self.name, confidence=check.confidence)
