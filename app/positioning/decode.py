@@ -34,6 +34,7 @@ Conventions:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
@@ -42,7 +43,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from app.positioning.itf import DecodeResult, decode_linear
+from app.positioning.itf import DecodeResult, decode_linear, fast_median
 from app.positioning.roi import LampRegion
 
 FloatArray = NDArray[np.float64]
@@ -155,21 +156,37 @@ def _chords(
     return cu + (-qb - r) / (2 * qa), cu + (-qb + r) / (2 * qa), ok
 
 
+_INT32_SUM_LIMIT = 2**31  # sums of uint8 blocks below this fit an int32 integral image
+
+
 def _row_means(
     img: NDArray[Any], rows: NDArray[np.intp], c0: NDArray[np.intp], c1: NDArray[np.intp]
 ) -> FloatArray:
-    """Mean of ``img[r, c0:c1 + 1]`` for each row (vectorised with a row-wise integral)."""
+    """Mean of ``img[r, c0:c1 + 1]`` for each row ``r`` of ``rows`` (increasing), vectorised
+    with the integral image of the block they span."""
     if rows.size == 0:
         return np.zeros(0)
     lo, hi = int(c0.min()), int(c1.max()) + 1
-    block = np.ascontiguousarray(img[rows[0] : rows[-1] + 1, lo:hi])
-    if block.dtype == np.uint8:
-        integ = np.asarray(cv2.integral(block), dtype=np.float64)  # (h + 1, w + 1)
-    else:
-        integ = np.zeros((block.shape[0] + 1, block.shape[1] + 1))
-        integ[1:, 1:] = np.cumsum(np.cumsum(block.astype(np.float64), axis=0), axis=1)
-    ri = rows - rows[0]
+    first, last = int(rows[0]), int(rows[-1]) + 1
+    ri = rows - first
     a, b = c0 - lo, c1 + 1 - lo
+    if img.dtype == np.uint8:
+        # Integer sums (exact; float64 only when int32 could overflow): converting the whole
+        # integral to float costs three times the integral itself. A transposed view (column
+        # stripes) is integrated in the image's own layout, with the roles of its axes
+        # swapped, instead of being copied.
+        transposed = img.strides[0] < img.strides[1]
+        block = img.T[lo:hi, first:last] if transposed else img[first:last, lo:hi]
+        depth = cv2.CV_32S if block.size * 255 < _INT32_SUM_LIMIT else cv2.CV_64F
+        integ = np.asarray(cv2.integral(block, sdepth=depth))
+        if transposed:
+            tot = (integ[b, ri + 1] - integ[b, ri]) - (integ[a, ri + 1] - integ[a, ri])
+        else:
+            tot = (integ[ri + 1, b] - integ[ri, b]) - (integ[ri + 1, a] - integ[ri, a])
+        return np.asarray(tot / (c1 - c0 + 1), dtype=np.float64)
+    block = np.ascontiguousarray(img[first:last, lo:hi])
+    integ = np.zeros((block.shape[0] + 1, block.shape[1] + 1))
+    integ[1:, 1:] = np.cumsum(np.cumsum(block.astype(np.float64), axis=0), axis=1)
     tot = (integ[ri + 1, b] - integ[ri, b]) - (integ[ri + 1, a] - integ[ri, a])
     return np.asarray(tot / (c1 - c0 + 1), dtype=np.float64)
 
@@ -249,18 +266,68 @@ def fdma_profile(
 
 
 def _running(values: FloatArray, window: int, mode: str) -> FloatArray:
-    """Running max / min / mean over ``window`` samples (edges padded by reflection)."""
+    """Running max / min / mean over ``window`` samples (odd: rounded up; edges padded with
+    the end values for max / min, by reflection for the mean)."""
     window = max(int(window) | 1, 1)
     if window == 1 or values.size == 0:
         return values.copy()
+    if mode in ("max", "min"):
+        return _running_extreme(values, window, np.maximum if mode == "max" else np.minimum)
     pad = window // 2
-    padded = np.pad(values, pad, mode="edge" if mode != "mean" else "reflect")
+    if pad < values.size:  # np.pad's general machinery costs more than the mean itself
+        padded = np.concatenate([values[pad:0:-1], values, values[-2 : -pad - 2 : -1]])
+    else:
+        padded = np.pad(values, pad, mode="reflect")
+    n = values.size
+    if window < 8:
+        # numpy sums fewer than 8 values left to right: the same sums from shifted slices,
+        # without a reduction call per output sample.
+        total = padded[:n].copy()
+        for k in range(1, window):
+            total += padded[k : k + n]
+        return np.asarray(total / window, dtype=np.float64)
     view = np.lib.stride_tricks.sliding_window_view(padded, window)
-    if mode == "max":
-        return np.asarray(view.max(axis=1), dtype=np.float64)
-    if mode == "min":
-        return np.asarray(view.min(axis=1), dtype=np.float64)
     return np.asarray(view.mean(axis=1), dtype=np.float64)
+
+
+def _running_extreme(values: FloatArray, window: int, op: np.ufunc) -> FloatArray:
+    """Running max (``op`` ``np.maximum``) or min (``np.minimum``) over an odd ``window``,
+    edges padded with the end values, by van Herk / Gil-Werman: prefix and suffix extremes
+    within blocks of ``window`` samples, O(n) whatever the window (a sliding-window reduction
+    is O(n window): the 12-tau envelope of a blurred lamp spans hundreds of lines)."""
+    n = values.size
+    pad = window // 2
+    x = np.empty(-(-(n + 2 * pad) // window) * window)
+    x[:pad] = values[0]
+    x[pad : pad + n] = values
+    x[pad + n :] = values[-1]
+    blocks = x.reshape(-1, window)
+    prefix = op.accumulate(blocks, axis=1).ravel()
+    suffix = op.accumulate(blocks[:, ::-1], axis=1)[:, ::-1].ravel()
+    return np.asarray(op(suffix[:n], prefix[window - 1 : window - 1 + n]), dtype=np.float64)
+
+
+def _percentile_pair(values: FloatArray, q_lo: float, q_hi: float) -> tuple[float, float]:
+    """``np.percentile(values, [q_lo, q_hi])`` (numpy's default "linear" method, same
+    rounding) of a (n,) array, n >= 1, from one partition: the generic function costs ~25
+    microseconds, several times the partition. (NaN in the values: numpy's answer.)"""
+    n = values.size
+    picks: list[tuple[int, int, float]] = []
+    for q in (q_lo, q_hi):
+        virtual = (n - 1) * (q / 100)
+        below = math.floor(virtual)
+        picks.append((min(below, n - 1), min(below + 1, n - 1), virtual - below))
+    kth = sorted({i for a, b, _ in picks for i in (a, b)} | {n - 1})
+    part = np.partition(values, kth).tolist()
+    if math.isnan(part[-1]):  # the maximum: NaN if any (partition sorts NaN last)
+        lo, hi = np.percentile(values, [q_lo, q_hi])
+        return float(lo), float(hi)
+    out = []
+    for a_i, b_i, gamma in picks:
+        a, b = part[a_i], part[b_i]
+        diff = b - a
+        out.append(b - diff * (1 - gamma) if gamma >= 0.5 else a + diff * gamma)
+    return out[0], out[1]
 
 
 def runs_from_profile(
@@ -299,7 +366,7 @@ class ITFDecoder:
         p = np.asarray(values, dtype=np.float64)
         if p.size < 30:
             return None
-        lo, hi = np.percentile(p, [5, 95])
+        lo, hi = _percentile_pair(p, 5.0, 95.0)
         if hi - lo < 8.0:
             return None
         results: list[DecodeResult] = []
@@ -309,7 +376,7 @@ class ITFDecoder:
             results.append(r1)
         inner = w1[1:-1]
         if inner.size >= 5:
-            tau = float(np.median(inner))
+            tau = fast_median(inner)
             win = int(round(12 * tau))
             up = _running(_running(p, win, "max"), max(int(tau), 1), "mean")
             down = _running(_running(p, max(int(4 * tau), 3), "min"), max(int(tau), 1), "mean")

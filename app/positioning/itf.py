@@ -177,6 +177,13 @@ def _log_margin(
     return np.asarray(np.where(dev >= 0, 1.0 - dev / up, 1.0 + dev / down), dtype=np.float64)
 
 
+#: Row q: the indices of a cyclic frame rotated so that element q (the quiet) comes last.
+_ROTATIONS: IntArray = (np.arange(FRAME_ELEMENTS)[:, None] + 1 + np.arange(FRAME_ELEMENTS)) % (
+    FRAME_ELEMENTS
+)
+_ROTATIONS.setflags(write=False)
+
+
 def decode_cyclic_batch(
     widths: NDArray[np.floating] | Sequence[Sequence[float]],
     levels: NDArray[np.bool_] | Sequence[Sequence[bool]],
@@ -194,15 +201,23 @@ def decode_cyclic_batch(
     lv = np.asarray(levels, dtype=np.bool_)
     if w.ndim != 2 or w.shape[1] != FRAME_ELEMENTS or lv.shape != w.shape:
         raise ValueError("widths and levels must both be (B, 28)")
-    b = w.shape[0]
     ok = np.all(np.isfinite(w), axis=1) & np.all(w > 0, axis=1)
     ok &= np.all(lv != np.roll(lv, -1, axis=1), axis=1)  # cyclic alternation
     # Quiet: the widest OFF element. Rotate every row so that it comes last.
-    off_w = np.where(lv, -np.inf, w)
-    q = np.argmax(off_w, axis=1)
-    idx = (q[:, None] + 1 + np.arange(FRAME_ELEMENTS)[None, :]) % FRAME_ELEMENTS
-    wr = np.take_along_axis(w, idx, axis=1)
-    lr = np.take_along_axis(lv, idx, axis=1)
+    q = np.argmax(np.where(lv, -np.inf, w), axis=1)
+    rows = np.arange(w.shape[0])[:, None]
+    idx = _ROTATIONS[q]
+    return _decode_rotated(w[rows, idx], lv[rows, idx], q, ok)
+
+
+_BODY_SIGN_SQ = float(FRAME_ELEMENTS - 1)  # sum of sign^2 over the 27 elements before the quiet
+
+
+def _decode_rotated(wr: FloatArray, lr: BoolArray, q: IntArray, ok: BoolArray) -> BatchDecode:
+    """:func:`decode_cyclic_batch` of frames already rotated so that the quiet (input index
+    ``q`` (B,)) comes last: widths and levels (B, 28); ``ok`` (B,) the rows whose input is
+    valid (finite, positive, alternating)."""
+    b = wr.shape[0]
     sign = np.where(lr, 1.0, -1.0)  # bars +bias, spaces -bias
 
     # Fit on the 27 elements before the quiet only: the quiet is long, so any relative jitter
@@ -212,37 +227,54 @@ def decode_cyclic_batch(
     tau = body_w.sum(axis=1) / (FRAME_TAU - QUIET)
     tau = np.where(ok & (tau > 0), tau, 1.0)
     bias = np.zeros(b)
-    for _ in range(3):
-        units = np.where((body_w - body_s * bias[:, None]) / tau[:, None] > _NW_SPLIT, 3.0, 1.0)
-        # Least squares w = units * tau + sign * bias (2x2 normal equations per row).
-        a11 = (units * units).sum(axis=1)
-        a12 = (units * body_s).sum(axis=1)
-        a22 = (body_s * body_s).sum(axis=1)
-        r1 = (units * body_w).sum(axis=1)
-        r2 = (body_s * body_w).sum(axis=1)
-        det = a11 * a22 - a12 * a12
-        with np.errstate(divide="ignore", invalid="ignore"):
+    # Least squares w = units * tau + sign * bias (2x2 normal equations per row); the terms
+    # that do not depend on the classification are computed once (sum(sign^2) is 27).
+    a22 = _BODY_SIGN_SQ
+    r2 = (body_s * body_w).sum(axis=1)
+    wide_prev = np.zeros(0, dtype=np.bool_)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for it in range(3):
+            if it == 0:  # bias 0: w - sign * 0 is w exactly
+                wide_fit = body_w / tau[:, None] > _NW_SPLIT
+            else:
+                wide_fit = (body_w - body_s * bias[:, None]) / tau[:, None] > _NW_SPLIT
+                if np.array_equal(wide_fit, wide_prev):
+                    break  # same classification: the fit would repeat itself exactly
+            wide_prev = wide_fit
+            units = np.where(wide_fit, 3.0, 1.0)
+            a11 = (units * units).sum(axis=1)
+            a12 = (units * body_s).sum(axis=1)
+            r1 = (units * body_w).sum(axis=1)
+            det = a11 * a22 - a12 * a12
             new_tau = (r1 * a22 - r2 * a12) / det
             new_bias = (a11 * r2 - a12 * r1) / det
-        good = np.isfinite(new_tau) & (new_tau > 0) & np.isfinite(new_bias)
-        tau = np.where(good, new_tau, tau)
-        bias = np.where(good, np.clip(new_bias, -_BIAS_MAX * tau, _BIAS_MAX * tau), bias)
+            good = np.isfinite(new_tau) & (new_tau > 0) & np.isfinite(new_bias)
+            tau = np.where(good, new_tau, tau)
+            bias = np.where(good, np.clip(new_bias, -_BIAS_MAX * tau, _BIAS_MAX * tau), bias)
     ratio = (wr - sign * bias[:, None]) / tau[:, None]
     body = ratio[:, :-1]
     wide = body > _NW_SPLIT
-    ok &= np.all(body > _N_MIN, axis=1) & np.all(body < _W_MAX, axis=1)
+    ok = ok & np.all(body > _N_MIN, axis=1) & np.all(body < _W_MAX, axis=1)
     ok &= (ratio[:, -1] > _Q_MIN) & (ratio[:, -1] < _Q_MAX)
     ok &= lr[:, 0]  # the element after the quiet is a bar (always true when alternating)
     ok &= wide.sum(axis=1) == 9
 
-    fwd = _start_stop_ok(wide)
-    wide_rev = wide[:, ::-1]
-    rev = _start_stop_ok(wide_rev)
-    uid_f = _digits_from_wide(wide)
-    uid_r = _digits_from_wide(wide_rev)
+    # Forward and reversed readings at once (rows 0..B-1, then B..2B-1).
+    both = np.concatenate([wide, wide[:, ::-1]])
+    frame_ok = _start_stop_ok(both)
+    fwd, rev = frame_ok[:b], frame_ok[b:]
     is_rev = rev & ~fwd
-    uid = np.where(fwd, uid_f, np.where(rev, uid_r, -1))
-    uid = np.where(ok & (fwd ^ rev), uid, -1)
+    # Index (in the input) of the first start bar: forward it follows the quiet; reversed it is
+    # the element just before the quiet.
+    start = np.where(is_rev, (q - 1) % FRAME_ELEMENTS, (q + 1) % FRAME_ELEMENTS)
+    ok &= fwd ^ rev
+    if not ok.any():  # nothing decodes: skip the digits and the margins
+        none = np.full(b, -1, dtype=np.int64)
+        return BatchDecode(uid=none, reversed=np.zeros(b, dtype=np.bool_),
+                           confidence=np.zeros(b), tau=tau, bias=bias,
+                           start=start.astype(np.int64))  # fmt: skip
+    digits = _digits_from_wide(both)
+    uid = np.where(ok, np.where(fwd, digits[:b], digits[b:]), -1)
 
     # Confidence: smallest normalised log-margin to the decision limits over the 28 elements.
     nominal = np.where(wide, float(WIDE), float(NARROW))
@@ -252,9 +284,6 @@ def decode_cyclic_batch(
     q_margin = _log_margin(ratio[:, -1], np.full(b, float(QUIET)), _Q_MIN, _Q_MAX)
     conf = np.clip(np.minimum(margin, q_margin), 0.0, 1.0)
     conf = np.where(uid >= 0, conf, 0.0)
-    # Index (in the input) of the first start bar: forward it follows the quiet; reversed it is
-    # the element just before the quiet.
-    start = np.where(is_rev, (q - 1) % FRAME_ELEMENTS, (q + 1) % FRAME_ELEMENTS)
     return BatchDecode(
         uid=uid.astype(np.int64),
         reversed=np.asarray(is_rev & (uid >= 0)),
@@ -278,6 +307,8 @@ def merge_runs(
         raise ValueError("widths and levels must have the same length")
     if w.size == 0:
         return w, lv
+    if not cyclic and not np.any(lv[1:] == lv[:-1]):  # already alternating (runs of a profile)
+        return np.array(w), np.array(lv)
     out_w: list[float] = [float(w[0])]
     out_l: list[bool] = [bool(lv[0])]
     for wi, li in zip(w[1:], lv[1:], strict=True):
@@ -320,6 +351,28 @@ def decode_elements(
     )
 
 
+def fast_median(values: FloatArray) -> float:
+    """``float(np.median(values))`` (same rounding: the middle value, or the mean of the middle
+    two) for a short non-empty (n,) array without NaN, without numpy's generic machinery
+    (~10 microseconds a call, more than the sort of a few dozen values)."""
+    s = sorted(values.tolist())
+    m = len(s) // 2
+    return float(s[m]) if len(s) % 2 else (s[m - 1] + s[m]) / 2.0
+
+
+def _decode_windows(w: FloatArray, lv: BoolArray) -> BatchDecode:
+    """:func:`decode_cyclic_batch` of every window of 28 consecutive runs of an alternating
+    linear sequence ``w`` (n,), ``lv`` (n,), n >= 28, rotated by indexing the runs directly
+    (no (B, 28) copy to rotate)."""
+    n_win = w.size - FRAME_ELEMENTS + 1
+    bad = ~(np.isfinite(w) & (w > 0))
+    ok = np.asarray(~np.lib.stride_tricks.sliding_window_view(bad, FRAME_ELEMENTS).any(axis=1))
+    spaces = np.where(lv, -np.inf, w)
+    q = np.argmax(np.lib.stride_tricks.sliding_window_view(spaces, FRAME_ELEMENTS), axis=1)
+    pos = np.arange(n_win)[:, None] + _ROTATIONS[q]
+    return _decode_rotated(w[pos], lv[pos], q, ok)
+
+
 def decode_linear(
     widths: Sequence[float] | FloatArray,
     levels: Sequence[bool] | BoolArray,
@@ -346,29 +399,27 @@ def decode_linear(
     n = w.size
     if n < FRAME_ELEMENTS:
         return None
-    win = np.lib.stride_tricks.sliding_window_view(w, FRAME_ELEMENTS)
-    lwin = np.lib.stride_tricks.sliding_window_view(lv, FRAME_ELEMENTS)
-    res = decode_cyclic_batch(win, lwin)
+    res = _decode_windows(w, lv)
     good = res.ok & (res.confidence >= min_confidence)
     if not np.any(good):
         return None
-    votes = Counter(int(u) for u in res.uid[good])
+    votes = Counter(res.uid[good].tolist())
     best, count = votes.most_common(1)[0]
     total = int(good.sum())
     agreement = count / total
     if agreement < min_agreement:
         return None
     sel = good & (res.uid == best)
-    dirs = set(bool(r) for r in res.reversed[sel])
+    dirs = set(res.reversed[sel].tolist())
     if len(dirs) != 1:
         return None
     first = int(np.flatnonzero(sel)[0])
     return DecodeResult(
         uid=f"{best:04d}",
         reversed=dirs.pop(),
-        confidence=float(np.median(res.confidence[sel]) * agreement),
-        tau=float(np.median(res.tau[sel])),
-        bias=float(np.median(res.bias[sel])),
+        confidence=float(fast_median(res.confidence[sel]) * agreement),
+        tau=fast_median(res.tau[sel]),
+        bias=fast_median(res.bias[sel]),
         start=offset + first + int(res.start[first]),
         votes=count,
     )

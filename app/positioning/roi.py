@@ -46,6 +46,15 @@ ImageArray = NDArray[np.uint8] | NDArray[np.floating]
 Ellipse = tuple[float, float, float, float, float]
 StripeAxis = Literal["rows", "cols"]
 Box = tuple[int, int, int, int]  # (r0, r1, c0, c1), half-open, in the working frame
+# Per (lamp, sampled line) records of the sampling detector: line, first and last bright
+# sample (R,), sorted by lamp then line; per lamp the number of records and the first (G,).
+LineRecords = tuple[
+    NDArray[Any],
+    NDArray[Any],
+    NDArray[Any],
+    NDArray[np.intp],
+    NDArray[np.intp],
+]
 
 
 @dataclass(frozen=True)
@@ -94,10 +103,13 @@ def ellipse_chord(ellipse: Ellipse, line: float, along: StripeAxis) -> tuple[flo
     return float(cu + (-qb - r) / (2 * qa)), float(cu + (-qb + r) / (2 * qa))
 
 
+_MIN_CONTRAST = 30.0  # grey levels: a dimmer peak over the background is no lamp
+
+
 def image_levels(
     image: ImageArray,
     stride: int = 9,
-    min_contrast: float = 30.0,
+    min_contrast: float = _MIN_CONTRAST,
     threshold_fraction: float = 0.3,
 ) -> tuple[float, float, float]:
     """(background, peak, threshold) grey levels from a ``stride`` sample of the image.
@@ -110,15 +122,22 @@ def image_levels(
     lamps: the threshold is set above the image maximum. uint8 images use a histogram (fast).
     """
     img = np.asarray(image)
-    sample = img[::stride, ::stride]
+    return _levels(img[::stride, ::stride], img, min_contrast, threshold_fraction)
+
+
+def _levels(
+    sample: NDArray[Any], img: NDArray[Any], min_contrast: float, threshold_fraction: float
+) -> tuple[float, float, float]:
+    """:func:`image_levels` from its ``sample`` of ``img``."""
     if sample.dtype == np.uint8:
-        hist = np.asarray(
-            cv2.calcHist([np.ascontiguousarray(sample)], [0], None, [256], [0, 256])
-        ).ravel()
-        cum = np.cumsum(hist)
+        if sample.strides[-1] != 1:  # OpenCV would copy it element by element
+            sample = np.ascontiguousarray(sample)
+        hist = np.asarray(cv2.calcHist([sample], [0], None, [256], [0, 256])).ravel()
+        cum = hist.cumsum()
         total = int(cum[-1])
-        p1, p10 = (float(np.searchsorted(cum, q * total)) for q in (0.01, 0.10))
-        peak = float(np.flatnonzero(hist)[-1])
+        # (float64 levels: what searchsorted compares Python floats in)
+        p1, p10 = (float(v) for v in cum.searchsorted([0.01 * total, 0.10 * total]))
+        peak = float(hist.nonzero()[0][-1])
     else:
         f = sample.astype(np.float32)
         p1, p10 = (float(v) for v in np.percentile(f, [1.0, 10.0]))
@@ -133,6 +152,29 @@ def image_levels(
     return bg, peak, thr
 
 
+def _bright_u8(img: NDArray[Any], thr: float) -> NDArray[np.uint8]:
+    """0/255 mask of ``img > thr`` (contiguous uint8 in, same shape out). ``cv2.threshold``
+    compares with ``floor(thr)``, the same test on integers; it is ~10x faster than
+    ``cv2.compare`` with a non-integer scalar or numpy's ``>`` (both go through floats)."""
+    return np.asarray(cv2.threshold(img, float(thr), 255, cv2.THRESH_BINARY)[1], dtype=np.uint8)
+
+
+def _gather(img: NDArray[Any], rows: NDArray[Any], cols: NDArray[Any]) -> NDArray[Any]:
+    """``img[rows, cols]`` for broadcastable index arrays. A contiguous image, or the transposed
+    view of one (the working frame of column stripes), is read through flat indices: a 1-D
+    gather costs a fraction of numpy's 2-D fancy indexing."""
+    if img.flags.c_contiguous or img.flags.f_contiguous:
+        step_r, step_c = (s // img.itemsize for s in img.strides)
+        if step_c == 1:
+            at = rows * step_r + cols
+        elif step_r == 1:
+            at = rows + cols * step_c
+        else:
+            at = rows * step_r + cols * step_c
+        return np.asarray(img.ravel(order="K")[at])
+    return np.asarray(img[rows, cols])
+
+
 @functools.lru_cache(maxsize=64)
 def _jittered(n: int, stride: int) -> NDArray[np.intp]:
     """About ``n / stride`` sample indices in [0, n - 2), not periodic (so stripes whose period
@@ -143,6 +185,34 @@ def _jittered(n: int, stride: int) -> NDArray[np.intp]:
     out = np.asarray(np.clip(stride * i + off, 0, max(n - 2, 0)), dtype=np.intp)
     out.setflags(write=False)
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _spread(n: int, k: int) -> NDArray[np.intp]:
+    """``k`` indices spread evenly over ``range(n)`` (``linspace``), cached (read-only)."""
+    out = np.linspace(0, n - 1, k).astype(np.intp)
+    out.setflags(write=False)
+    return out
+
+
+def _neighbour_steps(img: NDArray[Any], r: NDArray[Any], c: NDArray[Any]) -> tuple[float, float]:
+    """Sums of the absolute grey-level steps from the pixels ``(r, c)`` to the next row and to
+    the next column (a C-contiguous image through flat indices: one cheap gather per
+    neighbour). uint8 images use exact integer sums, equal to the float32 sums of the float
+    path (< 2^24)."""
+    if img.flags.c_contiguous:
+        flat = img.reshape(-1)
+        at = r * img.shape[1] + c
+        v0, below, right = flat[at], flat[at + img.shape[1]], flat[at + 1]
+    else:
+        v0, below, right = img[r, c], img[r + 1, c], img[r, c + 1]
+    if img.dtype == np.uint8:
+        v0 = v0.astype(np.int16)
+        return float(np.abs(below - v0).sum()), float(np.abs(right - v0).sum())
+    f0 = v0.astype(np.float32)
+    dvf = np.abs(below.astype(np.float32) - f0)
+    duf = np.abs(right.astype(np.float32) - f0)
+    return float(dvf.sum()), float(duf.sum())
 
 
 def stripe_axis(
@@ -159,23 +229,20 @@ def stripe_axis(
     cols = _jittered(w, stride)
     base = img[rows][:, cols]
     if base.dtype == np.uint8 and threshold < 255:
-        nz = cv2.findNonZero((base > threshold).view(np.uint8))
+        nz = cv2.findNonZero(_bright_u8(base, threshold))
         if nz is None:
             return "rows"
         nz = nz.reshape(-1, 2)
-        ci, ri = nz[:, 0].astype(np.intp), nz[:, 1].astype(np.intp)
+        ci, ri = nz[:, 0], nz[:, 1]
     else:
         ri, ci = np.nonzero(base > threshold)
     if ri.size == 0:
         return "rows"
     if ri.size > max_points:
-        keep = np.linspace(0, ri.size - 1, max_points).astype(np.intp)
+        keep = _spread(int(ri.size), max_points)
         ri, ci = ri[keep], ci[keep]
-    r, c = rows[ri], cols[ci]
-    v0 = img[r, c].astype(np.float32)
-    dv = np.abs(img[r + 1, c].astype(np.float32) - v0)
-    du = np.abs(img[r, c + 1].astype(np.float32) - v0)
-    return "rows" if float(dv.sum()) >= float(du.sum()) else "cols"
+    dv, du = _neighbour_steps(img, rows[ri], cols[ci])
+    return "rows" if dv >= du else "cols"
 
 
 def _edge_points(
@@ -332,14 +399,38 @@ def _working(image: ImageArray, axis: StripeAxis) -> NDArray[Any]:
     return img.T if axis == "cols" else img
 
 
-def _starts(sorted_keys: NDArray[np.int64]) -> NDArray[np.intp]:
+def _sample_mask(
+    image: NDArray[Any], grid: NDArray[Any], axis: StripeAxis, s_r: int, s_c: int, thr: float
+) -> NDArray[np.uint8]:
+    """The sampled mask of the working frame, ``working[::s_r, ::s_c] > thr`` (contiguous uint8,
+    nonzero = bright). ``grid`` is the row-stripe sample ``image[::s_r, ::s_c]``, contiguous;
+    for column stripes the image is sampled in its own memory order and the small mask is
+    transposed (OpenCV would copy a strided view element by element, more slowly than numpy's
+    strided copy)."""
+    sample = grid if axis == "rows" else np.ascontiguousarray(image[::s_c, ::s_r])
+    if sample.dtype == np.uint8:
+        mask = _bright_u8(sample, thr)
+        return mask if axis == "rows" else np.asarray(cv2.transpose(mask), dtype=np.uint8)
+    bright = np.ascontiguousarray(sample > thr).view(np.uint8)
+    return bright if axis == "rows" else np.ascontiguousarray(bright.T)
+
+
+def _starts(sorted_keys: NDArray[Any]) -> NDArray[np.intp]:
     """Indices where a run of equal values starts in a sorted (n,) array (n >= 1)."""
     return np.concatenate([[0], np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1])
 
 
+@functools.lru_cache(maxsize=8)
+def _bridge_kernel(bridge: int) -> NDArray[np.uint8]:
+    """Vertical structuring element ``(2 bridge + 1, 1)`` of :func:`_components` (cached)."""
+    out = np.ones((2 * bridge + 1, 1), np.uint8)
+    out.setflags(write=False)
+    return out
+
+
 def _components(
     mask: NDArray[np.uint8], bridge: int = 2
-) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+) -> tuple[NDArray[Any], NDArray[Any], NDArray[Any], NDArray[Any]]:
     """Stripe pieces of a sampled 0/255 mask, as one record per (piece, sampled line): the
     piece (0..n-1), the line, and the first and last bright sample on it (4 arrays (R,),
     sorted by piece, then line). Pieces are the 8-connected components of the mask dilated by
@@ -352,19 +443,61 @@ def _components(
         e = np.zeros(0, dtype=np.int64)
         return e, e, e, e
     nz = nz.reshape(-1, 2)
-    grown = cv2.dilate(mask, np.ones((2 * bridge + 1, 1), np.uint8)) if bridge > 0 else mask
+    grown = cv2.dilate(mask, _bridge_kernel(bridge)) if bridge > 0 else mask
     _, labels = cv2.connectedComponents(grown, connectivity=8, ltype=cv2.CV_16U)
-    xs = nz[:, 0].astype(np.int64)
-    ys = nz[:, 1].astype(np.int64)
-    n_rs = mask.shape[0]
-    key = (labels[ys, xs].astype(np.int64) - 1) * n_rs + ys
-    order = np.argsort(key, kind="stable")  # samples are row-major: columns stay sorted
-    key, xs = key[order], xs[order]
+    xs, ys = nz[:, 0], nz[:, 1]
+    lab = _gather(labels, ys, xs)
+    # The samples come row-major, so a stable sort by label alone orders them by (piece,
+    # line, column); numpy sorts 16-bit keys stably by radix, much faster than 64-bit keys.
+    order = lab.argsort(kind="stable")
+    lab, xs, ys = lab[order], xs[order], ys[order]
+    key = lab.astype(np.int64) * mask.shape[0] + ys
     st = _starts(key)
     ends = np.concatenate([st[1:], [key.size]]) - 1
-    rec = key[st]
-    piece = rec // n_rs
-    return piece, rec - piece * n_rs, xs[st], xs[ends]
+    # (int32 / uint16 records: the values are pixel and piece indices, far below 2^31)
+    return lab[st] - 1, ys[st], xs[st], xs[ends]
+
+
+def _joinable(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.bool_]:
+    """(n, n) pairs of boxes that belong to one lamp (see :func:`_merge_groups`)."""
+    r0, r1, c0, c1 = boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3]
+    wid = c1 - c0
+    ov = np.minimum.outer(c1, c1) - np.maximum.outer(c0, c0)
+    gap = np.maximum.outer(r0, r0) - np.minimum.outer(r1, r1)
+    adj: NDArray[np.bool_] = (ov >= 0.3 * np.minimum.outer(wid, wid)) & (
+        gap <= np.maximum(0.8 * np.maximum.outer(wid, wid), min_gap)
+    )
+    return adj
+
+
+def _component_labels(adj: NDArray[np.bool_], n_true: int) -> NDArray[np.intp]:
+    """Connected components of a symmetric (n, n) adjacency with a true diagonal: the label
+    (n,) of each node is the smallest member of its component (transitive closure by boolean
+    matrix squaring: log2(n) small products, no Python loop over nodes); ``n_true`` the
+    number of true entries of ``adj``."""
+    a = adj.astype(np.float32)
+    cnt = n_true
+    while True:
+        a = np.minimum(a @ a, 1.0)
+        c = int(np.count_nonzero(a))
+        if c == cnt:
+            break
+        cnt = c
+    return np.asarray(np.argmax(a, axis=1), dtype=np.intp)
+
+
+_MIN_MAX_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])  # box (r0, r1, c0, c1): min, max, min, max
+
+
+def _merged_boxes(
+    boxes: NDArray[np.float64], group: NDArray[np.intp], n: int
+) -> NDArray[np.float64]:
+    """Union box (n, 4) of each group (0..n-1) of ``boxes`` (m, 4): the maxima taken as minima
+    of the negated values, all four in one masked reduction over a (n, m) membership."""
+    member = group[None, :] == np.arange(n)[:, None]
+    signed = boxes * _MIN_MAX_SIGNS
+    merged = np.where(member[:, :, None], signed[None], np.inf).min(axis=1) * _MIN_MAX_SIGNS
+    return np.asarray(merged, dtype=np.float64)
 
 
 def _merge_groups(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.intp]:
@@ -375,93 +508,393 @@ def _merge_groups(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.intp
     gap across the stripes is at most ``max(min_gap, 0.8 x`` the wider one's width) (dark
     stripes, the quiet up to half a small lamp, interrupt a lamp) -- the criterion of the
     reference detector's merge. It is applied to the pieces, then again to the merged boxes (a
-    lamp's box grows), until nothing changes; every step is a vectorised pairwise test and a
-    transitive closure by boolean matrix squaring (no per-piece Python loop)."""
+    lamp's box grows), until nothing changes. Groups are numbered in order of their smallest
+    member. A frame has a few pieces per lamp: up to ``_SMALL_MERGE`` pieces the pairs are
+    tested in plain Python (each numpy call costs as much as dozens of scalar tests); beyond,
+    every step is a vectorised pairwise test and a transitive closure."""
+    if boxes.shape[0] <= _SMALL_MERGE:
+        return np.asarray(_merge_groups_small(boxes.tolist(), min_gap), dtype=np.intp)
     group = np.arange(boxes.shape[0], dtype=np.intp)
     b = boxes
     while b.shape[0] > 1:
-        r0, r1, c0, c1 = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-        wid = c1 - c0
-        ov = np.minimum.outer(c1, c1) - np.maximum.outer(c0, c0)
-        gap = np.maximum.outer(r0, r0) - np.minimum.outer(r1, r1)
-        adj = (ov >= 0.3 * np.minimum.outer(wid, wid)) & (
-            gap <= np.maximum(0.8 * np.maximum.outer(wid, wid), min_gap)
-        )
-        a = adj.astype(np.float32)
-        cnt = int(np.count_nonzero(adj))
-        while True:  # transitive closure
-            a = np.minimum(a @ a, 1.0)
-            c = int(np.count_nonzero(a))
-            if c == cnt:
-                break
-            cnt = c
-        lab = np.argmax(a, axis=1)  # smallest member of each component
-        uniq, inv = np.unique(lab, return_inverse=True)
-        if uniq.size == b.shape[0]:
+        adj = _joinable(b, min_gap)
+        n_adj = int(np.count_nonzero(adj))
+        if n_adj == b.shape[0]:  # only the diagonal: nothing joins
             break
+        smallest = _component_labels(adj, n_adj)
+        # Renumber the components 0..k-1 in order of their smallest member.
+        new_id = np.cumsum(smallest == np.arange(smallest.size)) - 1
+        inv = new_id[smallest]
         group = inv[group]
-        order = np.argsort(inv, kind="stable")
-        starts = _starts(inv[order])
-        bo = b[order]
-        b = np.stack(
-            [
-                np.minimum.reduceat(bo[:, 0], starts),
-                np.maximum.reduceat(bo[:, 1], starts),
-                np.minimum.reduceat(bo[:, 2], starts),
-                np.maximum.reduceat(bo[:, 3], starts),
-            ],
-            axis=1,
-        )
+        b = _merged_boxes(b, inv, int(new_id[-1]) + 1)
     return group
 
 
-def _fit_ellipses(
-    pts_u: NDArray[np.float64], pts_v: NDArray[np.float64], valid: NDArray[np.bool_]
-) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Batched algebraic ellipse fits to outline points ``(pts_u, pts_v)`` (G, N) where
-    ``valid`` (G, N).
+_SMALL_MERGE = 32  # pieces: the plain Python merge is faster up to about here
+
+
+def _merge_groups_small(boxes: list[list[float]], min_gap: float) -> list[int]:
+    """:func:`_merge_groups` for a few boxes, in plain Python: union-find over the pairs that
+    can overlap along the stripes (boxes sorted by their first column: a box's candidates end
+    at the first one starting past its last column)."""
+    group = list(range(len(boxes)))
+    cur = boxes
+    while len(cur) > 1:
+        n = len(cur)
+        root = list(range(n))
+        by_c0 = sorted(range(n), key=lambda k: cur[k][2])
+        for a, i in enumerate(by_c0):
+            r0, r1, c0, c1 = cur[i]
+            wi = c1 - c0
+            for j in by_c0[a + 1 :]:
+                s0, s1, d0, d1 = cur[j]
+                if d0 > c1:  # so do all later ones: no overlap
+                    break
+                wj = d1 - d0
+                overlap = (c1 if c1 < d1 else d1) - d0  # d0 >= c0
+                gap = (r0 if r0 > s0 else s0) - (r1 if r1 < s1 else s1)
+                if overlap >= 0.3 * (wi if wi < wj else wj) and gap <= max(
+                    0.8 * (wi if wi > wj else wj), min_gap
+                ):
+                    ri, rj = _find(root, i), _find(root, j)
+                    root[max(ri, rj)] = min(ri, rj)
+        label = [_find(root, i) for i in range(n)]
+        smallest = sorted(set(label))
+        if len(smallest) == n:
+            break
+        new_id = {r: k for k, r in enumerate(smallest)}
+        inv = [new_id[r] for r in label]
+        group = [inv[g] for g in group]
+        merged = [[math.inf, -math.inf, math.inf, -math.inf] for _ in smallest]
+        for k, (r0, r1, c0, c1) in zip(inv, cur, strict=True):
+            m = merged[k]
+            m[0], m[1], m[2], m[3] = min(m[0], r0), max(m[1], r1), min(m[2], c0), max(m[3], c1)
+        cur = merged
+    return group
+
+
+def _find(root: list[int], i: int) -> int:
+    """Root of ``i`` in a union-find forest whose roots are each tree's smallest member."""
+    while root[i] != i:
+        i = root[i]
+    return i
+
+
+def _lamp_lines(
+    piece: NDArray[Any],
+    line_row: NDArray[Any],
+    cf: NDArray[Any],
+    cl: NDArray[Any],
+    s_r: int,
+    s_c: int,
+    n_rs: int,
+    min_bright_px: int,
+) -> LineRecords | None:
+    """Stripe pieces (the records of :func:`_components`) merged into lamps
+    (:func:`_merge_groups`); lamps with fewer than ``min_bright_px`` bright samples dropped.
+
+    Returns one record per (lamp, sampled line), sorted by lamp then line: the line, its first
+    and last bright sample; and per lamp the number of its records and the index of its first
+    (``None`` if no lamp is left)."""
+    ps = _starts(piece)
+    pe = np.concatenate([ps[1:], [piece.size]])
+    boxes = np.empty((ps.size, 4))
+    boxes[:, 0] = line_row[ps] * s_r
+    boxes[:, 1] = (line_row[pe - 1] + 1) * s_r
+    boxes[:, 2] = np.minimum.reduceat(cf, ps) * s_c
+    boxes[:, 3] = (np.maximum.reduceat(cl, ps) + 1) * s_c
+    n_samples = np.add.reduceat(cl - cf + 1, ps)  # an upper bound of the bright samples
+    piece_group = _merge_groups(boxes, min_gap=2.0 * s_r)
+    n_groups = int(piece_group.max()) + 1
+    keep = np.bincount(piece_group, weights=n_samples, minlength=n_groups) >= max(min_bright_px, 1)
+    if n_groups == ps.size and keep.all():  # one piece per lamp: the records are per lamp
+        return line_row, cf, cl, pe - ps, ps
+    if not keep.any():
+        return None
+    grp = (np.cumsum(keep) - 1)[piece_group[piece]]  # groups renumbered 0..G-1
+    if not keep.all():
+        sel = keep[piece_group[piece]]
+        grp, line_row, cf, cl = grp[sel], line_row[sel], cf[sel], cl[sel]
+    n_g = int(keep.sum())
+    key = grp * n_rs + line_row
+    if n_g < ps.size:  # pieces were merged: combine their records line by line
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        st = _starts(key)
+        cf = np.minimum.reduceat(cf[order], st)
+        cl = np.maximum.reduceat(cl[order], st)
+        key = key[st]
+    line_grp = key // n_rs
+    line_row = key - line_grp * n_rs
+    per = np.bincount(line_grp, minlength=n_g)
+    off = np.concatenate([[0], np.cumsum(per)[:-1]])
+    return line_row, cf, cl, per, off
+
+
+def _pick_lines(
+    per: NDArray[np.intp], off: NDArray[np.intp], m: int
+) -> tuple[NDArray[np.intp], NDArray[np.bool_]]:
+    """Up to ``m`` of each lamp's line records, spread evenly: indices (G, m) into the records
+    (unused slots repeat the lamp's first) and a mask (G, m) of the used slots."""
+    slot, centre = _slots(m)
+    take = np.minimum(per, m)
+    used = slot < take[:, None]
+    idx = off[:, None] + (centre * (per / take)[:, None]).astype(np.intp)
+    return np.where(used, idx, off[:, None]), used
+
+
+@functools.lru_cache(maxsize=8)
+def _slots(m: int) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """(1, m) slot numbers ``k`` and slot centres ``k + 0.5`` of :func:`_pick_lines`."""
+    k = np.arange(m)[None, :]
+    centre = np.asarray(k + 0.5, dtype=np.float64)
+    k.setflags(write=False)
+    centre.setflags(write=False)
+    return k, centre
+
+
+@functools.lru_cache(maxsize=16)
+def _window_offsets(lw: int) -> NDArray[np.intp]:
+    """(2, lw) column offsets of a window read from outside the lamp inwards: at a run's left
+    end (0, 1, 2, ...) and at its right end (0, -1, -2, ...). Cached (read-only)."""
+    ar = np.arange(lw, dtype=np.intp)
+    out = np.stack([ar, -ar])
+    out.setflags(write=False)
+    return out
+
+
+def _chord_windows(
+    img: NDArray[Any],
+    rows: NDArray[Any],
+    first: NDArray[Any],
+    last: NDArray[Any],
+    s_c: int,
+) -> tuple[NDArray[np.intp], NDArray[Any]]:
+    """Full-resolution windows at both ends of the bright run on each line ``rows`` (any
+    shape S), ``first`` / ``last`` its first / last bright sample: columns (S, 2, lw) (clipped to
+    the image) and their grey levels, read from the sample outside the run inwards, past the
+    first bright sample (``lw = 2 s_c + 2``)."""
+    lw = 2 * s_c + 2
+    start = np.empty((*first.shape, 2, 1), dtype=np.intp)
+    start[..., 0, 0] = (first - 1) * s_c
+    start[..., 1, 0] = (last + 1) * s_c
+    cols = start + _window_offsets(lw)
+    np.maximum(cols, 0, out=cols)  # clip: np.clip's wrapper costs more than both ufuncs
+    np.minimum(cols, img.shape[1] - 1, out=cols)
+    return cols, _gather(img, rows[..., None, None], cols)
+
+
+def _window_edges(
+    cols: NDArray[np.intp], vals: NDArray[Any], bg: float, thr: float
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.intp], NDArray[np.bool_]]:
+    """Per window (shape (S, lw) of :func:`_chord_windows`): the sub-pixel column where the grey
+    level first crosses half way from ``bg`` to the window's maximum (interpolated between the
+    pixels either side) and whether it is a real crossing; the column of the first pixel above
+    ``thr`` and whether there is one. Each (S,)."""
+    shape, lw = vals.shape[:-1], vals.shape[-1]
+    v = vals.reshape(-1, lw)
+    c = cols.reshape(-1)
+    peak = np.maximum.reduce(v, axis=1)
+    level = peak.astype(np.float32)
+    half = 0.5 * (np.float32(bg) + level)
+    j = (v > half[:, None]).argmax(axis=1)
+    inside = j > 0  # the window starts below half: a real crossing
+    at = np.arange(0, v.size, lw)
+    i1 = at + j
+    i0 = i1 - inside
+    vf = v.reshape(-1)
+    v1 = vf[i1].astype(np.float32)
+    v0 = vf[i0].astype(np.float32)
+    u1, u0 = c[i1], c[i0]
+    step = v1 - v0
+    np.maximum(step, np.float32(1e-6), out=step)
+    frac = (half - v0) / step
+    np.maximum(frac, 0.0, out=frac)
+    np.minimum(frac, 1.0, out=frac)
+    edge = u0 + (u1 - u0) * frac
+    ok = inside & (u1 != u0) & (level > thr)
+    first_lit = c[at + (v > thr).argmax(axis=1)]
+    lit = peak > thr
+    return (edge.reshape(shape), ok.reshape(shape), first_lit.reshape(shape),
+            lit.reshape(shape))  # fmt: skip
+
+
+def _fit_conics(
+    edge_u: NDArray[np.float64], rows: NDArray[Any], valid: NDArray[np.bool_]
+) -> list[list[float]]:
+    """Batched algebraic ellipse fits to the outline points of G lamps: columns ``edge_u``
+    (G, m, 2) at both ends of the lamps' lines ``rows`` (G, m), where ``valid`` (G, m, 2).
 
     Least squares for the conic ``A x^2 + B xy + C y^2 + D x + E y = 1`` in coordinates
     centred on each lamp's mean point (which lies inside the disc, so the constant term cannot
     vanish; OpenCV's ``fitEllipse`` uses the same normalisation, which is less biased on the
-    partial arcs of a lamp whose top or bottom is dark than ``A + C = 1``); returns (G, 5)
-    ``(cu, cv, a, b, theta)`` (see module conventions) and a mask of fits that are real
-    ellipses from >= 8 points."""
-    w = valid.astype(np.float64)
-    cnt = w.sum(axis=1)
+    partial arcs of a lamp whose top or bottom is dark than ``A + C = 1``) and scaled by the
+    points' RMS radius. Returns per lamp ``[A, B, C, D, E, half_gap, theta, mean_u, mean_v,
+    scale, n_points]`` (``half_gap`` half the eigenvalue gap of ``[[A, B/2], [B/2, C]]``,
+    ``theta`` its major axis), plain floats for :func:`_conic_ellipse`: the rest of the
+    conversion is a few scalar operations per lamp, cheaper in Python than as numpy calls on
+    arrays of a dozen lamps. (u and v go through each step together, as (G, 2, N).)"""
+    g, m = rows.shape
+    grid = np.empty((g, 2, m, 2))  # lamp, coordinate (u, v), line, end
+    grid[:, 0] = edge_u
+    grid[:, 1] = rows[..., None]
+    pts = grid.reshape(g, 2, 2 * m)
+    w = valid.reshape(g, 2 * m).astype(np.float64)
+    cnt = np.add.reduce(w, axis=1)
     safe = np.maximum(cnt, 1.0)[:, None]
-    mu = (pts_u * w).sum(axis=1, keepdims=True) / safe
-    mv = (pts_v * w).sum(axis=1, keepdims=True) / safe
-    x = (pts_u - mu) * w
-    y = (pts_v - mv) * w
-    scale = np.sqrt((x * x + y * y).sum(axis=1, keepdims=True) / safe) + 1e-9
-    x /= scale
-    y /= scale
-    design = np.stack([x * x, x * y, y * y, x, y], axis=2)
+    w2 = w[:, None]
+    mean = np.add.reduce(pts * w2, axis=2) / safe  # (G, 2)
+    xy = (pts - mean[:, :, None]) * w2
+    sq = xy * xy
+    scale = np.sqrt(np.add.reduce(sq[:, 0] + sq[:, 1], axis=1, keepdims=True) / safe) + 1e-9
+    xy /= scale[:, :, None]
+    x, y = xy[:, 0], xy[:, 1]
+    design = np.empty((g, 2 * m, 5))
+    np.multiply(x, x, out=design[..., 0])
+    np.multiply(x, y, out=design[..., 1])
+    np.multiply(y, y, out=design[..., 2])
+    design[..., 3:] = xy.transpose(0, 2, 1)
     dt = design.transpose(0, 2, 1)
     ata = dt @ design
-    ata += 1e-9 * np.eye(5)
-    p = np.linalg.solve(ata, dt @ w[..., None])[..., 0].T
-    ca, cb, cc, cd, ce = p[0], p[1], p[2], p[3], p[4]
+    ata += _RIDGE
+    out = np.empty((g, 11))
+    p = out[:, :5]
+    p[...] = np.linalg.solve(ata, dt @ w[..., None])[..., 0]
+    diff = p[:, 0] - p[:, 2]
+    out[:, 5] = np.hypot(0.5 * diff, 0.5 * p[:, 1])
+    out[:, 6] = 0.5 * np.arctan2(p[:, 1], diff)
+    out[:, 7:9] = mean
+    out[:, 9] = scale[:, 0]
+    out[:, 10] = cnt
+    fits: list[list[float]] = out.tolist()
+    return fits
+
+
+_LEFT_RIGHT = np.array([1, -1])  # window ends: the left's column, the right's negated
+_RIDGE = 1e-9 * np.eye(5)  # keeps the normal equations of a degenerate point set solvable
+
+
+def _conic_ellipse(fit: Sequence[float]) -> Ellipse | None:
+    """``(cu, cv, a, b, theta)`` of one :func:`_fit_conics` row (``a`` along ``theta``, the
+    larger eigenvalue), or ``None`` unless it is a real ellipse from >= 8 points."""
+    ca, cb, cc, cd, ce, half_gap, theta, mu, mv, s, cnt = fit
     det = 4.0 * ca * cc - cb * cb
-    ok = (cnt >= 8) & (det > 1e-12)
-    det = np.where(ok, det, 1.0)
+    if not (cnt >= 8 and det > 1e-12):
+        return None
     x0 = (cb * ce - 2.0 * cc * cd) / det
     y0 = (cb * cd - 2.0 * ca * ce) / det
     f0 = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 - 1.0
     mean_l = 0.5 * (ca + cc)
-    half_diff = np.hypot(0.5 * (ca - cc), 0.5 * cb)
-    lam_hi, lam_lo = mean_l + half_diff, mean_l - half_diff  # of [[A, B/2], [B/2, C]]
-    ok &= (f0 < 0) & (lam_lo > 1e-12)
-    neg = np.where(ok, -f0, 1.0)
-    s = scale[:, 0]
-    out = np.empty((pts_u.shape[0], 5))
-    out[:, 0] = mu[:, 0] + x0 * s
-    out[:, 1] = mv[:, 0] + y0 * s
-    out[:, 2] = np.sqrt(neg / np.maximum(lam_hi, 1e-12)) * s  # along theta (larger eigenvalue)
-    out[:, 3] = np.sqrt(neg / np.maximum(lam_lo, 1e-12)) * s
-    out[:, 4] = 0.5 * np.arctan2(cb, ca - cc)
-    return out, ok & np.isfinite(out).all(axis=1)
+    lam_hi, lam_lo = mean_l + half_gap, mean_l - half_gap
+    if not (f0 < 0 and lam_lo > 1e-12):
+        return None
+    ell = (mu + x0 * s, mv + y0 * s, math.sqrt(-f0 / max(lam_hi, 1e-12)) * s,
+           math.sqrt(-f0 / max(lam_lo, 1e-12)) * s, theta)  # fmt: skip
+    return ell if all(math.isfinite(v) for v in ell) else None
+
+
+def _extent_across(
+    img: NDArray[Any],
+    line_row: NDArray[Any],
+    cf: NDArray[Any],
+    cl: NDArray[Any],
+    per: NDArray[np.intp],
+    off: NDArray[np.intp],
+    s_r: int,
+    s_c: int,
+    thr: float,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """First and last + 1 full-resolution row (G,) of each lamp: the rows between its first
+    (last) bright sampled line and the sampled line before (after) it that hold a pixel above
+    ``thr`` over that line's chord extend it."""
+    h, w = img.shape
+    n_g = per.size
+    ends = np.concatenate([off, off + per - 1])  # each lamp's first, then last line record
+    edge = line_row[ends] * s_r
+    r_top, r_bot = edge[:n_g], edge[n_g:] + 1
+    if s_r <= 1:
+        return r_top, r_bot
+    dk = np.arange(1, s_r)
+    rows = np.concatenate([edge[:n_g, None] - dk, edge[n_g:, None] + dk])  # (2G, s_r - 1)
+    lo, hi = (cf[ends] - 1) * s_c, (cl[ends] + 1) * s_c  # the end line's chord, a sample wider
+    # Columns past a chord's end repeat its last one, and rows outside the image the border
+    # row: neither changes "any pixel lit", and the border row is also tested at its own
+    # distance, so clamping the extent to the image below gives the same rows as skipping
+    # them (without masks).
+    cols = np.minimum(lo[:, None] + np.arange(int((hi - lo).max()) + 1), hi[:, None])
+    np.maximum(rows, 0, out=rows)
+    np.minimum(rows, h - 1, out=rows)
+    np.maximum(cols, 0, out=cols)
+    np.minimum(cols, w - 1, out=cols)
+    v = _gather(img, rows[:, :, None], cols[:, None, :])
+    far = np.where(np.logical_or.reduce(v > thr, axis=2), dk, 0).max(axis=1)
+    return np.maximum(r_top - far[:n_g], 0), np.minimum(r_bot + far[n_g:], h)
+
+
+def _sampled_region(
+    box: Sequence[int],
+    ell: Ellipse | None,
+    n_points: int,
+    h: int,
+    w: int,
+    thr: float,
+    bg: float,
+    axis: StripeAxis,
+    min_diameter_px: float,
+) -> LampRegion:
+    """LampRegion (original image coordinates) of :func:`detect_regions` from a working-frame
+    box (r0, r1, c0, c1) and its fitted disc (``None``: the centre is the box centre).
+
+    The fit is kept only if it is a plausible disc: centre near the box; extent along the
+    stripes (well measured: the bright lines' ends) matching the box's; not much longer
+    across them than along (a tilted disc's image is a mild ellipse; dark stripes may hide its
+    top or bottom, never widen it), nor a flat cap (e.g. the bright top of a cut lamp)."""
+    r0, r1, c0, c1 = box
+    span = max(r1 - r0, c1 - c0)
+    half_w = 0.5 * (c1 - c0)
+    ok = False
+    if ell is not None:
+        cu, cv, ea, eb, th = ell
+        ca, sa = math.cos(th), math.sin(th)
+        # The disc's half extents along u and v (only compared with tolerances of pixels).
+        ext_u, ext_v = math.hypot(ea * ca, eb * sa), math.hypot(ea * sa, eb * ca)
+        ok = (
+            min(ea, eb) > 0.5
+            and c0 - span <= cu <= c1 + span
+            and r0 - span <= cv <= r1 + span
+            and abs(ext_u - half_w) <= 0.25 * half_w + 2.0
+            and 0.55 * half_w - 2.0 <= ext_v <= 1.4 * half_w + 2.0
+        )
+    cut = r0 == 0 or c0 == 0 or r1 == h or c1 == w
+    if ok and ell is not None:
+        cut = cut or cu - ext_u < -1.0 or cv - ext_v < -1.0 or cu + ext_u > w or cv + ext_v > h
+        center = (cu, cv)
+        diameter = 2.0 * max(ea, eb)
+    else:
+        # Without a plausible outline the disc may run out of the image across the stripes
+        # through dark stripes: near that border, call it cut (its centre is unreliable).
+        cut = cut or r0 < c1 - c0 or h - r1 < c1 - c0
+        center = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1))
+        diameter = float(span)
+        ell = None
+    if axis == "cols":  # back from the transposed working frame
+        bbox = (r0, c0, r1 - r0, c1 - c0)
+        center = (center[1], center[0])
+        if ell is not None:
+            ell = (ell[1], ell[0], ell[2], ell[3], np.pi / 2.0 - ell[4])
+    else:
+        bbox = (c0, r0, c1 - c0, r1 - r0)
+    return LampRegion(
+        bbox=bbox,
+        center=center,
+        cut_by_border=cut,
+        too_small=diameter < min_diameter_px,
+        stripes_along=axis,
+        ellipse=ell,
+        threshold=thr,
+        background=bg,
+        n_edge_points=n_points,
+    )
 
 
 def detect_regions(
@@ -489,187 +922,57 @@ def detect_regions(
     at full resolution in a short window there (the first pixel above the threshold for the
     bbox, the sub-pixel half-level crossing for the outline); the rows between the first (last)
     bright sampled line and the one before (after) it are checked at full resolution for the
-    bbox; all ellipses are fitted at once (:func:`_fit_ellipses`). No per-lamp Python loop
-    except building the results.
+    bbox; all ellipses are fitted at once (:func:`_fit_conics`). Every step is vectorised over
+    the lamps except the last few scalar operations per lamp (:func:`_conic_ellipse`,
+    :func:`_sampled_region`), which build the results. Bright tests on uint8 go through
+    ``cv2.threshold`` and image reads through flat indices (:func:`_bright_u8`,
+    :func:`_gather`): on a 1600 x 1200 frame each numpy call counts (about 1 ms in all).
     """
-    image = _grey(image)
-    bg, _, thr_auto = image_levels(image, stride, threshold_fraction=threshold_fraction)
+    image = _working(_grey(image), "rows")  # (H, W) or ValueError
+    s_c = max(stride, 1)  # along the stripes
+    s_r = max(stride // 3, 1)  # across the stripes
+    # One strided pass over the image serves the levels and (row stripes) the mask:
+    # image_levels' stride sample is every (s_c / s_r)-th row of the mask's sample.
+    grid = np.ascontiguousarray(image[::s_r, ::s_c])
+    lv = grid[:: s_c // s_r] if s_c % s_r == 0 else image[::s_c, ::s_c]
+    bg, _, thr_auto = _levels(lv, image, _MIN_CONTRAST, threshold_fraction)
     thr = thr_auto if threshold is None else float(threshold)
-    if thr > 255 and np.asarray(image).dtype == np.uint8:
+    if thr > 255 and image.dtype == np.uint8:
         return []
     axis = stripes_along or stripe_axis(image, thr, stride)
     img = _working(image, axis)
     h, w = img.shape
-    s_c = max(stride, 1)  # along the stripes
-    s_r = max(stride // 3, 1)  # across the stripes
-    sample = img[::s_r, ::s_c]
-    if sample.dtype == np.uint8:
-        mask = np.asarray(cv2.compare(sample, np.array([float(thr)]), cv2.CMP_GT), dtype=np.uint8)
-    else:
-        mask = np.ascontiguousarray(sample > thr).view(np.uint8)
+    mask = _sample_mask(image, grid, axis, s_r, s_c, thr)
     piece, line_row, cf, cl = _components(mask, bridge=3)
     if piece.size == 0:
         return []
-    ps = _starts(piece)
-    pe = np.concatenate([ps[1:], [piece.size]])
-    boxes = np.empty((ps.size, 4))
-    boxes[:, 0] = line_row[ps] * s_r
-    boxes[:, 1] = (line_row[pe - 1] + 1) * s_r
-    boxes[:, 2] = np.minimum.reduceat(cf, ps) * s_c
-    boxes[:, 3] = (np.maximum.reduceat(cl, ps) + 1) * s_c
-    n_samples = np.add.reduceat(cl - cf + 1, ps)  # an upper bound of the bright samples
-    piece_group = _merge_groups(boxes, min_gap=2.0 * s_r)
-    n_groups = int(piece_group.max()) + 1
-    keep = np.bincount(piece_group, weights=n_samples, minlength=n_groups) >= max(min_bright_px, 1)
-    if not keep.any():
+    lamps = _lamp_lines(piece, line_row, cf, cl, s_r, s_c, mask.shape[0], min_bright_px)
+    if lamps is None:
         return []
-    grp = (np.cumsum(keep) - 1)[piece_group[piece]]  # groups renumbered 0..G-1
-    if not keep.all():
-        sel = keep[piece_group[piece]]
-        grp, line_row, cf, cl = grp[sel], line_row[sel], cf[sel], cl[sel]
-    n_g = int(keep.sum())
-    # Per (group, sampled line): first and last bright sample.
-    n_rs = mask.shape[0]
-    key = grp * n_rs + line_row
-    if n_g < ps.size:  # pieces were merged: combine their records line by line
-        order = np.argsort(key, kind="stable")
-        key = key[order]
-        st = _starts(key)
-        cf = np.minimum.reduceat(cf[order], st)
-        cl = np.maximum.reduceat(cl[order], st)
-        key = key[st]
-    line_grp = key // n_rs
-    line_row = key - line_grp * n_rs
-    per = np.bincount(line_grp, minlength=n_g)
-    off = np.concatenate([[0], np.cumsum(per)[:-1]])
-    # Up to ``edge_lines`` lines per group, spread evenly: (G, m).
-    m = max(int(edge_lines), 4)
-    k = np.arange(m)
-    take = np.minimum(per, m)
-    pick_ok = k[None, :] < take[:, None]
-    idx = off[:, None] + ((k[None, :] + 0.5) * (per / take)[:, None]).astype(np.intp)
-    idx = np.where(pick_ok, idx, off[:, None])
+    line_row, cf, cl, per, off = lamps
+    idx, used = _pick_lines(per, off, max(int(edge_lines), 4))
     rows = line_row[idx] * s_r
-    lw = 2 * s_c + 2
-    ar = np.arange(lw)
-    cols = np.empty((n_g, m, 2, lw), dtype=np.intp)  # windows, from outside the disc inwards
-    cols[:, :, 0] = (cf[idx] - 1)[..., None] * s_c + ar
-    cols[:, :, 1] = (cl[idx] + 1)[..., None] * s_c - ar
-    np.clip(cols, 0, w - 1, out=cols)
-    vals = img[rows[..., None, None], cols]
-    level = vals.max(axis=3).astype(np.float32)
-    half = 0.5 * (np.float32(bg) + level)
-    j = np.argmax(vals > half[..., None], axis=3)[..., None]
-    jm = np.maximum(j - 1, 0)
-    v1 = np.take_along_axis(vals, j, 3)[..., 0].astype(np.float32)
-    v0 = np.take_along_axis(vals, jm, 3)[..., 0].astype(np.float32)
-    u1 = np.take_along_axis(cols, j, 3)[..., 0]
-    u0 = np.take_along_axis(cols, jm, 3)[..., 0]
-    frac = np.clip((half - v0) / np.maximum(v1 - v0, np.float32(1e-6)), 0.0, 1.0)
-    edge_u = u0 + (u1 - u0) * frac
-    ok = pick_ok[..., None] & (j[..., 0] > 0) & (u1 != u0) & (level > thr)
-    ell, ell_ok = _fit_ellipses(
-        edge_u.reshape(n_g, 2 * m),
-        np.repeat(rows, 2, axis=1).astype(np.float64),
-        ok.reshape(n_g, 2 * m),
-    )
-    n_pts = ok.reshape(n_g, -1).sum(axis=1)
-    # Bbox along the stripes: first / last pixel above the threshold in the windows.
-    bright = vals > thr
-    ub = np.take_along_axis(cols, np.argmax(bright, axis=3)[..., None], 3)[..., 0]
-    has = bright.any(axis=3) & pick_ok[..., None]
-    bc0 = np.where(has[..., 0], ub[..., 0], w).min(axis=1)
-    bc1 = np.where(has[..., 1], ub[..., 1], -1).max(axis=1) + 1
-    # Bbox across the stripes: the rows between the first (last) bright sampled line and the
-    # sampled line before (after) it, over that line's chord.
-    g_first, g_last = off, off + per - 1
-    r_top, r_bot = line_row[g_first] * s_r, line_row[g_last] * s_r + 1
-    if s_r > 1:
-        gi = np.concatenate([g_first, g_last])
-        dk = np.arange(1, s_r)
-        rr = np.concatenate([r_top[:, None] - dk, r_bot[:, None] - 1 + dk])  # (2G, s_r - 1)
-        span = int((cl[gi] - cf[gi]).max() + 2) * s_c + 1
-        c_all = (cf[gi] - 1)[:, None] * s_c + np.arange(span)
-        c_ok = c_all <= ((cl[gi] + 1) * s_c)[:, None]
-        v = img[np.clip(rr, 0, h - 1)[:, :, None], np.clip(c_all, 0, w - 1)[:, None, :]]
-        lit = ((v > thr) & c_ok[:, None, :]).any(axis=2) & (rr >= 0) & (rr < h)
-        far = np.where(lit, dk, 0).max(axis=1)
-        r_top = r_top - far[:n_g]
-        r_bot = r_bot + far[n_g:]
-    bad_c = bc0 >= bc1
-    bc0 = np.where(bad_c, cf[g_first] * s_c, bc0)
-    bc1 = np.where(bad_c, cl[g_first] * s_c + 1, bc1)
-    return _regions(
-        np.stack([r_top, r_bot, bc0, bc1], axis=1), ell, ell_ok, n_pts, h, w, thr, bg, axis,
-        min_diameter_px,
-    )  # fmt: skip
-
-
-def _regions(
-    boxes: NDArray[np.int64],
-    ell: NDArray[np.float64],
-    ell_ok: NDArray[np.bool_],
-    n_pts: NDArray[np.int64],
-    h: int,
-    w: int,
-    thr: float,
-    bg: float,
-    axis: StripeAxis,
-    min_diameter_px: float,
-) -> list[LampRegion]:
-    """Vectorised :func:`_region` for G lamps: ``boxes`` (G, 4) working-frame (r0, r1, c0,
-    c1), ellipses (G, 5) with their validity (G,), outline point counts (G,); sorted by
-    (v, u) of the centres."""
-    r0, r1, c0, c1 = (boxes[:, i].astype(np.float64) for i in range(4))
-    cu, cv, ea, eb, th = (ell[:, i] for i in range(5))
-    span = np.maximum(r1 - r0, c1 - c0)
-    ok = (
-        ell_ok
-        & (np.minimum(ea, eb) > 0.5)
-        & (cu >= c0 - span) & (cu <= c1 + span) & (cv >= r0 - span) & (cv <= r1 + span)
-    )  # fmt: skip
-    ca, sa = np.cos(th), np.sin(th)
-    ext_u, ext_v = np.hypot(ea * ca, eb * sa), np.hypot(ea * sa, eb * ca)
-    # A plausible disc: its extent along the stripes (well measured: the bright lines' ends)
-    # matches the box's, and it is not much longer across them than along (a tilted disc's
-    # image is a mild ellipse; dark stripes may hide its top or bottom, never widen it).
-    half_w = 0.5 * (c1 - c0)
-    ok &= (np.abs(ext_u - half_w) <= 0.25 * half_w + 2.0) & (ext_v <= 1.4 * half_w + 2.0)
-    ok &= ext_v >= 0.55 * half_w - 2.0  # not a flat cap (e.g. the bright top of a cut lamp)
-    cut = (r0 == 0) | (c0 == 0) | (r1 == h) | (c1 == w)
-    # Without a plausible outline the disc may run out of the image across the stripes
-    # through dark stripes: near that border, call it cut (its centre is unreliable).
-    cut |= ~ok & ((r0 < c1 - c0) | (h - r1 < c1 - c0))
-    cut |= ok & ((cu - ext_u < -1.0) | (cv - ext_v < -1.0) | (cu + ext_u > w) | (cv + ext_v > h))
-    ccu = np.where(ok, cu, 0.5 * (c0 + c1 - 1))
-    ccv = np.where(ok, cv, 0.5 * (r0 + r1 - 1))
-    small = np.where(ok, 2.0 * np.maximum(ea, eb), span) < min_diameter_px
-    if axis == "cols":  # back from the transposed working frame
-        bb = np.stack([boxes[:, 0], boxes[:, 2], boxes[:, 1] - boxes[:, 0],
-                       boxes[:, 3] - boxes[:, 2]], axis=1)  # fmt: skip
-        centres = np.stack([ccv, ccu], axis=1)
-        ells = np.stack([cv, cu, ea, eb, np.pi / 2.0 - th], axis=1)
-    else:
-        bb = np.stack([boxes[:, 2], boxes[:, 0], boxes[:, 3] - boxes[:, 2],
-                       boxes[:, 1] - boxes[:, 0]], axis=1)  # fmt: skip
-        centres = np.stack([ccu, ccv], axis=1)
-        ells = ell
-    bb_l, c_l, e_l = bb.astype(np.int64).tolist(), centres.tolist(), ells.tolist()
-    ok_l, cut_l, small_l, n_l = ok.tolist(), cut.tolist(), small.tolist(), n_pts.tolist()
-    regions = [
-        LampRegion(
-            bbox=(bb_l[g][0], bb_l[g][1], bb_l[g][2], bb_l[g][3]),
-            center=(c_l[g][0], c_l[g][1]),
-            cut_by_border=cut_l[g],
-            too_small=small_l[g],
-            stripes_along=axis,
-            ellipse=(e_l[g][0], e_l[g][1], e_l[g][2], e_l[g][3], e_l[g][4]) if ok_l[g] else None,
-            threshold=thr,
-            background=bg,
-            n_edge_points=n_l[g],
+    cols, vals = _chord_windows(img, rows, cf[idx], cl[idx], s_c)
+    edge_u, ok, first_lit, lit = _window_edges(cols, vals, bg, thr)  # each (G, m, 2)
+    ok &= used[..., None]
+    lit &= used[..., None]
+    fits = _fit_conics(edge_u, rows, ok)
+    # Bbox along the stripes: the first pixel above the threshold in the left windows, the
+    # last in the right ones (their negated columns: one masked minimum for both); a lamp
+    # whose windows hold none keeps the sampled extent of its first line.
+    ends = np.where(lit, first_lit * _LEFT_RIGHT, np.array([w, 1])).min(axis=1)
+    r_top, r_bot = _extent_across(img, line_row, cf, cl, per, off, s_r, s_c, thr)
+    boxes = zip(r_top.tolist(), r_bot.tolist(), ends.tolist(), off.tolist(), strict=True)
+    regions = []
+    for (top, bot, (c0, neg_last), first), fit in zip(boxes, fits, strict=True):
+        c1 = 1 - neg_last
+        if c0 >= c1:
+            c0, c1 = int(cf[first]) * s_c, int(cl[first]) * s_c + 1
+        box = (top, bot, c0, c1)
+        ell = _conic_ellipse(fit)
+        regions.append(
+            _sampled_region(box, ell, int(fit[-1]), h, w, thr, bg, axis, min_diameter_px)
         )
-        for g in range(len(bb_l))
-    ]
     return sorted(regions, key=lambda r: (r.center[1], r.center[0]))
 
 

@@ -182,3 +182,76 @@ def test_default_chains_registry_before_cnn_and_no_blind_matched_filter() -> Non
     assert reg[:2] == ["itf-classical", "itf-registry"]
     if "cnn" in reg:
         assert reg.index("cnn") > reg.index("itf-registry")
+
+
+# ---- fast paths of the profile and the classical decoder: same numbers as the generic code ----
+
+
+def _sliding(values: np.ndarray, window: int, mode: str) -> np.ndarray:
+    """The straightforward running max / min / mean (numpy padding + sliding windows)."""
+    window = max(int(window) | 1, 1)
+    if window == 1:
+        return values.copy()
+    pad = window // 2
+    padded = np.pad(values, pad, mode="edge" if mode != "mean" else "reflect")
+    view = np.lib.stride_tricks.sliding_window_view(padded, window)
+    if mode == "max":
+        return np.asarray(view.max(axis=1))
+    return np.asarray(view.min(axis=1) if mode == "min" else view.mean(axis=1))
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 9, 37, 560])
+def test_running_windows_match_sliding_windows_exactly(n: int) -> None:
+    from app.positioning.decode import _running
+
+    rng = np.random.default_rng(n)
+    values = rng.normal(100.0, 50.0, n)
+    for window in (0, 1, 2, 3, 6, 7, 8, 13, 72, 651, 2000):
+        for mode in ("max", "min", "mean"):
+            assert np.array_equal(_running(values, window, mode), _sliding(values, window, mode))
+
+
+def test_percentile_pair_matches_numpy_exactly() -> None:
+    from app.positioning.decode import _percentile_pair
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 30, 31, 557, 1000):
+        for values in (rng.normal(100, 40, n), np.round(rng.uniform(0, 255, n))):
+            got = _percentile_pair(values, 5.0, 95.0)
+            assert got == tuple(np.percentile(values, [5, 95]))
+    nan = np.array([1.0, np.nan, 3.0, 4.0])
+    assert all(np.isnan(v) for v in _percentile_pair(nan, 5.0, 95.0))
+
+
+def test_row_means_views_and_float64_sums(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.positioning import decode
+
+    rng = np.random.default_rng(4)
+    img = rng.integers(0, 256, (300, 200), dtype=np.uint8)
+    rows = np.arange(20, 260, dtype=np.intp)
+    c0 = (40 + (rows % 7)).astype(np.intp)
+    c1 = (150 - (rows % 5)).astype(np.intp)
+    want = np.array([img[r, a : b + 1].mean() for r, a, b in zip(rows, c0, c1, strict=True)])
+    assert np.allclose(decode._row_means(img, rows, c0, c1), want, rtol=0, atol=1e-12)
+    # A transposed view (column stripes) is read in place: same values as a copy.
+    img_t = np.ascontiguousarray(img.T).T
+    assert np.array_equal(decode._row_means(img_t, rows, c0, c1),
+                          decode._row_means(img, rows, c0, c1))  # fmt: skip
+    # Float images, and the float64 integral used where int32 sums could overflow.
+    assert np.allclose(decode._row_means(img.astype(np.float32), rows, c0, c1), want)
+    monkeypatch.setattr(decode, "_INT32_SUM_LIMIT", 0)
+    assert np.array_equal(decode._row_means(img, rows, c0, c1),
+                          decode._row_means(img_t, rows, c0, c1))  # fmt: skip
+    assert np.allclose(decode._row_means(img, rows, c0, c1), want, rtol=0, atol=1e-12)
+
+
+def test_stripe_profile_same_for_rotated_copies() -> None:
+    from app.positioning.decode import stripe_profile
+
+    crop = render_crop("2468", size=360, diameter_px=300, narrow_rows=4.0, rng=1)
+    reg = detect_regions(crop.image)[0]
+    rot = np.ascontiguousarray(crop.image.T)  # column stripes, contiguous
+    reg_t = detect_regions(rot)[0]
+    assert reg_t.stripes_along == "cols"
+    a, b = stripe_profile(crop.image, reg), stripe_profile(rot, reg_t)
+    assert np.array_equal(a.values, b.values) and np.array_equal(a.lines, b.lines)

@@ -233,3 +233,43 @@ def test_linear_too_short_or_conflicting() -> None:
         b, lb = b[1:], lb[1:]
     res = decode_linear(np.concatenate([a, b]), np.concatenate([la, lb]))
     assert res is None or res.uid in {"1111", "2222"}
+
+
+def test_linear_windows_decode_like_cyclic_batch() -> None:
+    # decode_linear rotates its windows by indexing the runs; decode_cyclic_batch rotates
+    # copies: the same numbers, also for garbage, non-alternating and non-positive runs.
+    from app.positioning.itf import _decode_windows
+
+    rng = np.random.default_rng(8)
+    for trial in range(200):
+        if trial % 3:
+            w, lv = _linear(f"{rng.integers(10000):04d}", rng, float(rng.uniform(1.0, 3.0)),
+                            float(rng.uniform(0.0, 0.4)))  # fmt: skip
+        else:
+            n = int(rng.integers(28, 90))
+            w = rng.uniform(0.2, 12.0, n)
+            lv = np.arange(n) % 2 == int(rng.integers(2))
+        if trial % 7 == 0:
+            w[int(rng.integers(w.size))] = [0.0, -1.0, np.inf, np.nan][trial % 4]
+        win = np.lib.stride_tricks.sliding_window_view(w, 28)
+        lwin = np.lib.stride_tricks.sliding_window_view(lv, 28)
+        a, b = _decode_windows(w, lv), decode_cyclic_batch(win, lwin)
+        for name in ("uid", "reversed", "confidence", "tau", "bias", "start"):
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+
+
+def test_fast_median_and_merge_runs() -> None:
+    from app.positioning.itf import fast_median, merge_runs
+
+    rng = np.random.default_rng(9)
+    for n in (1, 2, 3, 10, 51):
+        v = rng.normal(size=n)
+        assert fast_median(v) == float(np.median(v))
+    w = np.array([1.0, 2.0, 3.0, 4.0])
+    mw, ml = merge_runs(w, [True, False, True, False], cyclic=False)
+    assert np.array_equal(mw, w) and list(ml) == [True, False, True, False]
+    assert mw is not w  # a copy: callers may modify it
+    mw, ml = merge_runs(w, [True, True, False, True], cyclic=False)
+    assert list(mw) == [3.0, 3.0, 4.0] and list(ml) == [True, False, True]
+    mw, ml = merge_runs(w, [True, False, True, True], cyclic=True)
+    assert list(mw) == [8.0, 2.0] and list(ml) == [True, False]

@@ -198,3 +198,86 @@ def test_sampling_detector_finds_every_lamp_the_reference_finds() -> None:
     # Perspective and blur move the fitted centre a little; lamps whose top or bottom is dark
     # (a partial arc) are the worst.
     assert float(np.median(errs)) < 0.5 and float(np.percentile(errs, 95)) < 2.5
+
+
+# ---- memory layouts and helpers of the sampling detector ----------------------------------
+
+
+def test_sampling_detector_same_result_for_any_memory_layout(grid_frame: RenderResult) -> None:
+    img = grid_frame.image
+    want = detect_regions(img)
+    padded = np.zeros((img.shape[0] + 10, img.shape[1] + 30), dtype=np.uint8)
+    padded[4 : 4 + img.shape[0], 7 : 7 + img.shape[1]] = img
+    view = padded[4 : 4 + img.shape[0], 7 : 7 + img.shape[1]]  # strided rows: not contiguous
+    assert not view.flags.c_contiguous
+    assert detect_regions(view) == want
+    assert detect_regions(np.asfortranarray(img)) == want
+    # Column stripes: the transposed working frame of a contiguous image, and of a view.
+    rot = np.ascontiguousarray(img.T)
+    want_t = detect_regions(rot)
+    assert all(r.stripes_along == "cols" for r in want_t)
+    assert [r.center for r in want_t] == sorted(
+        [(r.center[1], r.center[0]) for r in want], key=lambda c: (c[1], c[0])
+    )
+    assert detect_regions(np.ascontiguousarray(padded.T)[7 : 7 + img.shape[1], 4:-6]) == want_t
+
+
+def test_bright_mask_matches_numpy_for_any_threshold() -> None:
+    from app.positioning.roi import _bright_u8
+
+    img = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    for thr in (-3.0, 0.0, 0.5, 71.7, 72.0, 254.9, 255.0):
+        assert np.array_equal(_bright_u8(img, thr) > 0, img > thr)
+
+
+def _merge_groups_plain(boxes: np.ndarray, min_gap: float) -> list[int]:
+    """The merge criterion of :func:`_merge_groups`, pairwise in Python, rounds until stable."""
+    group = list(range(len(boxes)))
+    cur = [tuple(b) for b in boxes]
+    while len(cur) > 1:
+        n = len(cur)
+        label = list(range(n))
+
+        def find(i: int, label: list[int] = label) -> int:
+            while label[i] != i:
+                i = label[i]
+            return i
+
+        for i in range(n):
+            for j in range(i + 1, n):
+                a, b = cur[i], cur[j]
+                ov = min(a[3], b[3]) - max(a[2], b[2])
+                gap = max(a[0], b[0]) - min(a[1], b[1])
+                wa, wb = a[3] - a[2], b[3] - b[2]
+                if ov >= 0.3 * min(wa, wb) and gap <= max(0.8 * max(wa, wb), min_gap):
+                    ri, rj = find(i), find(j)
+                    label[max(ri, rj)] = min(ri, rj)
+        roots = sorted({find(i) for i in range(n)})
+        if len(roots) == n:
+            break
+        new = {r: k for k, r in enumerate(roots)}
+        inv = [new[find(i)] for i in range(n)]
+        group = [inv[g] for g in group]
+        merged = []
+        for k in range(len(roots)):
+            mem = [cur[i] for i in range(n) if inv[i] == k]
+            merged.append((min(m[0] for m in mem), max(m[1] for m in mem),
+                           min(m[2] for m in mem), max(m[3] for m in mem)))  # fmt: skip
+        cur = merged
+    return group
+
+
+@pytest.mark.parametrize("small", [0, 32])
+def test_merge_groups_matches_plain_pairwise_merge(
+    small: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app.positioning import roi
+
+    monkeypatch.setattr(roi, "_SMALL_MERGE", small)  # 0: always the vectorised merge
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        n = int(rng.integers(1, 45))
+        r0 = rng.integers(0, 400, n).astype(float)
+        c0 = rng.integers(0, 400, n).astype(float)
+        boxes = np.stack([r0, r0 + rng.integers(3, 40, n), c0, c0 + rng.integers(9, 120, n)], 1)
+        assert list(roi._merge_groups(boxes, 6.0)) == _merge_groups_plain(boxes, 6.0), trial
