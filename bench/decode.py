@@ -10,7 +10,9 @@ to the stripes, defocus of radius K. Columns:
   are installed);
 - ``mf-blind``: the matched-filter decoder of ``registry_decoder`` over all 10,000 UIDs (blind;
   ~200 ms per crop, only with ``--mf-blind``, which also appends it to the blind chain);
-- ``blind-chain``: what ``decode_image`` does blind: classical, then cnn;
+- ``cnn+mf``: CNN proposals at any confidence, each confirmed by the matched filter as a
+  one-lamp registry with its open-set check (the shipped network, then the heavy-blur one);
+- ``blind-chain``: what ``decode_image`` does blind: classical, cnn, then cnn+mf;
 - ``registry``: the registry-constrained decoder alone, registry of 100 lamps (true UID in it);
 - ``reg-chain``: ``decode_image``'s chain with that registry (classical, registry, cnn);
 - ``zxing`` (zxing-cpp, ITF only) and ``zbar`` (pyzbar, I25 only, with ZBar's minimum length
@@ -52,6 +54,7 @@ from app.positioning.geometry import Pose  # noqa: E402
 from app.positioning.registry_decoder import RegistryDecoder  # noqa: E402
 from app.positioning.render import RenderLamp, render_crop, render_frame  # noqa: E402
 from app.positioning.roi import LampRegion, detect_regions, detect_regions_reference  # noqa: E402
+from app.positioning.verified_decoder import verified_decoders  # noqa: E402
 
 FULL_K = {
     "diagonal": [0, 5, 9, 15, 20, 30, 40, 50, 70, 100],
@@ -355,14 +358,17 @@ def main(argv: list[str] | None = None) -> int:
     decoders: dict[str, Callable[[np.ndarray, LampRegion | None, str], str | None]] = {
         "classical": lambda im, r, u: _decode_with(classical, im, r, ctx_blind),
     }
-    # The chains of decode_image (image_decoders): blind classical -> cnn; with a registry
-    # classical -> registry -> cnn. The 10,000-UID matched filter only with --mf-blind.
+    # The chains of decode_image (image_decoders): blind classical -> cnn -> cnn+mf; with a
+    # registry classical -> registry -> cnn. The 10,000-UID matched filter only with --mf-blind.
     blind_chain: list[Decoder] = [classical]
     reg_chain: list[Decoder] = [classical, regdec]
     if cnn is not None:
         decoders["cnn"] = lambda im, r, u: _decode_with(cnn, im, r, ctx_blind)
         blind_chain.append(cnn)
         reg_chain.append(cnn)
+        verified = verified_decoders()
+        decoders["cnn+mf"] = lambda im, r, u: _chain(verified, im, r, ctx_blind)  # type: ignore[arg-type]
+        blind_chain.extend(verified)
     if args.mf_blind:
         decoders["mf-blind"] = lambda im, r, u: _decode_with(mf, im, r, ctx_blind)
         blind_chain.append(mf)

@@ -659,7 +659,11 @@ def main() -> None:
         "batch": args.batch,
         "lr": args.lr,
         "seed": args.seed,
-        "init": None if args.init is None else "fine-tuned from the previous run's weights",
+        "init": (
+            f"{args.init_onnx} (--init-onnx; BatchNorm frozen)"
+            if args.init_onnx is not None
+            else None if args.init is None else "fine-tuned from the previous run's weights"
+        ),
         "heavy_blur_fraction": args.heavy,
         "loss_weight": "1 + min(across-stripe blur lines + 2 x defocus radius, 80) / 40",
         "train_minutes": round(train_min, 1),

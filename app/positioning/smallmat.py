@@ -24,7 +24,7 @@ def solve(a: FloatArray, b: FloatArray) -> FloatArray:
     ok, x = cv2.solve(a, b.reshape(-1, 1), flags=cv2.DECOMP_LU)
     if not ok:
         return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
-    return x.reshape(-1)
+    return np.asarray(x, dtype=np.float64).reshape(-1)
 
 
 def inv(a: FloatArray) -> FloatArray:
@@ -32,7 +32,7 @@ def inv(a: FloatArray) -> FloatArray:
     ok, out = cv2.invert(a, flags=cv2.DECOMP_LU)
     if not ok:
         return np.asarray(np.linalg.inv(a), dtype=np.float64)
-    return out
+    return np.asarray(out, dtype=np.float64)
 
 
 def eigh(a: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -43,4 +43,5 @@ def eigh(a: FloatArray) -> tuple[FloatArray, FloatArray]:
         w, v = np.linalg.eigh(a)
         return np.asarray(w, dtype=np.float64), np.asarray(v, dtype=np.float64)
     # OpenCV: descending values, vectors as rows.
-    return vals.reshape(-1)[::-1], vecs[::-1].T
+    w = np.asarray(vals, dtype=np.float64).reshape(-1)[::-1]
+    return w, np.asarray(vecs, dtype=np.float64)[::-1].T

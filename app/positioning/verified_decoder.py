@@ -16,11 +16,16 @@ for 2..15 ms a lamp (the full 10,000-UID matched filter costs about 200 ms).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
-from app.positioning.cnn_decoder import CnnDecoder
+from app.positioning.cnn_decoder import MODELS_DIR, CnnDecoder
 from app.positioning.decode import DecodeContext, ImageArray, LampDecode
 from app.positioning.registry_decoder import RegistryDecoder
 from app.positioning.roi import LampRegion
+
+#: The heavy-blur fine-tune of the shipped network (``training/README.md``): a better proposer
+#: under heavy blur, slightly worse on light blur, so it is tried after the shipped one.
+HEAVY_MODEL_PATH = MODELS_DIR / "itf_cnn_heavy.onnx"
 
 
 def _proposer() -> CnnDecoder:
@@ -49,3 +54,13 @@ class VerifiedCnnDecoder:
         if check is None or check.uid != proposal.uid or check.confidence <= 0.0:
             return None
         return replace(proposal, decoder=self.name, confidence=check.confidence)
+
+
+def verified_decoders() -> list[VerifiedCnnDecoder]:
+    """The verified decoders of the blind chain, in order: the shipped network's proposals,
+    then the heavy-blur network's (if installed)."""
+    out = [VerifiedCnnDecoder()]
+    if CnnDecoder.available(Path(HEAVY_MODEL_PATH)):
+        heavy = CnnDecoder(model_path=HEAVY_MODEL_PATH, min_confidence=0.0)
+        out.append(VerifiedCnnDecoder(name="cnn-heavy+mf", cost=2.6, proposer=heavy))
+    return out
