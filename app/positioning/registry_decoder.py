@@ -4,8 +4,11 @@ When the lamps that may be in view are known (the registry), decoding is a class
 their UIDs, which survives blur that destroys the run lengths a self-clocked decoder needs:
 
 1. Profile: :func:`app.positioning.decode.stripe_profile` (mean grey level per sensor line over
-   the central chord of the disc), linearised with ``gamma``, divided by a quadratic brightness
-   envelope when at least one whole frame is in view, and centred.
+   the central chord of the disc), linearised with ``gamma``, divided by a brightness envelope
+   when at least one whole frame is in view, and centred. The envelope is a quadratic fitted
+   to the profile, then corrected without any code hypothesis from the lines seen twice (one
+   frame period apart the code is the same, so their ratio is the envelope's error): the
+   quadratic alone also fits part of the code's lowest harmonics, all that heavy blur leaves.
 2. Scale: a narrow element spans ``tau = unit_us / row_time_us`` lines (per candidate, from the
    registry's ``unit_us``); without a row time, the frame period (55 tau) is measured from the
    profile's autocorrelation (needs more than one whole frame in view).
@@ -25,9 +28,16 @@ their UIDs, which survives blur that destroys the run lengths a self-clocked dec
 6. Decision: best candidate ``rho1`` against the best *other* UID ``rho2``; the residual ratio
    ``r = (1 - rho2^2) / (1 - rho1^2)`` must reach ``min_ratio`` (2.0: with the true UID
    missing from a registry, blurred profiles of lookalike codes reached 1.8) and ``rho1``
-   ``min_rho``;
-   confidence ``= clip(log(r) / log(ratio_full), 0, 1)``. An ambiguous profile gives no result
+   ``min_rho``; the kernel must lie within the family; and (open set) no UID outside the
+   registry may come within ``open_ratio`` of the best candidate's residual.
+   Confidence ``= clip(log(r) / log(ratio_full), 0, 1)``. An ambiguous profile gives no result
    rather than a guess.
+
+A blurred disc's rim (a ramp as wide as the blur, code mixed with background) is not modelled:
+a first pass measures the blur, and when it reaches well past the lines dropped at the ends,
+a second pass decides on the profile trimmed by about the blur's extent (several trims
+tried, see :meth:`RegistryDecoder.match_trimmed`). A profile that gives no answer is also read
+along the other image axis (:meth:`RegistryDecoder.decode`).
 
 Conventions: lines as in :mod:`app.positioning.decode` (image rows for row stripes, columns
 for column stripes; a code read against increasing line order is ``reversed``); timings in
@@ -38,7 +48,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +67,10 @@ BOX_WIDTHS_TAU: tuple[float, ...] = (
 )  # fmt: skip
 #: Projected-disc kernel radii (tau): defocus.
 DISC_RADII_TAU: tuple[float, ...] = (0.8, 1.3, 1.9, 2.6, 3.4, 4.3, 5.3, 6.4, 7.6)
+#: Largest kernel a decision accepts: the family's largest size, refined by at most half a
+#: step beyond it (a best kernel further out says the blur is larger than the family).
+_KERNEL_LIMIT: dict[str, float] = {"box": BOX_WIDTHS_TAU[-1] * 1.05,
+                                   "disc": DISC_RADII_TAU[-1] * 1.05}  # fmt: skip
 
 
 @functools.lru_cache(maxsize=1)
@@ -162,7 +176,8 @@ def _all_magnitudes(bins_per_tau: int) -> tuple[FloatArray, FloatArray]:
     return _registry_tables(tuple(f"{i:04d}" for i in range(10000)), bins_per_tau)[1:]
 
 
-_OPEN_LOW = 40  # frequencies of the open-set prefilter
+_OPEN_LOW = 40  # frequencies of the open-set check's first bound
+_OPEN_SELECT = 1000  # more UIDs left than this: the second bound covers all 10,000
 
 
 @functools.lru_cache(maxsize=2)
@@ -173,6 +188,14 @@ def _all_low(bins_per_tau: int, n_low: int) -> tuple[Float32Array, Float32Array,
     return (np.ascontiguousarray(aw[:, :n_low], dtype=np.float32),
             np.ascontiguousarray(a2w[:, :n_low], dtype=np.float32),
             float(a2w.sum(axis=1).max()))  # fmt: skip
+
+
+@functools.lru_cache(maxsize=2)
+def _all_magnitudes32(bins_per_tau: int) -> tuple[Float32Array, Float32Array]:
+    """:func:`_all_magnitudes` in float32 (the open-set check's all-frequency bound), cached."""
+    aw, a2w = _all_magnitudes(bins_per_tau)
+    return (np.ascontiguousarray(aw, dtype=np.float32),
+            np.ascontiguousarray(a2w, dtype=np.float32))  # fmt: skip
 
 
 @functools.lru_cache(maxsize=64)
@@ -222,6 +245,20 @@ class RegistryMatch:
 
 
 @dataclass
+class _Search:
+    """What :meth:`RegistryDecoder._search` found: the candidates, the best rows
+    ``(rho, candidate index, reversed, kernel, phase_tau, tau_lines)`` sorted by rho, the
+    folds per tau, the pairs scored, the exposure (tau), and whether it stopped early."""
+
+    cands: tuple[str, ...]
+    results: list[tuple[float, int, bool, tuple[str, float], float, float]]
+    folds: dict[float, _Fold]
+    scored: int
+    exposure_tau: float
+    stopped: bool = False  # stopped early (``hopeless``): no acceptance
+
+
+@dataclass
 class _Fold:
     """The profile folded onto the code period: per-bin means (mean over the seen bins
     removed) and a mask of seen bins, as rfft spectra (2, F) for both reading directions."""
@@ -268,6 +305,15 @@ class RegistryDecoder:
     Candidates come from ``context.uids`` (the registry); with none there, from ``uids`` given
     here; with neither, and ``blind_all``, from all 10,000 UIDs (a blind matched-filter decoder,
     slower); else no result. ``context.unit_us`` gives each candidate's tau.
+
+    Envelope (:meth:`_refine_envelope`): ``envelope_degree`` terms, ``envelope_iter``
+    iterations, only if ``min_overlap`` of the lines repeat. Rim trimming
+    (:meth:`match_trimmed`): ``edge_trim``, ``blur_trim``, ``pass2_excess``,
+    ``trim_factors``, ``lit_level`` / ``lit_shift``, ``min_kept``, ``min_periods``,
+    ``early_refuse``, ``hopeless_slack``, ``span_full``. Open set
+    (:meth:`_open_check`): ``open_ratio`` (``open_ratio_partial`` for less than a frame),
+    ``open_max``. ``axis_retry``: read along the other axis when the region's gives nothing
+    and the other shows ``axis_retry_energy`` x its code energy or more (:meth:`decode`).
     """
 
     name: str = "itf-registry"
@@ -285,12 +331,30 @@ class RegistryDecoder:
     refine: int = 4
     stage2_max: int = 400
     exact: bool = True
+    # envelope (_refine_envelope)
+    envelope_degree: int = 2
+    envelope_iter: int = 2
+    min_overlap: float = 0.1
+    # rim trimming (match_trimmed)
     edge_trim: float = 0.04
-    blur_trim: float = 0.8
+    blur_trim: float = 1.0
+    pass2_excess: int = 12
+    trim_factors: tuple[float, ...] = (1.2, 0.9, 1.5, 0.6)
+    lit_level: float = 0.02
+    lit_shift: int = 8
     min_kept: float = 0.35
+    min_periods: float = 1.2
+    span_full: int = 2
+    hopeless_slack: float = 1.5
+    early_refuse: float = 3.0
+    # open set (_open_check)
     open_set: bool = True
-    open_ratio: float = 1.0
+    open_ratio: float = 1.5
+    open_ratio_partial: float = 1.0
     open_max: int = 1500
+    # stripe axis (decode)
+    axis_retry: bool = True
+    axis_retry_energy: float = 0.25
     default_unit_us: float = 100.0
 
     # ---- candidate templates ------------------------------------------------------------
@@ -314,8 +378,61 @@ class RegistryDecoder:
             q -= q.mean()
             env = y.mean() + t * (np.dot(t, y) / np.dot(t, t)) + q * (np.dot(q, y) / np.dot(q, q))
             if np.all(env > 1e-6):
+                env = self._refine_envelope(y, env, t, FRAME_TAU * tau_lines)
                 y = y / env
         return y - y.mean(), full
+
+    def _refine_envelope(
+        self, y: FloatArray, env: FloatArray, t: FloatArray, period: float
+    ) -> FloatArray:
+        """Correct the envelope ``env`` (n,) of the profile ``y`` (n,) without any code
+        hypothesis: the code repeats every ``period`` lines, so two lines one period apart
+        differ (in ``y / env``) only by the envelope's error. That error, ``1 + d1 t + d2 t^2``
+        (``envelope_degree`` terms), is fitted by least squares on the deviations of
+        ``y / env`` from its mean over the lines of the same code phase (1-line phase bins),
+        ``envelope_iter`` times.
+
+        A quadratic fitted to the profile itself also fits part of the code: heavy blur
+        leaves only the code's lowest harmonics, whose period (55 tau) is comparable to the
+        profile; dividing by that envelope distorts exactly what is left of the code (at
+        K = 100 diagonal, correct reads lost their margin over lookalikes). Needs the profile
+        to repeat over at least ``min_overlap`` of its lines; otherwise ``env`` is returned."""
+        deg = self.envelope_degree
+        n = y.size
+        if deg <= 0 or self.envelope_iter <= 0 or period < 2:
+            return env
+        nbe = int(np.ceil(period))
+        lines = np.arange(n, dtype=np.float64)
+        b = np.minimum((lines - np.floor(lines * (1.0 / period)) * period).astype(np.intp), nbe - 1)
+        cnt = np.bincount(b, minlength=nbe)
+        rep = np.flatnonzero(cnt[b] > 1)  # lines whose phase is seen again (the others
+        if rep.size < self.min_overlap * n:  # deviate from their bin mean by nothing)
+            return env
+        b = b[rep]
+        inv = 1.0 / np.maximum(cnt, 1)
+        xf = np.empty((deg, n))  # t^1 .. t^deg on every line
+        xf[0] = t
+        for k in range(1, deg):
+            xf[k] = xf[k - 1] * t
+        x = xf[:, rep]
+        r = np.empty_like(x)  # ... minus their mean over the lines of the same phase bin
+        for k in range(deg):
+            r[k] = x[k] - (np.bincount(b, weights=x[k], minlength=nbe) * inv)[b]
+        ev, vec = np.linalg.eigh(r @ r.T)
+        if not ev[0] > 1e-9 * ev[-1]:
+            return env
+        solve = (vec / ev) @ vec.T  # the inverse normal matrix
+        yr, er = y[rep], env[rep]
+        for _ in range(self.envelope_iter):
+            z = yr / er
+            dz = z - (np.bincount(b, weights=z, minlength=nbe) * inv)[b]
+            d = solve @ (r @ dz) / max(float(z.mean()), 1e-12)
+            corr = 1.0 + d @ xf
+            if not np.all(corr > 0.2):
+                break
+            env = env * corr
+            er = env[rep]
+        return env
 
     def _fold(self, y: FloatArray, tau_lines: float) -> _Fold:
         """Fold ``y`` (n,) onto the code period; the backward reading is the forward fold with
@@ -385,6 +502,20 @@ class RegistryDecoder:
         profile is too short or flat; otherwise a :class:`RegistryMatch` whose ``uid`` is set
         only when the decision rule accepts it.
         """
+        found = self._search(values, uids, tau_lines, exposure_tau)
+        return self._decide(found, open_check=self.open_set) if found is not None else None
+
+    def _search(
+        self,
+        values: FloatArray,
+        uids: Sequence[str],
+        tau_lines: float | Sequence[float],
+        exposure_tau: float,
+        hopeless: float = 0.0,
+    ) -> _Search | None:
+        """The scoring part of :meth:`match_profile` (no decision); with ``hopeless`` > 0 the
+        search may stop early where the margin (``ratio``) cannot reach ``hopeless``: its
+        best rho is then a lower bound, and it is ``stopped`` (no decision accepts it)."""
         cands = _valid_uids(tuple(uids))
         if not cands:
             return None
@@ -398,28 +529,40 @@ class RegistryDecoder:
         results: list[tuple[float, int, bool, tuple[str, float], float, float]] = []
         folds: dict[float, _Fold] = {}
         scored = 0
+        stopped = False
         for tau, idx in groups.items():
             if not tau > 0:
                 continue
             sub = cands if len(idx) == len(cands) else tuple(cands[i] for i in idx)
-            out = self._match_group(values, sub, tau, exposure_tau)
+            out = self._match_group(values, sub, tau, exposure_tau, hopeless)
             if out is None:
                 continue
-            rows, n_scored, folds[tau] = out
+            rows, n_scored, folds[tau], stop = out
             scored += n_scored
+            stopped |= stop
             for rho, j, rev, kern, phase in rows:
                 results.append((rho, idx[j], rev, kern, phase, tau))
         if not results:
             return None
         results.sort(key=lambda r: -r[0])
+        return _Search(cands, results, folds, scored, exposure_tau, stopped)
+
+    def _decide(self, found: _Search, *, open_check: bool) -> RegistryMatch:
+        """The decision rule of :meth:`match_profile` on a search's outcome; ``open_check``
+        False skips the open-set check (an acceptance is then only provisional)."""
+        cands, results = found.cands, found.results
         best = results[0]
         second = next((r for r in results if cands[r[1]] != cands[best[1]]), None)
         rho1 = best[0]
         rho2 = second[0] if second is not None else 0.0
         ratio = float((1.0 - max(rho2, 0.0) ** 2) / max(1.0 - rho1**2, 1e-9))
-        ok = rho1 >= self.min_rho and ratio >= self.min_ratio
-        if ok and self.open_set and len(cands) < 10000:
-            ok = self._open_check(folds[best[5]], frozenset(cands), exposure_tau, best[3], rho1)
+        kind, size = best[3]
+        # a kernel refined past the family's largest size: the blur is not modelled
+        ok = rho1 >= self.min_rho and ratio >= self.min_ratio and size <= _KERNEL_LIMIT[kind]
+        ok = ok and not found.stopped
+        if ok and open_check and len(cands) < 10000:
+            ok = self._open_check(found.folds[best[5]], frozenset(cands), found.exposure_tau,
+                                  best[3], rho1)  # fmt: skip
         conf = float(np.clip(np.log(ratio) / np.log(self.ratio_full), 0.0, 1.0)) if ok else 0.0
         return RegistryMatch(
             uid=cands[best[1]] if ok else None,
@@ -433,7 +576,7 @@ class RegistryDecoder:
             kernel=best[3],
             phase_tau=best[4],
             tau_lines=best[5],
-            pairs_scored=scored,
+            pairs_scored=found.scored,
         )
 
     def _open_check(
@@ -444,11 +587,33 @@ class RegistryDecoder:
         kernel: tuple[str, float],
         rho1: float,
     ) -> bool:
-        """True if no UID *outside* ``cands`` explains the folded profile better than the best
-        candidate (``rho1``) at its kernel, within ``open_ratio``: a lamp missing from the
-        registry is then not mistaken for its closest registered lookalike. Outsiders are
-        scored in order of their phase-free bound (exact for a whole-period fold) and the
-        check stops at the first one that wins."""
+        """True if no UID *outside* ``cands`` explains the folded profile nearly as well as the
+        best candidate (``rho1``) at its kernel: an outsider's residual ``1 - rho^2`` must
+        exceed ``open_ratio`` x the candidate's (``open_ratio_partial`` for a partial fold).
+        A lamp missing from the registry is then not mistaken for its closest registered
+        lookalike: under heavy blur the model's own error can make a lookalike fit a little
+        better than the true code (residual ratios up to 1.3 seen with the true lamp missing,
+        defocus radius 40 and perpendicular K = 100), hence the margin."""
+        ratio = self.open_ratio if fold.full else self.open_ratio_partial
+        lim = 1.0 - ratio * (1.0 - rho1 * rho1)
+        thr = float(np.sqrt(lim)) if lim > 0 else 0.0
+        return self._outsider_search(fold, cands, exposure_tau, kernel, thr, first=True)[0] <= thr
+
+    def _outsider_search(
+        self,
+        fold: _Fold,
+        cands: frozenset[str],
+        exposure_tau: float,
+        kernel: tuple[str, float],
+        thr: float,
+        *,
+        first: bool = False,
+    ) -> tuple[float, int]:
+        """The best rho of a UID outside ``cands`` at ``kernel`` where it exceeds ``thr``, and
+        that UID (else ``thr`` and -1); ``first`` stops at the first one that does. Outsiders
+        are scored in order of their phase-free bound (exact for a whole-period fold: scoring
+        stops where the bound falls below the best so far); inf when more than ``open_max``
+        outsiders might exceed ``thr`` (the profile says too little)."""
         allg = _all_templates(self.bins_per_tau)
         n_f = allg.shape[1]
         nb = FRAME_TAU * self.bins_per_tau
@@ -456,22 +621,31 @@ class RegistryDecoder:
         ya = np.abs(fold.y_spec[0])
         wts = _spec_weights(n_f, nb)
         ynorm = np.sqrt(float(np.dot(ya * ya, wts)))
-        lim = 1.0 - self.open_ratio * (1.0 - rho1 * rho1)
-        thr = float(np.sqrt(lim)) if lim > 0 else 0.0
+        # Phase-free bounds in three steps, each on fewer UIDs: on the low frequencies only
+        # (float32; the rest bounded by Cauchy-Schwarz with every template's energy: tight
+        # when blur leaves little else); then, if that keeps many (sharp profiles), on all
+        # frequencies in float32 for every UID (one matrix-vector product, cheaper than
+        # selecting rows); then exact (float64) for the UIDs left.
+        ka = np.abs(k)
         aw, a2w, energy = _all_low(self.bins_per_tau, _OPEN_LOW)
         lo = aw.shape[1]
-        # Prefilter on the low frequencies (float32): an upper bound on the full bound, the
-        # high-frequency part bounded by Cauchy-Schwarz with every template's energy.
-        ka = np.abs(k)
         tail = float(np.sqrt(np.dot(ya[lo:] ** 2, wts[lo:])) * ka[lo:].max(initial=0.0))
         tail *= float(np.sqrt(energy))
         num = aw @ (ya[:lo] * ka[:lo]).astype(np.float32)
         den = np.sqrt(np.maximum(a2w @ (k[:lo] * k[:lo]).astype(np.float32), 1e-30)) * ynorm
-        pre = (num + tail) / den
-        cand_u = np.flatnonzero(pre > thr * 0.999) if fold.full else np.arange(10000)
-        bw, b2w = _all_magnitudes(self.bins_per_tau)
+        cand_u = np.flatnonzero((num + tail) > den * np.float32(thr * 0.999))
         bound = np.full(10000, -np.inf)
-        if cand_u.size:
+        if not fold.full or cand_u.size > _OPEN_SELECT:
+            aw32, a2w32 = _all_magnitudes32(self.bins_per_tau)
+            num = aw32 @ (ya * ka).astype(np.float32)
+            den = np.sqrt(np.maximum(a2w32 @ (k * k).astype(np.float32), 1e-30)) * ynorm
+            if not fold.full:  # not a bound for a partial fold: an ordering only
+                bound = np.asarray(num / den, dtype=np.float64)
+            cand_u = np.flatnonzero(num > den * np.float32(thr * 0.999))
+        if fold.full and cand_u.size > self.open_max + len(cands):
+            return float("inf"), -1  # (float32's margin aside) more than open_max to score
+        if fold.full and cand_u.size:
+            bw, b2w = _all_magnitudes(self.bins_per_tau)
             bound[cand_u] = (bw[cand_u] @ (ya * ka)) / np.maximum(
                 np.sqrt(b2w[cand_u] @ (k * k)) * ynorm, 1e-18
             )
@@ -481,21 +655,33 @@ class RegistryDecoder:
             order = np.flatnonzero(bound > thr)
             order = order[np.argsort(-bound[order])]
         else:  # the bound does not hold for a partial fold: the best bounds only
-            order = np.argsort(-bound)[: self.open_max]
+            order = np.argpartition(-bound, self.open_max)[: self.open_max]
+            order = order[np.argsort(-bound[order])]
         if order.size > self.open_max:
-            return False  # too many plausible outsiders: the profile says too little
+            return float("inf"), -1
         both = np.array([0, 1], dtype=np.intp)
+        best, best_u = thr, -1
         for a in range(0, order.size, 128):
             u = order[a : a + 128].astype(np.intp)
+            if fold.full and not bound[u[0]] > best:
+                break
             uu = np.concatenate([u, u])
             rho, _ = self._score(fold, allg[uu] * k, np.repeat(both, u.size))
-            if rho.size and float(rho.max()) > thr:
-                return False
-        return True
+            if rho.size and float(rho.max()) > best:
+                i = int(np.argmax(rho))
+                best, best_u = float(rho[i]), int(uu[i])
+            if first and best > thr:
+                break
+        return best, best_u
 
     def _match_group(
-        self, values: FloatArray, cands: tuple[str, ...], tau: float, exposure_tau: float
-    ) -> tuple[list[tuple[float, int, bool, tuple[str, float], float]], int, _Fold] | None:
+        self,
+        values: FloatArray,
+        cands: tuple[str, ...],
+        tau: float,
+        exposure_tau: float,
+        hopeless: float = 0.0,
+    ) -> tuple[list[tuple[float, int, bool, tuple[str, float], float]], int, _Fold, bool] | None:
         y, _ = self._prepare(values, tau)
         if y.size < 8 or not float(np.dot(y, y)) > 1e-12:
             return None
@@ -520,6 +706,7 @@ class RegistryDecoder:
         b_size = np.zeros(n_u)
         b_phase = np.zeros(n_u)
         scored = 0
+        stopped = False
 
         def run(
             u: NDArray[np.intp],
@@ -561,6 +748,10 @@ class RegistryDecoder:
                     thr = max(r2, float(np.sqrt(sat)) if sat > 0 else -1.0)
                     sel = sel[flat[sel] > thr]
                     if sel.size == 0:
+                        break
+                    r1_max = max(r1, float(flat[sel[0]]))  # the best rho still possible
+                    if hopeless > 0 and 1.0 - max(r2, 0.0) ** 2 < hopeless * (1.0 - r1_max**2):
+                        stopped = True  # the margin cannot reach ``hopeless``: no decision
                         break
                 pu, pj = np.divmod(sel, bound.shape[1])
                 pu, pj = pu.astype(np.intp), pj.astype(np.intp)
@@ -626,7 +817,7 @@ class RegistryDecoder:
              (("box", "disc")[int(b_kind[u])], float(b_size[u])), float(b_phase[u]))
             for u in seen
         ]  # fmt: skip
-        return rows, scored, fold
+        return rows, scored, fold, stopped
 
     # ---- Decoder protocol ----------------------------------------------------------------
 
@@ -670,35 +861,183 @@ class RegistryDecoder:
 
         Pass 1 drops ``edge_trim`` of the lines at either end (the rim). A blurred disc's rim
         is a ramp as wide as the blur, where the code is mixed with the dark background (not
-        modelled); so when pass 1 does not decide and its kernel says the blur spans more
-        lines than were dropped, pass 2 drops ``blur_trim`` x that extent at either end and
-        matches again. Pass 2's answer stands on its own (its profile is the better model).
+        modelled). When pass 1's kernel says the blur (``blur_trim`` x its extent) reaches
+        ``pass2_excess`` lines or more past the lines dropped, pass 1 only measures the blur
+        and pass 2 decides on its own (a decision on pass 1's profile, rim included, once
+        accepted a lookalike of a lamp missing from the registry); otherwise pass 1 decides.
+
+        Pass 2 tries trims of ``trim_factors`` x that extent at either end, each also measured
+        from the profile's lit extent (:meth:`lit_extent`) where that moves it by ``lit_shift``
+        lines or more, keeping ``min_kept`` of the lines and, where the profile allows it,
+        ``min_periods`` frame periods. The disc fitted to a heavily blurred lamp (hence the
+        rim's place in the profile) is off by tens of lines on some crops, and too long a trim
+        leaves too little of the repeat that fixes the envelope, so no single trim suits all.
+        It decides on the trim whose best fit over *all* UIDs is best: the best candidate's,
+        or an outsider's where one fits better (by the candidates' fit alone, with the true
+        lamp missing, the trim that favours its registered lookalike most would win). The
+        first ``span_full`` trims are searched in full (stopping early where the margin
+        cannot reach ``min_ratio / hopeless_slack``), with the outsiders at the best
+        candidate's kernel; the UIDs that fit best there are then fitted to every trim. Where
+        an outsider's residual is ``early_refuse`` times smaller than every candidate's, it
+        refuses at once.
         """
+        found = self._pass1(values, cands, context)
+        return self._pass2(values, found, cands, context) if found is not None else None
+
+    def _pass1(
+        self, values: FloatArray, cands: tuple[str, ...], context: DecodeContext
+    ) -> _Search | None:
         n = values.size
         base = int(round(self.edge_trim * n))
         v1 = values[base : n - base] if n - 2 * base >= 16 else values
-        res = self._match_values(v1, cands, context)
-        if res is None or res.uid is not None:
-            return res
-        trim = int(round(self.blur_trim * self.blur_lines(res)))
-        if trim < base + 4:
-            return res
-        trim = min(trim, (n - max(int(self.min_kept * n), 32)) // 2)
-        if trim < base + 4:
-            return res
-        res2 = self._match_values(values[trim : n - trim], cands, context)
-        return res2 if res2 is not None else res
+        return self._search_values(v1, cands, context)
 
-    def _match_values(
+    def _pass2(
+        self, values: FloatArray, found: _Search, cands: tuple[str, ...], context: DecodeContext
+    ) -> RegistryMatch:
+        n = values.size
+        base = int(round(self.edge_trim * n))
+        res = self._decide(found, open_check=False)
+        extent = self.blur_trim * self.blur_lines(res)
+        keep = max(int(self.min_kept * n), 32)
+        # keep min_periods frame periods where the profile allows it: fewer lines (a partial
+        # fold) fit any smooth profile better, which would bias the choice of trim
+        keep_periods = int(np.ceil(self.min_periods * FRAME_TAU * res.tau_lines))
+        if n - 2 * (base + 4) >= keep_periods:
+            keep = max(keep, keep_periods)
+        max_trim = (n - keep) // 2
+        if min(int(round(extent)), max_trim) < base + self.pass2_excess:
+            return self._decide(found, open_check=self.open_set) if res.uid is not None else res
+        i0, i1 = self.lit_extent(values) if self.lit_level > 0 else (0, n)
+        spans: list[tuple[int, int]] = []
+        # a blind search (thousands of candidates) is slow enough with one trim
+        factors = self.trim_factors if len(cands) <= self.stage2_max else (1.0,)
+        for f in factors:
+            t = max(min(int(round(f * extent)), max_trim), base)
+            lo, hi = max(t, i0 + t), min(n - t, i1 - t)
+            shifted = hi - lo >= keep and max(lo - t, n - t - hi) >= self.lit_shift
+            for span in ((t, n - t), (lo, hi)) if shifted else ((t, n - t),):
+                if span not in spans:
+                    spans.append(span)
+        refused = replace(res, uid=None, confidence=0.0) if res.uid is not None else res
+        if len(spans) == 1 or not (self.open_set and len(cands) < 10000):
+            # no outsiders to consult (or one trim): the candidates' best fit chooses
+            best: _Search | None = None
+            for lo, hi in spans:
+                f2 = self._search_values(values[lo:hi], cands, context)
+                if f2 is not None and (best is None or f2.results[0][0] > best.results[0][0]):
+                    best = f2
+            return self._decide(best, open_check=self.open_set) if best is not None else refused
+        # The trim whose best fit over *all* UIDs is best decides: by the candidates' fit
+        # alone, with the true lamp missing, the trim that favours its registered lookalike
+        # most would win. Full searches (candidates, then outsiders at the best candidate's
+        # kernel) on the first ``span_full`` trims give the UIDs that fit best; every trim is
+        # scored by how well those fit it (:meth:`_probe_fit`), and the best one decides
+        # (searched in full if it was not).
+        hopeless = self.min_ratio / self.hopeless_slack
+        frozen = frozenset(cands)
+        probe: list[tuple[int, tuple[str, float]]] = []
+        full: dict[int, _Search] = {}
+        tau, expo = res.tau_lines, found.exposure_tau
+        for k in range(min(self.span_full, len(spans))):
+            lo, hi = spans[k]
+            f2 = self._search_values(values[lo:hi], cands, context, hopeless)
+            if f2 is None:
+                continue
+            full[k] = f2
+            rho, _, _, kern, _, tau = f2.results[0]
+            expo = f2.exposure_tau
+            probe += [(int(f2.cands[r[1]]), r[3]) for r in f2.results if r[5] == tau]
+            out, out_uid = self._outsider_search(f2.folds[tau], frozen, expo, kern, rho)
+            if np.isfinite(out) and out > rho:
+                if 1.0 - rho * rho > self.early_refuse * (1.0 - out * out):
+                    # an outsider fits far better than any candidate: no trim will do
+                    return replace(self._decide(f2, open_check=False), uid=None,
+                                   confidence=0.0)  # fmt: skip
+                probe.append((out_uid, kern))
+        if not full:
+            return refused
+        fits = [self._probe_fit(values[lo:hi], probe, tau, expo) for lo, hi in spans]
+        k = int(np.argmax(fits))
+        lo, hi = spans[k]
+        best = full[k] if k in full else self._search_values(values[lo:hi], cands, context)
+        return self._decide(best, open_check=self.open_set) if best is not None else refused
+
+    def _probe_fit(
+        self,
+        values: FloatArray,
+        probe: list[tuple[int, tuple[str, float]]],
+        tau: float,
+        exposure_tau: float,
+    ) -> float:
+        """The best rho over the UIDs ``probe`` ``(uid, kernel)``, each at its kernel scaled by
+        0.95, 1 and 1.05, both directions; -1 for a profile too short or flat."""
+        y, _ = self._prepare(values, tau)
+        if y.size < 8 or not float(np.dot(y, y)) > 1e-12:
+            return -1.0
+        fold = self._fold(y, tau)
+        if int(fold.n.min()) < 8 or float(fold.syy.min()) <= 1e-18:
+            return -1.0
+        g = _all_templates(self.bins_per_tau)
+        expo = round(float(exposure_tau), 3)
+        specs: list[ComplexArray] = []
+        for u, (kind, size) in probe:
+            for sc in (0.95, 1.0, 1.05):
+                m = g[u] * _kernel_one(kind, round(float(size) * sc, 4), g.shape[1], expo)
+                specs += [m, m]
+        dirs = np.tile(np.array([0, 1], dtype=np.intp), len(specs) // 2)
+        rho, _ = self._score(fold, np.asarray(specs), dirs)
+        return float(rho.max()) if rho.size else -1.0
+
+    def lit_extent(self, values: FloatArray) -> tuple[int, int]:
+        """Lines ``[i0, i1)`` of a profile (n,) from its first to its last line brighter than
+        ``lit_level`` x the upper quartile of its central half (linear units): an ellipse fitted
+        too large to a heavily blurred disc adds background lines at either end, which the
+        blur-based trim (measured from the ends) does not remove."""
+        n = values.size
+        if n < 16:
+            return 0, n
+        lin = (np.clip(np.asarray(values, dtype=np.float64), 0.0, 255.0) / 255.0) ** self.gamma
+        ref = float(np.percentile(lin[n // 4 : n - n // 4], 75))
+        above = lin > self.lit_level * ref
+        if not above.any():
+            return 0, n
+        return int(np.argmax(above)), n - int(np.argmax(above[::-1]))
+
+    def _code_energy(
         self, values: FloatArray, cands: tuple[str, ...], context: DecodeContext
-    ) -> RegistryMatch | None:
+    ) -> float:
+        """Mean square of pass 1's profile once linearised and divided by its envelope
+        (:meth:`_prepare`): what the code (and noise) adds to a smooth disc."""
+        n = values.size
+        base = int(round(self.edge_trim * n))
+        v = values[base : n - base] if n - 2 * base >= 16 else values
+        taus = self.tau_for(cands, context, v)
+        if not taus or v.size < 8:
+            return 0.0
+        y, _ = self._prepare(v, float(np.median(taus)))
+        return float(np.dot(y, y)) / y.size
+
+    def _search_values(
+        self,
+        values: FloatArray,
+        cands: tuple[str, ...],
+        context: DecodeContext,
+        hopeless: float = 0.0,
+    ) -> _Search | None:
         taus = self.tau_for(cands, context, values)
         if taus is None:
             return None
         expo = 0.0
         if context.exposure_us is not None and context.row_time_us:
             expo = float(context.exposure_us) / (float(np.median(taus)) * context.row_time_us)
-        return self.match_profile(values, cands, taus, exposure_tau=expo)
+        return self._search(values, cands, taus, expo, hopeless)
+
+    def _match_values(
+        self, values: FloatArray, cands: tuple[str, ...], context: DecodeContext
+    ) -> RegistryMatch | None:
+        found = self._search_values(values, cands, context)
+        return self._decide(found, open_check=self.open_set) if found is not None else None
 
     def decode(
         self, image: ImageArray, region: LampRegion, context: DecodeContext
@@ -707,7 +1046,26 @@ class RegistryDecoder:
         if not cands:
             return None
         prof = stripe_profile(image, region, chord_fraction=self.chord_fraction, margin=1.0)
-        res = self.match_trimmed(prof.values, cands, context)
+        found = self._pass1(prof.values, cands, context)
+        res = self._pass2(prof.values, found, cands, context) if found is not None else None
+        if self.axis_retry and (res is None or res.uid is None):
+            # The region's stripe axis comes from local grey-level steps, which heavy blur
+            # across the stripes flattens below the noise (perpendicular K = 100: a third of
+            # the crops read along the wrong axis). A profile that gives no answer is read
+            # along the other axis too when that one shows comparable code energy (profile
+            # variance left by the envelope; along the stripes it is tens of times less),
+            # and goes on if its pass 1 fits better.
+            other = replace(region, stripes_along="cols" if region.stripes_along == "rows"
+                            else "rows")  # fmt: skip
+            alt = stripe_profile(image, other, chord_fraction=self.chord_fraction, margin=1.0)
+            if self._code_energy(alt.values, cands, context) >= self.axis_retry_energy * (
+                self._code_energy(prof.values, cands, context)
+            ):
+                found_alt = self._pass1(alt.values, cands, context)
+                if found_alt is not None and (
+                    found is None or found_alt.results[0][0] > found.results[0][0]
+                ):
+                    res = self._pass2(alt.values, found_alt, cands, context)
         if res is None or res.uid is None:
             return None
         unit_us = res.tau_lines * context.row_time_us if context.row_time_us else None

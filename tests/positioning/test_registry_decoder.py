@@ -88,7 +88,8 @@ def test_no_candidates_no_result() -> None:
 def test_heavy_blur_trims_the_rim_and_rejects_missing_lamps() -> None:
     """Background-D crops (600 px lamp, 6 rows per narrow) under heavy motion blur: the
     blurred rim is trimmed (pass 2) and the right UID found; with the lamp missing from the
-    registry, the open-set check (a better UID outside the registry) gives no answer."""
+    registry, the open-set check (a better UID outside the registry) gives no answer. More
+    cases in test_registry_decoder_blur.py."""
     dec = RegistryDecoder()
     cases = [(50.0, 90.0), (50.0, 90.0), (100.0, 45.0)]
     for i, (k, ang) in enumerate(cases):
@@ -97,10 +98,7 @@ def test_heavy_blur_trims_the_rim_and_rejects_missing_lamps() -> None:
         reg = max(detect_regions(crop.image), key=lambda r: r.bbox[2] * r.bbox[3])
         ctx = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG), exposure_us=25.0)
         res = dec.decode(crop.image, reg, ctx)
-        if k == 50.0:  # perpendicular K = 50 decodes reliably; K = 100 diagonal mostly
-            assert res is not None and res.uid == uid, (k, ang)
-        else:
-            assert res is None or res.uid == uid
+        assert res is not None and res.uid == uid, (k, ang)
         missing = DecodeContext(row_time_us=crop.row_time_us, uids=frozenset(REG) - {uid},
                                 exposure_us=25.0)  # fmt: skip
         assert dec.decode(crop.image, reg, missing) is None
