@@ -12,9 +12,9 @@ to the stripes, defocus of radius K. Columns:
   ~200 ms per crop, only with ``--mf-blind``, which also appends it to the blind chain);
 - ``cnn+mf``: CNN proposals at any confidence, each confirmed by the matched filter as a
   one-lamp registry with its open-set check (the shipped network, then the heavy-blur one);
-- ``blind-chain``: what ``decode_image`` does blind: classical, cnn, then cnn+mf;
+- ``blind-chain``: what ``decode_image`` does blind: classical, then cnn+mf;
 - ``registry``: the registry-constrained decoder alone, registry of 100 lamps (true UID in it);
-- ``reg-chain``: ``decode_image``'s chain with that registry (classical, registry, cnn);
+- ``reg-chain``: ``decode_image``'s chain with that registry (classical, registry, cnn+mf);
 - ``zxing`` (zxing-cpp, ITF only) and ``zbar`` (pyzbar, I25 only, with ZBar's minimum length
   set to 4 through ``zbar_image_scanner_set_config(..., ZBAR_CFG_MIN_LEN, 4)``), given the
   same crop prepared as a barcode (:func:`peer_input`): bars vertical, inverted (ON stripes
@@ -358,17 +358,17 @@ def main(argv: list[str] | None = None) -> int:
     decoders: dict[str, Callable[[np.ndarray, LampRegion | None, str], str | None]] = {
         "classical": lambda im, r, u: _decode_with(classical, im, r, ctx_blind),
     }
-    # The chains of decode_image (image_decoders): blind classical -> cnn -> cnn+mf; with a
-    # registry classical -> registry -> cnn. The 10,000-UID matched filter only with --mf-blind.
+    # The chains of decode_image (image_decoders): blind classical -> cnn+mf; with a registry
+    # classical -> registry -> cnn+mf ("cnn", the network alone at its own threshold, is shown
+    # for reference). The 10,000-UID matched filter only with --mf-blind.
     blind_chain: list[Decoder] = [classical]
     reg_chain: list[Decoder] = [classical, regdec]
     if cnn is not None:
         decoders["cnn"] = lambda im, r, u: _decode_with(cnn, im, r, ctx_blind)
-        blind_chain.append(cnn)
-        reg_chain.append(cnn)
         verified = verified_decoders()
         decoders["cnn+mf"] = lambda im, r, u: _chain(verified, im, r, ctx_blind)  # type: ignore[arg-type]
         blind_chain.extend(verified)
+        reg_chain.extend(verified)
     if args.mf_blind:
         decoders["mf-blind"] = lambda im, r, u: _decode_with(mf, im, r, ctx_blind)
         blind_chain.append(mf)

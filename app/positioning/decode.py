@@ -648,24 +648,23 @@ def _cnn_decoder() -> Decoder | None:
 def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
     """The default chain of :func:`decode_image`, in the order tried: classical ITF, then with
     a registry the registry-constrained decoder (stronger under blur and ~1 ms), then the CNN
-    (if installed; blind, or a UID of the registry), then FDMA. Blind, CNN proposals at any
-    confidence confirmed by the matched filter follow (:mod:`app.positioning.verified_decoder`,
-    2-15 ms a lamp, only reached under heavy blur). With ``thorough`` and no registry, the
-    blind matched filter over all 10,000 UIDs (``RegistryDecoder(blind_all=True)``, ~200 ms a
-    lamp: for offline tools, not for the service) comes last."""
+    (if installed; blind, or a UID of the registry) with every proposal confirmed by the
+    matched filter (:mod:`app.positioning.verified_decoder`: the shipped network, then the
+    heavy-blur one; 2-15 ms a lamp, reached only when the decoders before it fail), then FDMA.
+    The CNN never decides alone: at its own threshold it still misreads about 1 heavy-blur
+    crop in 50. With ``thorough`` and no registry, the blind matched filter over all 10,000
+    UIDs (``RegistryDecoder(blind_all=True)``, ~200 ms a lamp: for offline tools, not for the
+    service) comes last."""
     from app.positioning.registry_decoder import RegistryDecoder
 
     chain: list[Decoder] = [ITFDecoder()]
     if registry:
         chain.append(RegistryDecoder())
-    cnn = _cnn_decoder()
-    if cnn is not None:
-        chain.append(cnn)
-    chain.append(FDMADecoder())
-    if cnn is not None and not registry:
+    if _cnn_decoder() is not None:
         from app.positioning.verified_decoder import verified_decoders
 
         chain.extend(verified_decoders())
+    chain.append(FDMADecoder())
     if thorough and not registry:
         chain.append(RegistryDecoder(blind_all=True))
     return chain

@@ -180,8 +180,11 @@ def test_default_chains_registry_before_cnn_and_no_blind_matched_filter() -> Non
     assert not any("matched" in n for n in blind)
     reg = [d.name for d in image_decoders(registry=True)]
     assert reg[:2] == ["itf-classical", "itf-registry"]
-    if "cnn" in reg:
-        assert reg.index("cnn") > reg.index("itf-registry")
+    # The CNN only proposes: its reads are confirmed by the matched filter, in both chains.
+    for chain in (blind, reg):
+        assert "cnn" not in chain
+        if "cnn+mf" in chain:
+            assert chain.index("cnn+mf") < chain.index("fdma-fft")
 
 
 # ---- fast paths of the profile and the classical decoder: same numbers as the generic code ----
