@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+
 from fastapi import APIRouter, Response, status
 
 from app.api.deps import AdminDep, IdPath, OwnAgentDep, ReaderDep, SessionDep, StateDep
@@ -123,6 +125,7 @@ async def post_observation_batch(
     faster than one request per fix is worth."""
     results: list[BatchItemOut] = []
     for obs in batch.observations:
+        await asyncio.sleep(0)  # let other requests run between solves: a batch is ~1 ms a fix
         try:
             out = await process_observation(state, agent_id, obs)
         except ServiceError as exc:
