@@ -110,6 +110,7 @@ class RedisBus:
         self._block_ms = block_ms
         self._script = self._redis.register_script(_PUBLISH_LUA)
         self._pending: list[tuple[str, asyncio.Future[int | None]]] = []
+        self._stopping = False
         self._flusher: asyncio.Task[None] | None = None
         self._reader: asyncio.Task[None] | None = None
         self._last_id = "$"
@@ -135,10 +136,13 @@ class RedisBus:
         if self._flusher is not None and not self._flusher.done():
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(asyncio.shield(self._flusher), timeout=2.0)
+        self._stopping = True
         if self._reader is not None:
             self._reader.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._reader
+            # A cancel that lands while redis-py's socket timeout expires can come out of the
+            # command as a TimeoutError; the flag ends the loop then, the bound ends the wait.
+            with contextlib.suppress(asyncio.CancelledError, TimeoutError):
+                await asyncio.wait_for(self._reader, timeout=5.0)
         await self._redis.aclose()
 
     async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int | None:
@@ -204,7 +208,7 @@ class RedisBus:
 
     async def _read_forever(self) -> None:
         backoff = 0.1
-        while True:
+        while not self._stopping:
             try:
                 entries = await self._redis.xread(
                     {self._stream: self._last_id}, block=self._block_ms, count=1000
@@ -221,6 +225,8 @@ class RedisBus:
             except asyncio.CancelledError:
                 raise
             except Exception as exc:
+                if self._stopping:
+                    return
                 if self.connected:
                     log.warning("redis bus disconnected: %s; reconnecting", exc)
                     self.reconnects += 1

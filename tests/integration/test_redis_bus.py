@@ -73,7 +73,7 @@ def test_concurrent_publishes_share_round_trips_and_number_consecutively() -> No
                 await cleanup._redis.delete(*keys)
             await cleanup.stop()
 
-    asyncio.run(scenario())
+    asyncio.run(asyncio.wait_for(scenario(), timeout=60))
 
 
 def test_publish_answers_none_when_redis_is_unreachable() -> None:
@@ -85,4 +85,17 @@ def test_publish_answers_none_when_redis_is_unreachable() -> None:
         finally:
             await bus.stop()
 
-    asyncio.run(scenario())
+    asyncio.run(asyncio.wait_for(scenario(), timeout=30))
+
+
+def test_stop_ends_the_reader_even_when_it_is_mid_command() -> None:
+    """Stopping many times at random points of the reader's blocking XREAD never hangs."""
+
+    async def scenario() -> None:
+        for i in range(20):
+            bus = await _bus(f"vlptest:stop:{uuid.uuid4().hex[:8]}", [])
+            await asyncio.sleep(0.005 * i)  # land the stop at different points of the read
+            await asyncio.wait_for(bus.stop(), timeout=10)
+            assert bus._reader is not None and bus._reader.done()
+
+    asyncio.run(asyncio.wait_for(scenario(), timeout=120))
