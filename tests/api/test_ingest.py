@@ -76,7 +76,8 @@ def test_a_server_that_is_behind_skips_stale_messages_and_solves_the_newest(
     assert [r["id"] for r in replies] == [0, 1, 2, 3, 4]  # in order, one reply each
     assert replies[0]["type"] == "ack" and replies[-1]["type"] == "ack"
     skipped = [r for r in replies if r["type"] == "skipped"]
-    assert len(skipped) == 3
+    # 3 when the first solve starts before the rest arrive; 2 if the second came with it.
+    assert len(skipped) >= 2
     assert all(r["reason"] == "superseded" and r["waited_ms"] >= 50.0 for r in skipped)
 
 
