@@ -201,33 +201,27 @@ async def _http_agent(
             await asyncio.sleep(0.05)
             continue
         if status == 200 and batch > 1:
-            _count_batch(resp, aid, [t for t, _ in sending], st)
-        elif status == 200:
-            st.accepted += 1
-            st.ok.append((aid, ts))
-        elif status == 422:
-            st.rejected += 1
-            st.reasons[f"422:{_reason_of(resp)}"] += 1
+            for t, item in zip([t for t, _ in sending], json.loads(resp)["results"], strict=True):
+                code = int(item["status"])
+                why = "" if code == 200 else _reason_of(json.dumps({"detail": item["detail"]}))
+                _tally(st, aid, t, code, why)
         else:
-            st.errors += 1
-            st.reasons[f"{status}:{_reason_of(resp)}"] += 1
+            _tally(st, aid, ts, status, "" if status == 200 else _reason_of(resp))
     if conn is not None:
         conn[1].close()
 
 
-def _count_batch(resp: bytes, aid: int, stamps: list[float], st: _AgentStats) -> None:
-    """Tally the per-observation results of a batch answer."""
-    for ts, item in zip(stamps, json.loads(resp)["results"], strict=True):
-        code = int(item["status"])
-        if code == 200:
-            st.accepted += 1
-            st.ok.append((aid, ts))
-        elif code == 422:
-            st.rejected += 1
-            st.reasons[f"422:{_reason_of(json.dumps({'detail': item['detail']}))}"] += 1
-        else:
-            st.errors += 1
-            st.reasons[f"{code}:?"] += 1
+def _tally(st: _AgentStats, aid: int, ts: float, code: int, reason: str) -> None:
+    """Count one observation's answer: accepted (200), rejected (422) or an error."""
+    if code == 200:
+        st.accepted += 1
+        st.ok.append((aid, ts))
+    elif code == 422:
+        st.rejected += 1
+        st.reasons[f"422:{reason}"] += 1
+    else:
+        st.errors += 1
+        st.reasons[f"{code}:{reason}"] += 1
 
 
 async def _ws_agent(
