@@ -318,6 +318,22 @@ def _measure(
     return _region(box, ellipse, len(pts), h, w, thr, bg, axis, min_diameter_px)
 
 
+def _to_image_frame(
+    axis: StripeAxis,
+    box: tuple[int, int, int, int],
+    center: tuple[float, float],
+    ellipse: Ellipse | None,
+) -> tuple[tuple[int, int, int, int], tuple[float, float], Ellipse | None]:
+    """(bbox ``(x, y, w, h)``, centre, ellipse) in image coordinates from the working frame's
+    box ``(r0, r1, c0, c1)``, centre and ellipse (the frame is transposed for column stripes)."""
+    r0, r1, c0, c1 = box
+    if axis != "cols":
+        return (c0, r0, c1 - c0, r1 - r0), center, ellipse
+    if ellipse is not None:
+        ellipse = (ellipse[1], ellipse[0], ellipse[2], ellipse[3], math.pi / 2.0 - ellipse[4])
+    return (r0, c0, r1 - r0, c1 - c0), (center[1], center[0]), ellipse
+
+
 def _region(
     box: Sequence[float],
     fit: Sequence[float] | None,
@@ -361,13 +377,7 @@ def _region(
     else:
         center = ((c0 + c1 - 1) / 2.0, (r0 + r1 - 1) / 2.0)
         diameter = float(max(r1 - r0, c1 - c0))
-    if axis == "cols":  # back from the transposed working frame
-        bbox = (r0, c0, r1 - r0, c1 - c0)
-        center = (center[1], center[0])
-        if ellipse is not None:
-            ellipse = (ellipse[1], ellipse[0], ellipse[2], ellipse[3], math.pi / 2.0 - ellipse[4])
-    else:
-        bbox = (c0, r0, c1 - c0, r1 - r0)
+    bbox, center, ellipse = _to_image_frame(axis, (r0, r1, c0, c1), center, ellipse)
     return LampRegion(
         bbox=bbox,
         center=(float(center[0]), float(center[1])),
@@ -877,13 +887,7 @@ def _sampled_region(
         center = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1))
         diameter = float(span)
         ell = None
-    if axis == "cols":  # back from the transposed working frame
-        bbox = (r0, c0, r1 - r0, c1 - c0)
-        center = (center[1], center[0])
-        if ell is not None:
-            ell = (ell[1], ell[0], ell[2], ell[3], np.pi / 2.0 - ell[4])
-    else:
-        bbox = (c0, r0, c1 - c0, r1 - r0)
+    bbox, center, ell = _to_image_frame(axis, (r0, r1, c0, c1), center, ell)
     return LampRegion(
         bbox=bbox,
         center=center,
