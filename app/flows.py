@@ -27,10 +27,11 @@ from app.positioning.events import (
 )
 from app.positioning.geometry import rotation_from_ypr, tilt_from_gravity, ypr_from_rotation
 from app.positioning.gmphd import GmPhdFilter
+from app.positioning.solve_batch import SolveRequest, solve_poses
 from app.positioning.solvers import PoseSolution, solve_pose, validate_pose
 from app.schemas.agent import PoseOut
 from app.schemas.observation import ObservationIn, ObservationOut, Validation
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid, NotFound, ServiceError
 from app.services.eventsio import parse_event_upload
 from app.services.images import decode_checked
 from app.services.tracking import track_json
@@ -70,12 +71,14 @@ def _camera_height(obs: ObservationIn, agent: AgentInfo, default_phone_m: float)
     return default_phone_m if agent.kind == "phone" else None
 
 
-def _solve(
-    state: AppState, agent: AgentInfo, obs: ObservationIn
-) -> tuple[PoseSolution, list[LampInfo], list[str]]:
-    used, pixels, unknown = _match_lamps(obs, state.registry.lamps())
+def _solve_request(
+    state: AppState, agent: AgentInfo, obs: ObservationIn, lamps: dict[str, LampInfo]
+) -> tuple[SolveRequest, list[LampInfo], list[str]]:
+    """The pose solve of one observation (seeded from the agent's last pose), the registry
+    lamps it uses and the UIDs the registry does not know."""
+    used, pixels, unknown = _match_lamps(obs, lamps)
     world = np.array([lp.position for lp in used], dtype=np.float64).reshape(-1, 3)
-    solution = solve_pose(
+    request = SolveRequest(
         world,
         pixels,
         agent.camera,
@@ -85,6 +88,14 @@ def _solve(
         pixel_sigma=state.settings.pixel_sigma,
         initial_pose=state.tracks.initial_pose(agent.id),
     )
+    return request, used, unknown
+
+
+def _solve(
+    state: AppState, agent: AgentInfo, obs: ObservationIn
+) -> tuple[PoseSolution, list[LampInfo], list[str]]:
+    request, used, unknown = _solve_request(state, agent, obs, state.registry.lamps())
+    solution = request.solve_alone()
     if solution.ok and solution.position is not None and solution.r_wc is not None:
         state.tracks.remember_pose(agent.id, agent.kind, solution.r_wc, solution.position)
     return solution, used, unknown
@@ -193,7 +204,16 @@ def track_update(
     return track_json(fused, status), verdict
 
 
-async def publish_fix(
+@dataclass
+class _Outgoing:
+    """A fused fix ready to stream: the live message, its pose-history record and the track."""
+
+    message: dict[str, Any]
+    record: dict[str, Any]
+    track: dict[str, Any]
+
+
+def _fuse(
     state: AppState,
     agent: AgentInfo,
     fix: Fix | None,
@@ -202,9 +222,8 @@ async def publish_fix(
     floor: str | None,
     odometry: dict[str, Any] | None = None,
     heading_deg: float | None = None,
-) -> tuple[int | None, dict[str, Any] | None]:
-    """Fuse the fix (and odometry) into the agent's track, stream the fused state to every
-    replica's clients and queue it for the pose history. Returns (seq, track)."""
+) -> _Outgoing:
+    """Fuse the fix (and odometry) into the agent's track; the message and record to publish."""
     track, verdict = track_update(state, agent, ts, fix, odometry, heading_deg)
     if track is None:
         if fix is None:
@@ -246,29 +265,49 @@ async def publish_fix(
             "accuracy_m": fix.accuracy_m,
             **(verdict or {}),
         }
-    seq = await state.bus.publish("pose", message, ts=ts.timestamp())
+    record = {
+        "agent_id": agent.id,
+        "ts": ts,
+        "floor": floor,
+        **fused_pose,
+        "accuracy_m": track["accuracy_m"],
+        "method": method,
+        "lamps_used": fix.lamps_used if fix else 0,
+        "residual_px": fix.residual_px if fix else 0.0,
+        "fix_x": pose.x if pose else None,
+        "fix_y": pose.y if pose else None,
+        "fix_z": pose.z if pose else None,
+        "fix_accepted": verdict["accepted"] if verdict else None,
+        "status": track["status"],
+    }
+    return _Outgoing(message, record, track | {"fix": verdict})
+
+
+def _record(state: AppState, out: _Outgoing, seq: int | None) -> None:
+    """After publishing: count a failed fan-out, queue the record for the pose history."""
     if seq is None:
         BUS_PUBLISH_FAILURES.inc()
-    state.history.add(
-        {
-            "agent_id": agent.id,
-            "ts": ts,
-            "floor": floor,
-            **fused_pose,
-            "accuracy_m": track["accuracy_m"],
-            "method": method,
-            "lamps_used": fix.lamps_used if fix else 0,
-            "residual_px": fix.residual_px if fix else 0.0,
-            "fix_x": pose.x if pose else None,
-            "fix_y": pose.y if pose else None,
-            "fix_z": pose.z if pose else None,
-            "fix_accepted": verdict["accepted"] if verdict else None,
-            "status": track["status"],
-        }
-    )
+    state.history.add(out.record)
     state.stats["accepted"] += 1
     OBSERVATIONS.labels("accepted", "").inc()
-    return seq, track | {"fix": verdict}
+
+
+async def publish_fix(
+    state: AppState,
+    agent: AgentInfo,
+    fix: Fix | None,
+    ts: datetime,
+    *,
+    floor: str | None,
+    odometry: dict[str, Any] | None = None,
+    heading_deg: float | None = None,
+) -> tuple[int | None, dict[str, Any] | None]:
+    """Fuse the fix (and odometry) into the agent's track, stream the fused state to every
+    replica's clients and queue it for the pose history. Returns (seq, track)."""
+    out = _fuse(state, agent, fix, ts, floor=floor, odometry=odometry, heading_deg=heading_deg)
+    seq = await state.bus.publish("pose", out.message, ts=ts.timestamp())
+    _record(state, out, seq)
+    return seq, out.track
 
 
 def fix_from_solution(solution: PoseSolution, ts: datetime, floor: str | None) -> Fix:
@@ -284,18 +323,21 @@ def fix_from_solution(solution: PoseSolution, ts: datetime, floor: str | None) -
     )
 
 
-async def process_observation(state: AppState, agent_id: int, obs: ObservationIn) -> ObservationOut:
-    agent = await resolve_agent(state, agent_id)
-    # A pose solve takes well under a millisecond; a thread hop would cost more.
-    t0 = time.perf_counter()
-    solution, used, unknown = _solve(state, agent, obs)
-    SOLVE_SECONDS.labels(solution.method or "none").observe(time.perf_counter() - t0)
+def _conclude(
+    state: AppState,
+    agent: AgentInfo,
+    obs: ObservationIn,
+    solution: PoseSolution,
+    used: list[LampInfo],
+    unknown: list[str],
+) -> tuple[_Outgoing, dict[str, Any]]:
+    """Fuse one solved observation: what to publish, and the answer's fields but seq/track."""
     odometry = obs.odometry.model_dump(exclude_none=True) if obs.odometry else None
     floor = used[0].floor if used else agent.floor
     if not solution.ok:
         # Without a fix, odometry still moves an existing track (it coasts, uncertainty grows).
         if odometry and state.tracks.state(agent.id) is not None:
-            seq, track = await publish_fix(
+            out = _fuse(
                 state,
                 agent,
                 None,
@@ -304,20 +346,18 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
                 odometry=odometry,
                 heading_deg=obs.heading_deg,
             )
-            return ObservationOut(
-                pose=None,
-                accuracy_m=None,
-                method="odometry",
-                lamps_used=0,
-                residual_px=None,
-                unknown_uids=unknown,
-                seq=seq,
-                track=track,
-                fix_error={
+            return out, {
+                "pose": None,
+                "accuracy_m": None,
+                "method": "odometry",
+                "lamps_used": 0,
+                "residual_px": None,
+                "unknown_uids": unknown,
+                "fix_error": {
                     "reason": solution.reason.value if solution.reason else None,
                     "message": solution.message,
                 },
-            )
+            }
         raise reject(
             state,
             solution.reason.value if solution.reason else None,
@@ -326,20 +366,126 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
             lamps_matched=len(used),
         )
     fix = fix_from_solution(solution, obs.ts, floor)
-    seq, track = await publish_fix(
+    out = _fuse(
         state, agent, fix, obs.ts, floor=floor, odometry=odometry, heading_deg=obs.heading_deg
     )
-    return ObservationOut(
-        pose=fix.pose,
-        accuracy_m=fix.accuracy_m,
-        method=fix.method,
-        lamps_used=fix.lamps_used,
-        residual_px=fix.residual_px,
-        unknown_uids=unknown,
-        seq=seq,
-        track=track,
-        validation=_validation(solution, obs),
+    return out, {
+        "pose": fix.pose,
+        "accuracy_m": fix.accuracy_m,
+        "method": fix.method,
+        "lamps_used": fix.lamps_used,
+        "residual_px": fix.residual_px,
+        "unknown_uids": unknown,
+        "validation": _validation(solution, obs),
+    }
+
+
+async def process_observation(state: AppState, agent_id: int, obs: ObservationIn) -> ObservationOut:
+    agent = await resolve_agent(state, agent_id)
+    # A pose solve takes well under a millisecond; a thread hop would cost more.
+    t0 = time.perf_counter()
+    solution, used, unknown = _solve(state, agent, obs)
+    SOLVE_SECONDS.labels(solution.method or "none").observe(time.perf_counter() - t0)
+    out, answer = _conclude(state, agent, obs, solution, used, unknown)
+    seq = await state.bus.publish("pose", out.message, ts=obs.ts.timestamp())
+    _record(state, out, seq)
+    return ObservationOut(**answer, seq=seq, track=out.track)
+
+
+#: In one solve round an agent contributes at most this many observations, all seeded from its
+#: pose before the round (2 s at 10 Hz: no older than ``TrackBook.initial_pose`` allows).
+ROUND_PER_AGENT = 16
+
+Outcome = ObservationOut | ServiceError
+
+
+async def process_observations(
+    state: AppState, items: list[tuple[int, ObservationIn]]
+) -> list[Outcome]:
+    """:func:`process_observation` for many observations of any agents, in order: the answer
+    or the error of each. The pose solves of a round run as one batch (``solve_poses``), which
+    costs a fraction of solving them one by one; fusion and publishing keep the given order.
+
+    The one difference from calling :func:`process_observation` for each in turn: an agent's
+    observations within a round (up to ``ROUND_PER_AGENT``) all start their solve from its
+    pose before the round, not each from the one before (the solution is the same minimum,
+    found from a slightly older seed).
+    """
+    outcomes: list[Outcome | None] = [None] * len(items)
+    agents: dict[int, AgentInfo] = {}
+    for agent_id in dict.fromkeys(a for a, _ in items):
+        try:
+            agents[agent_id] = await resolve_agent(state, agent_id)
+        except ServiceError as exc:
+            for i, (a, _) in enumerate(items):
+                if a == agent_id:
+                    outcomes[i] = exc
+    todo = [i for i, (a, _) in enumerate(items) if a in agents]
+    while todo:
+        round_, todo = _next_round(items, todo)
+        await _run_round(state, items, agents, round_, outcomes)
+        if todo:
+            await asyncio.sleep(0)  # a long batch lets other requests in between rounds
+    return [o if o is not None else Invalid("not processed") for o in outcomes]
+
+
+def _next_round(
+    items: list[tuple[int, ObservationIn]], todo: list[int]
+) -> tuple[list[int], list[int]]:
+    """Split ``todo`` (indices, in order) into this round's -- the first ``ROUND_PER_AGENT`` of
+    each agent -- and the rest."""
+    taken: Counter[int] = Counter()
+    now, later = [], []
+    for i in todo:
+        agent_id = items[i][0]
+        if taken[agent_id] < ROUND_PER_AGENT:
+            taken[agent_id] += 1
+            now.append(i)
+        else:
+            later.append(i)
+    return now, later
+
+
+async def _run_round(
+    state: AppState,
+    items: list[tuple[int, ObservationIn]],
+    agents: dict[int, AgentInfo],
+    round_: list[int],
+    outcomes: list[Outcome | None],
+) -> None:
+    prepared: list[tuple[int, SolveRequest, list[LampInfo], list[str]]] = []
+    lamps = state.registry.lamps()
+    for i in round_:
+        agent_id, obs = items[i]
+        try:
+            request, used, unknown = _solve_request(state, agents[agent_id], obs, lamps)
+        except ServiceError as exc:
+            outcomes[i] = exc
+            continue
+        prepared.append((i, request, used, unknown))
+    t0 = time.perf_counter()
+    solutions = solve_poses([request for _, request, _, _ in prepared])
+    each = (time.perf_counter() - t0) / max(len(prepared), 1)
+    for (i, _, _, _), solution in zip(prepared, solutions, strict=True):
+        SOLVE_SECONDS.labels(solution.method or "none").observe(each)
+        agent = agents[items[i][0]]
+        if solution.ok and solution.position is not None and solution.r_wc is not None:
+            state.tracks.remember_pose(agent.id, agent.kind, solution.r_wc, solution.position)
+    ready: list[tuple[int, _Outgoing, dict[str, Any]]] = []
+    for (i, _, used, unknown), solution in zip(prepared, solutions, strict=True):
+        agent_id, obs = items[i]
+        try:
+            out, answer = _conclude(state, agents[agent_id], obs, solution, used, unknown)
+        except ServiceError as exc:
+            outcomes[i] = exc
+            continue
+        ready.append((i, out, answer))
+    seqs = await state.bus.publish_many(
+        "pose", [(out.message, {"ts": items[i][1].ts.timestamp()}) for i, out, _ in ready]
     )
+    for (i, out, answer), seq in zip(ready, seqs, strict=True):
+        _record(state, out, seq)
+        outcomes[i] = ObservationOut(**answer, seq=seq, track=out.track)
 
 
 # --- event cameras ---------------------------------------------------------------------------

@@ -74,6 +74,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             await state.coordinator.stop()
+            await state.observations.stop()
             await state.history.stop()
             await state.bus.stop()
             state.engine.dispose()

@@ -14,6 +14,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.core.config import Settings
+from app.core.metrics import SOLVE_BATCH
 from app.db.models import Agent, Lamp, PoseRecord
 from app.db.session import make_engine, make_session_factory
 from app.live.bus import Bus, LocalBus, RedisBus
@@ -21,6 +22,7 @@ from app.live.hub import StreamHub
 from app.positioning.camera import CameraModel
 from app.positioning.decode import RegistryLamp
 from app.services.auth import TokenVerifier
+from app.services.batcher import MicroBatcher
 from app.services.coordination import Coordinator
 from app.services.history import HistoryWriter
 from app.services.tracking import TrackBook
@@ -167,9 +169,16 @@ class AppState:
     coordinator: Coordinator = field(init=False)
     task_status: dict[int, dict[str, Any]] = field(default_factory=dict)
     event_locks: dict[int, asyncio.Lock] = field(default_factory=dict)
+    #: Observations from every socket and request of this replica, solved in batches.
+    observations: MicroBatcher[tuple[int, Any], Any] = field(init=False)
 
     def __post_init__(self) -> None:
         self.coordinator = Coordinator(self)
+        self.observations = MicroBatcher(
+            self._process_observations,
+            max_items=self.settings.solve_batch_max,
+            on_batch=SOLVE_BATCH.observe,
+        )
         self.tracks = TrackBook(
             self.settings.degraded_after_s,
             self.settings.lost_after_s,
@@ -180,6 +189,11 @@ class AppState:
                                 prefix=self.settings.redis_prefix, set_seq=self._start_at)
         else:
             self.bus = LocalBus(self.apply_message, lambda: self.hub.seq)
+
+    async def _process_observations(self, items: list[tuple[int, Any]]) -> list[Any]:
+        from app.flows import process_observations  # flows builds on this module
+
+        return await process_observations(self, items)
 
     def _start_at(self, seq: int) -> None:
         self.hub.seq = seq

@@ -44,6 +44,9 @@ class Settings(BaseSettings):
     # at most ingest_backlog messages per socket are read ahead (then TCP backpressure).
     ingest_stale_ms: float = Field(default=200.0, gt=0)
     ingest_backlog: int = Field(default=64, ge=1, le=10_000)
+    # Observations that arrive together (every socket and request of a replica) are solved as
+    # one batch of at most this many: a batched solve costs a fraction of one-by-one solves.
+    solve_batch_max: int = Field(default=256, ge=1, le=4096)
     # Pose history is written in batches by a background writer.
     history_flush_s: float = Field(default=0.5, gt=0)
     # Pixel noise assumed by the solvers when estimating accuracy.

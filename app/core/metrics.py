@@ -20,6 +20,11 @@ DECODE_SECONDS = Histogram(
     "Image decode time per frame",
     buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5),
 )
+SOLVE_BATCH = Histogram(
+    "vlp_solve_batch_size",
+    "Observations solved together in one batch (across agents)",
+    buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+)
 BUS_PUBLISH_FAILURES = Counter("vlp_bus_publish_failures_total", "Live messages not published")
 WS_CLIENTS = Gauge("vlp_ws_clients", "Connected live-stream WebSocket clients")
 WS_QUEUE_MAX = Gauge("vlp_ws_send_queue_max", "Deepest live-stream send queue (messages)")

@@ -32,6 +32,10 @@ class Bus(Protocol):
 
     async def publish(self, msg_type: str, data: Any = None, **fields: Any) -> int | None: ...
 
+    async def publish_many(
+        self, msg_type: str, items: list[tuple[Any, dict[str, Any]]]
+    ) -> list[int | None]: ...
+
     async def ping(self) -> bool: ...
 
     async def try_lead(self, name: str, ttl_s: float) -> bool: ...
@@ -61,6 +65,12 @@ class LocalBus:
         seq = self._current_seq() + 1
         self._deliver(_message(msg_type, seq, data, fields))
         return seq
+
+    async def publish_many(
+        self, msg_type: str, items: list[tuple[Any, dict[str, Any]]]
+    ) -> list[int | None]:
+        """``publish`` of each (data, fields) in order; their seqs."""
+        return [await self.publish(msg_type, data, **fields) for data, fields in items]
 
     async def ping(self) -> bool:
         return True
@@ -152,6 +162,21 @@ class RedisBus:
         go together in the next one, so under load one script call carries many fixes (the
         per-call client cost was a tenth of a fix's CPU) while an idle bus adds no delay.
         """
+        return await self._enqueue(msg_type, data, fields)
+
+    async def publish_many(
+        self, msg_type: str, items: list[tuple[Any, dict[str, Any]]]
+    ) -> list[int | None]:
+        """``publish`` of each (data, fields), numbered in order, in as few round trips as
+        the batch limit allows; their seqs (None where Redis was unreachable)."""
+        if not items:
+            return []
+        waits = [self._enqueue(msg_type, data, fields) for data, fields in items]
+        return list(await asyncio.gather(*waits))
+
+    def _enqueue(
+        self, msg_type: str, data: Any, fields: dict[str, Any]
+    ) -> asyncio.Future[int | None]:
         body: dict[str, Any] = {"type": msg_type, **fields}
         if data is not None:
             body["data"] = data
@@ -159,7 +184,7 @@ class RedisBus:
         self._pending.append((encode(body), done))
         if self._flusher is None or self._flusher.done():
             self._flusher = asyncio.create_task(self._flush(), name="redis-bus-publish")
-        return await done
+        return done
 
     async def _flush(self) -> None:
         while self._pending:

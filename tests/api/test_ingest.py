@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from app.api.routes import ingest
+from app import flows
 from app.core.config import Settings
 from app.positioning.geometry import Pose
 from tests.api.test_observations import LAMPS, sightings
@@ -57,13 +57,13 @@ def _ingest_client(settings: Settings, **overrides: object) -> TestClient:
 def test_a_server_that_is_behind_skips_stale_messages_and_solves_the_newest(
     settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    real = ingest.process_observation
+    real = flows.process_observations
 
     async def slow(*args: object, **kwargs: object) -> object:
         await asyncio.sleep(0.15)  # the server is behind: each solve takes 150 ms
         return await real(*args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(ingest, "process_observation", slow)
+    monkeypatch.setattr(flows, "process_observations", slow)
     with _ingest_client(settings, ingest_stale_ms=50.0) as client:
         create_lamps(client, LAMPS)
         agent_id, headers = create_agent(client)

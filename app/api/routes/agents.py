@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import asyncio
-
 from fastapi import APIRouter, Response, status
 
 from app.api.deps import AdminDep, IdPath, OwnAgentDep, ReaderDep, SessionDep, StateDep
 from app.db.models import Agent
-from app.flows import process_observation
 from app.schemas.agent import (
     AgentCreate,
     AgentCreated,
@@ -107,7 +104,11 @@ def create_token(data: TokenCreate, session: SessionDep, _: AdminDep) -> TokenCr
 async def post_observation(
     agent_id: IdPath, obs: ObservationIn, state: StateDep, _: OwnAgentDep
 ) -> ObservationOut:
-    return await process_observation(state, agent_id, obs)
+    # Solved together with whatever else arrives at the same time (see MicroBatcher).
+    outcome = await state.observations.submit((agent_id, obs))
+    if isinstance(outcome, ServiceError):
+        raise outcome
+    return outcome
 
 
 @router.post(
@@ -123,15 +124,13 @@ async def post_observation_batch(
     track, streamed, stored); one that cannot be solved is reported in its slot and the rest
     still go through. For an agent that buffered fixes while offline, or one that reports
     faster than one request per fix is worth."""
-    results: list[BatchItemOut] = []
-    for obs in batch.observations:
-        await asyncio.sleep(0)  # let other requests run between solves: a batch is ~1 ms a fix
-        try:
-            out = await process_observation(state, agent_id, obs)
-        except ServiceError as exc:
-            results.append(BatchItemOut(status=exc.status_code, detail=exc.detail()))
-        else:
-            results.append(BatchItemOut(status=200, result=out))
+    outcomes = await state.observations.submit_many([(agent_id, obs) for obs in batch.observations])
+    results = [
+        BatchItemOut(status=o.status_code, detail=o.detail())
+        if isinstance(o, ServiceError)
+        else BatchItemOut(status=200, result=o)
+        for o in outcomes
+    ]
     accepted = sum(1 for r in results if r.status == 200)
     return ObservationBatchOut(
         accepted=accepted, rejected=len(results) - accepted, results=results

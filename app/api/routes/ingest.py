@@ -14,8 +14,7 @@ from pydantic import Field, ValidationError
 
 from app.api.deps import resolve_token_async
 from app.core.metrics import OBSERVATIONS
-from app.flows import process_observation
-from app.schemas.observation import ObservationIn
+from app.schemas.observation import ObservationIn, ObservationOut
 from app.services.errors import ServiceError
 from app.state import AppState
 
@@ -47,12 +46,7 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
         while True:
             batch = await _take_waiting(inbox)
             items = [item for item in batch if item is not None]
-            skip = _superseded(items, stale_s)
-            for i, (arrived, text) in enumerate(items):
-                if i in skip:
-                    reply = _skipped(text, time.monotonic() - arrived)
-                else:
-                    reply = await _handle(state, agent_id, text)
+            for reply in await _answer(state, agent_id, items, _superseded(items, stale_s)):
                 await websocket.send_text(reply)
             if batch[-1] is None:
                 return
@@ -106,21 +100,36 @@ class IngestMessage(ObservationIn):
     id: int | str | None = Field(default=None, description="echoed in the reply")
 
 
-async def _handle(state: AppState, agent_id: int, text: str) -> str:
-    if len(text) > MAX_MESSAGE_BYTES:
-        return _error(None, 413, f"message larger than {MAX_MESSAGE_BYTES} bytes")
-    try:
-        # One pass from text to model (pydantic's JSON parser) on the path every fix takes.
-        msg = IngestMessage.model_validate_json(text)
-    except ValidationError:
-        return _invalid(text)
-    try:
-        result = await process_observation(state, agent_id, msg)
-    except ServiceError as exc:
-        return _error(msg.id, exc.status_code, exc.detail())
+async def _answer(
+    state: AppState, agent_id: int, items: list[tuple[float, str]], skip: set[int]
+) -> list[str]:
+    """The replies to ``items`` in order: the valid observations among them are solved
+    together with those of every other socket (``state.observations``)."""
+    replies: list[str | None] = [None] * len(items)
+    valid: list[tuple[int, IngestMessage]] = []
+    for i, (arrived, text) in enumerate(items):
+        if i in skip:
+            replies[i] = _skipped(text, time.monotonic() - arrived)
+        elif len(text) > MAX_MESSAGE_BYTES:
+            replies[i] = _error(None, 413, f"message larger than {MAX_MESSAGE_BYTES} bytes")
+        else:
+            try:
+                # One pass from text to model (pydantic's JSON parser) on every fix's path.
+                valid.append((i, IngestMessage.model_validate_json(text)))
+            except ValidationError:
+                replies[i] = _invalid(text)
+    outcomes = await state.observations.submit_many([(agent_id, msg) for _, msg in valid])
+    for (i, msg), outcome in zip(valid, outcomes, strict=True):
+        replies[i] = _reply(msg, outcome)
+    return [r for r in replies if r is not None]
+
+
+def _reply(msg: IngestMessage, outcome: ObservationOut | ServiceError) -> str:
+    if isinstance(outcome, ServiceError):
+        return _error(msg.id, outcome.status_code, outcome.detail())
     # The result is serialised by pydantic straight to JSON and spliced in: no dict round trip.
-    head = orjson.dumps({"type": "ack", "id": msg.id, "seq": result.seq}).decode()
-    return f'{head[:-1]},"result":{result.model_dump_json()}}}'
+    head = orjson.dumps({"type": "ack", "id": msg.id, "seq": outcome.seq}).decode()
+    return f'{head[:-1]},"result":{outcome.model_dump_json()}}}'
 
 
 def _invalid(text: str) -> str:
