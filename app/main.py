@@ -94,6 +94,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
 
+    app.include_router(agents.observation_router)  # first: the route every fix takes
     for module in (
         misc,
         lamps,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
+from pydantic import BaseModel
 
 from app.api.deps import AdminDep, IdPath, OwnAgentDep, ReaderDep, SessionDep, StateDep
 from app.db.models import Agent
@@ -28,6 +29,15 @@ from app.services.errors import ServiceError
 from app.state import AppState
 
 router = APIRouter(prefix="/api/v1", tags=["agents"], responses=ERROR_RESPONSES)
+#: The observation routes, the ones every fix takes: included first, because routing (and the
+#: metrics' route lookup) tries routes in order.
+observation_router = APIRouter(prefix="/api/v1", tags=["agents"], responses=ERROR_RESPONSES)
+
+
+def _json(model: BaseModel) -> Response:
+    """A model as the response, serialised once (returning the model would make FastAPI
+    validate it against ``response_model`` again before serialising it)."""
+    return Response(model.model_dump_json(), media_type="application/json")
 
 
 def _read(agent: Agent, state: AppState) -> AgentRead:
@@ -95,7 +105,7 @@ def create_token(data: TokenCreate, session: SessionDep, _: AdminDep) -> TokenCr
     return TokenCreated(id=row.id, token=secret, role=row.role)
 
 
-@router.post(
+@observation_router.post(
     "/agents/{agent_id}/observations",
     response_model=ObservationOut,
     summary="Post decoded lamps; the server solves, streams and stores the pose",
@@ -103,15 +113,15 @@ def create_token(data: TokenCreate, session: SessionDep, _: AdminDep) -> TokenCr
 )
 async def post_observation(
     agent_id: IdPath, obs: ObservationIn, state: StateDep, _: OwnAgentDep
-) -> ObservationOut:
+) -> Response:
     # Solved together with whatever else arrives at the same time (see MicroBatcher).
     outcome = await state.observations.submit((agent_id, obs))
     if isinstance(outcome, ServiceError):
         raise outcome
-    return outcome
+    return _json(outcome)
 
 
-@router.post(
+@observation_router.post(
     "/agents/{agent_id}/observations/batch",
     response_model=ObservationBatchOut,
     summary="Post several observations at once (store-and-forward, high-rate agents)",
@@ -119,7 +129,7 @@ async def post_observation(
 )
 async def post_observation_batch(
     agent_id: IdPath, batch: ObservationBatchIn, state: StateDep, _: OwnAgentDep
-) -> ObservationBatchOut:
+) -> Response:
     """Each observation goes through the same pipeline as a single POST (solved, fused into the
     track, streamed, stored); one that cannot be solved is reported in its slot and the rest
     still go through. For an agent that buffered fixes while offline, or one that reports
@@ -132,6 +142,6 @@ async def post_observation_batch(
         for o in outcomes
     ]
     accepted = sum(1 for r in results if r.status == 200)
-    return ObservationBatchOut(
-        accepted=accepted, rejected=len(results) - accepted, results=results
+    return _json(
+        ObservationBatchOut(accepted=accepted, rejected=len(results) - accepted, results=results)
     )
