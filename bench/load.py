@@ -791,6 +791,20 @@ def _start_replicas(infra: Infra, n: int, workdir: Path, tag: str) -> list[Serve
     return reps
 
 
+def _wait_idle(reps: list[ServerProcess], limit_s: float = 20.0) -> float | None:
+    """Wait until the replicas have worked off an overloaded phase's backlog (under 5 % of a
+    core over 0.5 s), so that the next phase does not inherit it; seconds waited, or None
+    when they were idle at once. Bounded by ``limit_s``."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit_s:
+        before = sum(r.cpu() for r in reps)
+        time.sleep(0.5)
+        if sum(r.cpu() for r in reps) - before < 0.025 * len(reps):
+            break
+    waited = time.monotonic() - t0
+    return None if waited < 0.6 else waited
+
+
 def _stop_all(reps: list[ServerProcess]) -> None:
     for r in reps:
         r.terminate()
@@ -1261,6 +1275,9 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[PhaseRe
                         flush=True,
                     )
                     if j == len(args.agents) - 1 and args.max_duration > 0:
+                        waited = _wait_idle(reps)
+                        if waited is not None:
+                            log.append(f"{tag}: replicas idle {waited:.1f} s after the phase")
                         m = args.max_agents
                         name = f"r{n_rep}-{transport}-max{m}"
                         r = phase.run(

@@ -35,7 +35,9 @@ class MicroBatcher(Generic[T, R]):
         self.items = 0
 
     async def submit(self, item: T) -> R:
-        return (await self.submit_many([item]))[0]
+        future: asyncio.Future[R] = asyncio.get_running_loop().create_future()
+        self._enqueue([(item, future)])
+        return await future
 
     async def submit_many(self, items: list[T]) -> list[R]:
         """The results of ``items`` in order (they stay in order among themselves, and after
@@ -44,10 +46,15 @@ class MicroBatcher(Generic[T, R]):
             return []
         loop = asyncio.get_running_loop()
         futures: list[asyncio.Future[R]] = [loop.create_future() for _ in items]
-        self._waiting.extend(zip(items, futures, strict=True))
+        self._enqueue(list(zip(items, futures, strict=True)))
+        if len(futures) == 1:
+            return [await futures[0]]
+        return list(await asyncio.gather(*futures))
+
+    def _enqueue(self, entries: list[tuple[T, asyncio.Future[R]]]) -> None:
+        self._waiting.extend(entries)
         if self._runner is None or self._runner.done():
             self._runner = asyncio.create_task(self._drain(), name="micro-batcher")
-        return list(await asyncio.gather(*futures))
 
     @property
     def waiting(self) -> int:
