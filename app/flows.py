@@ -6,6 +6,7 @@ Web code calls this; this module calls the pure algorithms in ``app.positioning`
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
 import time
 from collections import Counter
@@ -149,6 +150,15 @@ async def resolve_agent(state: AppState, agent_id: int) -> AgentInfo:
     return agent
 
 
+# Labelled metric children, looked up once: ``labels()`` costs more than the increment.
+_ACCEPTED = OBSERVATIONS.labels("accepted", "")
+
+
+@functools.cache
+def _solve_seconds(method: str) -> Any:
+    return SOLVE_SECONDS.labels(method or "none")
+
+
 def reject(state: AppState, reason: str | None, message: str, **extra: Any) -> Invalid:
     state.stats["rejected"] += 1
     OBSERVATIONS.labels("rejected", reason or "").inc()
@@ -289,7 +299,7 @@ def _record(state: AppState, out: _Outgoing, seq: int | None) -> None:
         BUS_PUBLISH_FAILURES.inc()
     state.history.add(out.record)
     state.stats["accepted"] += 1
-    OBSERVATIONS.labels("accepted", "").inc()
+    _ACCEPTED.inc()
 
 
 async def publish_fix(
@@ -385,7 +395,7 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
     # A pose solve takes well under a millisecond; a thread hop would cost more.
     t0 = time.perf_counter()
     solution, used, unknown = _solve(state, agent, obs)
-    SOLVE_SECONDS.labels(solution.method or "none").observe(time.perf_counter() - t0)
+    _solve_seconds(solution.method).observe(time.perf_counter() - t0)
     out, answer = _conclude(state, agent, obs, solution, used, unknown)
     seq = await state.bus.publish("pose", out.message, ts=obs.ts.timestamp())
     _record(state, out, seq)
@@ -467,7 +477,7 @@ async def _run_round(
     solutions = solve_poses([request for _, request, _, _ in prepared])
     each = (time.perf_counter() - t0) / max(len(prepared), 1)
     for (i, _, _, _), solution in zip(prepared, solutions, strict=True):
-        SOLVE_SECONDS.labels(solution.method or "none").observe(each)
+        _solve_seconds(solution.method).observe(each)
         agent = agents[items[i][0]]
         if solution.ok and solution.position is not None and solution.r_wc is not None:
             state.tracks.remember_pose(agent.id, agent.kind, solution.r_wc, solution.position)

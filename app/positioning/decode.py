@@ -143,17 +143,33 @@ def _chords(
     ell: tuple[float, float, float, float, float], rows: FloatArray
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """Vectorised :func:`app.positioning.roi.ellipse_chord` on image rows ``rows`` (n,):
-    chord ends ``lo`` (n,), ``hi`` (n,) in u and a mask (n,) of rows the ellipse crosses."""
+    chord ends ``lo`` (n,), ``hi`` (n,) in u and a mask (n,) of rows the ellipse crosses.
+    (The same operations in the same order as the scalar version, in place where a
+    temporary array would be made: a call costs about twice the arithmetic otherwise.)"""
     cu, cv, a, b, th = ell
     d = rows - cv
-    c, s = np.cos(th), np.sin(th)
+    c, s = float(np.cos(th)), float(np.sin(th))
     qa = c * c / (a * a) + s * s / (b * b)
-    qb = 2.0 * d * c * s * (1.0 / (a * a) - 1.0 / (b * b))
-    qc = d * d * (s * s / (a * a) + c * c / (b * b)) - 1.0
-    disc = qb * qb - 4.0 * qa * qc
+    qb = 2.0 * d
+    qb *= c
+    qb *= s
+    qb *= 1.0 / (a * a) - 1.0 / (b * b)
+    qc = d * d
+    qc *= s * s / (a * a) + c * c / (b * b)
+    qc -= 1.0
+    qc *= 4.0 * qa
+    disc = qb * qb
+    disc -= qc
     ok = disc >= 0
     r = np.sqrt(np.where(ok, disc, 0.0))
-    return cu + (-qb - r) / (2 * qa), cu + (-qb + r) / (2 * qa), ok
+    lo = np.negative(qb, out=qb)  # -qb, then the two ends from it
+    hi = lo + r
+    lo -= r
+    lo /= 2 * qa
+    lo += cu
+    hi /= 2 * qa
+    hi += cu
+    return lo, hi, ok
 
 
 _INT32_SUM_LIMIT = 2**31  # sums of uint8 blocks below this fit an int32 integral image
@@ -179,10 +195,18 @@ def _row_means(
         block = img.T[lo:hi, first:last] if transposed else img[first:last, lo:hi]
         depth = cv2.CV_32S if block.size * 255 < _INT32_SUM_LIMIT else cv2.CV_64F
         integ = np.asarray(cv2.integral(block, sdepth=depth))
-        if transposed:
-            tot = (integ[b, ri + 1] - integ[b, ri]) - (integ[a, ri + 1] - integ[a, ri])
-        else:
-            tot = (integ[ri + 1, b] - integ[ri, b]) - (integ[ri + 1, a] - integ[ri, a])
+        # The corners of each line's span through flat indices (a 1-D gather costs a fraction
+        # of a 2-D one): ``a0`` / ``b0`` before the line, ``a1`` / ``b1`` after it.
+        flat = integ.reshape(-1)
+        step = integ.shape[1]
+        if transposed:  # integ[column, line]
+            a0, b0 = a * step + ri, b * step + ri
+            a1, b1 = a0 + 1, b0 + 1
+        else:  # integ[line, column]
+            line0 = ri * step
+            a0, b0 = line0 + a, line0 + b
+            a1, b1 = a0 + step, b0 + step
+        tot = (flat[b1] - flat[b0]) - (flat[a1] - flat[a0])
         return np.asarray(tot / (c1 - c0 + 1), dtype=np.float64)
     block = np.ascontiguousarray(img[first:last, lo:hi])
     integ = np.zeros((block.shape[0] + 1, block.shape[1] + 1))
@@ -216,15 +240,10 @@ def stripe_profile(
             # in the transposed frame u and v swap: mirror the ellipse across the diagonal
             ell = (cv, cu, a * margin, b * margin, np.pi / 2.0 - th)
         ext = float(max(a, b))
-        lo_line = max(int(np.floor(ell[1] - ext)), 0)
-        hi_line = min(int(np.ceil(ell[1] + ext)), n_lines - 1)
+        lo_line = max(math.floor(ell[1] - ext), 0)
+        hi_line = min(math.ceil(ell[1] + ext), n_lines - 1)
         rows = np.arange(lo_line, hi_line + 1, dtype=np.intp)
-        lo, hi, ok = _chords(ell, rows.astype(np.float64))
-        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * chord_fraction
-        c0 = np.maximum(np.ceil(mid - half), 0)
-        c1 = np.minimum(np.floor(mid + half), n_cols - 1)
-        ok &= c1 >= c0
-        rows, c0i, c1i = rows[ok], c0[ok].astype(np.intp), c1[ok].astype(np.intp)
+        rows, c0i, c1i = _chord_columns(ell, rows, chord_fraction, n_cols)
     else:
         mid_b, half_b = x + 0.5 * (w - 1), 0.5 * w * chord_fraction
         c0s = max(int(np.ceil(mid_b - half_b)), 0)
@@ -236,6 +255,30 @@ def stripe_profile(
         c1i = np.full(rows.size, c1s, dtype=np.intp)
     vals = _row_means(img, rows, c0i, c1i)
     return StripeProfile(rows.astype(np.float64), vals, (c1i - c0i + 1).astype(np.float64))
+
+
+def _chord_columns(
+    ell: tuple[float, float, float, float, float],
+    rows: NDArray[np.intp],
+    chord_fraction: float,
+    n_cols: int,
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """The lines of ``rows`` (n,) that the central ``chord_fraction`` of the chord of ``ell``
+    crosses, and its first and last column on each (clipped to ``n_cols``), (m,) each."""
+    lo, hi, ok = _chords(ell, rows.astype(np.float64))
+    mid = lo + hi
+    mid *= 0.5
+    half = np.subtract(hi, lo, out=hi)
+    half *= 0.5
+    half *= chord_fraction
+    c0 = np.subtract(mid, half, out=lo)
+    np.ceil(c0, out=c0)
+    np.maximum(c0, 0, out=c0)
+    c1 = np.add(mid, half, out=mid)
+    np.floor(c1, out=c1)
+    np.minimum(c1, n_cols - 1, out=c1)
+    ok &= c1 >= c0
+    return rows[ok], c0[ok].astype(np.intp), c1[ok].astype(np.intp)
 
 
 def fdma_profile(

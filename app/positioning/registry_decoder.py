@@ -47,6 +47,7 @@ microseconds; kernel sizes and phases in tau; pure numpy.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
@@ -211,6 +212,27 @@ def _kernel_tables(
             kinds, sizes)  # fmt: skip
 
 
+@functools.lru_cache(maxsize=16)
+def _template_norms(uids: tuple[str, ...], bins_per_tau: int, exposure_tau: float) -> FloatArray:
+    """``sqrt(sum_f |G|^2 w K^2)`` (U, J): every candidate's template norm under every kernel
+    of the family (:func:`_kernel_tables`), cached per registry and exposure (both stay the
+    same from frame to frame)."""
+    _, _, ga2_w = _registry_tables(uids, bins_per_tau)
+    k2_t = _kernel_tables(ga2_w.shape[1], exposure_tau)[2]
+    out = np.sqrt(ga2_w @ k2_t)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _inside_mask(uids: frozenset[str]) -> NDArray[np.bool_]:
+    """(10000,) True at the UIDs of a registry, cached (read-only)."""
+    mask = np.zeros(10000, dtype=np.bool_)
+    mask[np.fromiter((int(u) for u in uids), dtype=np.intp, count=len(uids))] = True
+    mask.setflags(write=False)
+    return mask
+
+
 @functools.lru_cache(maxsize=64)
 def _valid_uids(uids: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(validate_uid(u) for u in uids)
@@ -219,6 +241,76 @@ def _valid_uids(uids: tuple[str, ...]) -> tuple[str, ...]:
 @functools.lru_cache(maxsize=64)
 def _sorted_uids(uids: frozenset[str]) -> tuple[str, ...]:
     return tuple(sorted(uids))
+
+
+def _symmetric_grid(n: int) -> FloatArray:
+    """``np.linspace(-1.0, 1.0, n)`` (the same values: its arithmetic for these end points)
+    without its generic machinery, which costs more than the least squares it serves."""
+    if n < 2:
+        return np.linspace(-1.0, 1.0, n)
+    t = np.arange(n, dtype=np.float64)
+    t *= 2.0 / (n - 1)
+    t -= 1.0
+    t[-1] = 1.0
+    return t
+
+
+_KERNEL_KINDS = ("box", "disc")
+
+
+def _refined_kernels(
+    top: list[int],
+    rho: list[float],
+    kind: list[int],
+    size: list[float],
+    scales: tuple[float, ...],
+    n_freqs: int,
+    exposure_tau: float,
+) -> tuple[NDArray[np.intp], FloatArray, NDArray[np.intp], FloatArray] | None:
+    """Stage 3 of :meth:`RegistryDecoder._match_group`: for the candidates ``top`` with their
+    best ``rho``, kernel ``kind`` (0 box, 1 disc) and ``size`` (plain lists: a dozen scalar
+    reads from numpy arrays cost more than the lists), that kernel at every one of ``scales``:
+    candidates (P,), spectra (P, F), kinds (P,) and sizes (P,); None if none is refinable."""
+    eu: list[int] = []
+    specs: list[FloatArray] = []
+    kinds: list[int] = []
+    sizes: list[float] = []
+    for u, r, kd, sz in zip(top, rho, kind, size, strict=True):
+        if sz <= 0 or not math.isfinite(r):
+            continue
+        for sc in scales:
+            eu.append(u)
+            kinds.append(kd)
+            sizes.append(sz * sc)
+            specs.append(_kernel_one(_KERNEL_KINDS[kd], round(sz * sc, 4), n_freqs, exposure_tau))
+    if not eu:
+        return None
+    return (np.asarray(eu, dtype=np.intp), np.asarray(specs), np.asarray(kinds, dtype=np.intp),
+            np.asarray(sizes))  # fmt: skip
+
+
+def _tau_groups(tau_lines: float | Sequence[float], n: int) -> dict[float, list[int]]:
+    """Candidate indices (0..n-1) grouped by their tau (rounded to 1e-6 lines), ``tau_lines``
+    one value or one per candidate."""
+    if isinstance(tau_lines, list) and len(tau_lines) == n and n:
+        first = tau_lines[0]
+        if all(t == first for t in tau_lines):  # one unit for the whole registry (usual)
+            return {round(float(first), 6): list(range(n))}
+    taus = np.broadcast_to(np.asarray(tau_lines, dtype=np.float64), (n,))
+    if float(np.ptp(taus)) == 0.0:
+        return {round(float(taus[0]), 6): list(range(n))}
+    groups: dict[float, list[int]] = {}
+    for i, t in enumerate(taus.tolist()):
+        groups.setdefault(round(t, 6), []).append(i)
+    return groups
+
+
+def _median(taus: list[float]) -> float:
+    """``float(np.median(taus))``; a registry with one unit gives equal values, whose median is
+    that value (without numpy's generic machinery, ~15 microseconds)."""
+    if taus and all(t == taus[0] for t in taus):
+        return float(taus[0])
+    return float(np.median(taus))
 
 
 @dataclass(frozen=True)
@@ -268,6 +360,9 @@ class _Fold:
     syy: FloatArray  # (2,)
     n: NDArray[np.intp]  # (2,) bins seen
     full: bool  # every bin seen (both directions)
+    # conjugates of y_spec and w_spec, taken once per fold rather than once per scoring call
+    y_conj: ComplexArray
+    w_conj: ComplexArray
 
 
 def estimate_frame_period(
@@ -367,20 +462,26 @@ class RegistryDecoder:
     # ---- profile -------------------------------------------------------------------------
 
     def _prepare(self, values: FloatArray, tau_lines: float) -> tuple[FloatArray, bool]:
-        p = np.clip(np.asarray(values, dtype=np.float64), 0.0, 255.0) / 255.0
+        # (clipped by maximum / minimum: np.clip's wrapper costs more than both; a -0.0 it
+        # would have made +0.0 is +0.0 once raised to ``gamma``)
+        p = np.maximum(np.asarray(values, dtype=np.float64), 0.0)
+        np.minimum(p, 255.0, out=p)
+        p /= 255.0
         y = p**self.gamma
         n = y.size
         full = n >= FRAME_TAU * tau_lines
         if full:  # divide by the brightness envelope (a quadratic over the lines)
             # least squares on the orthogonal basis 1, t, t^2 - mean(t^2) of the symmetric grid
-            t = np.linspace(-1.0, 1.0, n)
+            t = _symmetric_grid(n)
             q = t * t
             q -= q.mean()
-            env = y.mean() + t * (np.dot(t, y) / np.dot(t, t)) + q * (np.dot(q, y) / np.dot(q, q))
-            if np.all(env > 1e-6):
-                env = self._refine_envelope(y, env, t, FRAME_TAU * tau_lines)
-                y = y / env
-        return y - y.mean(), full
+            env = t * (np.dot(t, y) / np.dot(t, t))
+            env += y.mean()
+            env += q * (np.dot(q, y) / np.dot(q, q))
+            if env.min() > 1e-6:
+                y /= self._refine_envelope(y, env, t, FRAME_TAU * tau_lines)
+        y -= y.mean()
+        return y, full
 
     def _refine_envelope(
         self, y: FloatArray, env: FloatArray, t: FloatArray, period: float
@@ -401,9 +502,14 @@ class RegistryDecoder:
         n = y.size
         if deg <= 0 or self.envelope_iter <= 0 or period < 2:
             return env
-        nbe = int(np.ceil(period))
+        nbe = math.ceil(period)
         lines = np.arange(n, dtype=np.float64)
-        b = np.minimum((lines - np.floor(lines * (1.0 / period)) * period).astype(np.intp), nbe - 1)
+        phase = lines * (1.0 / period)
+        np.floor(phase, out=phase)
+        phase *= period
+        np.subtract(lines, phase, out=phase)
+        b = phase.astype(np.intp)
+        np.minimum(b, nbe - 1, out=b)
         cnt = np.bincount(b, minlength=nbe)
         rep = np.flatnonzero(cnt[b] > 1)  # lines whose phase is seen again (the others
         if rep.size < self.min_overlap * n:  # deviate from their bin mean by nothing)
@@ -413,11 +519,13 @@ class RegistryDecoder:
         xf = np.empty((deg, n))  # t^1 .. t^deg on every line
         xf[0] = t
         for k in range(1, deg):
-            xf[k] = xf[k - 1] * t
+            np.multiply(xf[k - 1], t, out=xf[k])
         x = xf[:, rep]
         r = np.empty_like(x)  # ... minus their mean over the lines of the same phase bin
         for k in range(deg):
-            r[k] = x[k] - (np.bincount(b, weights=x[k], minlength=nbe) * inv)[b]
+            bin_mean = np.asarray(np.bincount(b, weights=x[k], minlength=nbe), np.float64)
+            bin_mean *= inv
+            np.subtract(x[k], bin_mean[b], out=r[k])
         ev, vec = np.linalg.eigh(r @ r.T)
         if not ev[0] > 1e-9 * ev[-1]:
             return env
@@ -425,10 +533,13 @@ class RegistryDecoder:
         yr, er = y[rep], env[rep]
         for _ in range(self.envelope_iter):
             z = yr / er
-            dz = z - (np.bincount(b, weights=z, minlength=nbe) * inv)[b]
+            bin_mean = np.asarray(np.bincount(b, weights=z, minlength=nbe), np.float64)
+            bin_mean *= inv
+            dz = z - bin_mean[b]
             d = solve @ (r @ dz) / max(float(z.mean()), 1e-12)
-            corr = 1.0 + d @ xf
-            if not np.all(corr > 0.2):
+            corr = d @ xf
+            corr += 1.0
+            if not corr.min() > 0.2:
                 break
             env = env * corr
             er = env[rep]
@@ -443,9 +554,13 @@ class RegistryDecoder:
         tot = np.bincount(b, weights=y, minlength=nb)
         cnt = np.bincount(b, minlength=nb)
         seen = cnt > 0
-        mean = np.where(seen, tot / np.maximum(cnt, 1), 0.0)
-        n_seen = int(seen.sum())
-        mean[seen] -= float(mean[seen].sum()) / max(n_seen, 1)
+        n_seen = int(np.count_nonzero(seen))
+        if n_seen == nb:  # every bin seen (the usual case): no masks needed
+            mean = tot / cnt
+            mean -= float(mean.sum()) / nb
+        else:
+            mean = np.where(seen, tot / np.maximum(cnt, 1), 0.0)
+            mean[seen] -= float(mean[seen].sum()) / max(n_seen, 1)
         rows = np.empty((4, nb))
         rows[0] = mean
         rows[1] = mean[::-1]
@@ -453,12 +568,15 @@ class RegistryDecoder:
         rows[3] = seen[::-1]
         spec = np.fft.rfft(rows, axis=1)
         syy = float(np.dot(mean, mean))
+        conj = np.conj(spec)
         return _Fold(
             y_spec=spec[:2],
             w_spec=spec[2:],
             syy=np.array([syy, syy]),
             n=np.array([n_seen, n_seen], dtype=np.intp),
             full=n_seen == nb,
+            y_conj=conj[:2],
+            w_conj=conj[2:],
         )
 
     # ---- scoring -------------------------------------------------------------------------
@@ -471,21 +589,23 @@ class RegistryDecoder:
         nb = FRAME_TAU * self.bins_per_tau
         if m_spec.shape[0] == 0:
             return np.zeros(0), np.zeros(0, dtype=np.intp)
-        num = np.fft.irfft(np.conj(fold.y_spec[dirs]) * m_spec, nb, axis=1)
+        prod = fold.y_conj[dirs]
+        prod *= m_spec
+        rho = np.fft.irfft(prod, nb, axis=1)  # the numerator, divided in place below
         if fold.full:  # the template's variance over a whole period (Parseval), phase-free
             wts = _spec_weights(m_spec.shape[1], nb)
-            var = (m_spec.real**2 + m_spec.imag**2) @ wts / nb
-            den = var[:, None]
+            power = np.square(m_spec.real)
+            power += np.square(m_spec.imag)
+            den = (power @ wts / nb)[:, None]
         else:
             m = np.fft.irfft(m_spec, nb, axis=1)
             m2 = np.fft.rfft(m * m, axis=1)
-            cc = np.conj(fold.w_spec[dirs])
+            cc = fold.w_conj[dirs]
             s1 = np.fft.irfft(cc * m_spec, nb, axis=1)
             s2 = np.fft.irfft(cc * m2, nb, axis=1)
             den = s2 - s1 * s1 / np.maximum(fold.n[dirs], 1)[:, None]
-        rho = num / np.sqrt(np.maximum(fold.syy[dirs][:, None] * den, 1e-18))
-        best = np.argmax(rho, axis=1)
-        return rho[np.arange(rho.shape[0]), best], best
+        rho /= np.sqrt(np.maximum(fold.syy[dirs][:, None] * den, 1e-18))
+        return rho.max(axis=1), np.argmax(rho, axis=1)
 
     def match_profile(
         self,
@@ -519,13 +639,7 @@ class RegistryDecoder:
         cands = _valid_uids(tuple(uids))
         if not cands:
             return None
-        taus = np.broadcast_to(np.asarray(tau_lines, dtype=np.float64), (len(cands),))
-        groups: dict[float, list[int]] = {}
-        if float(np.ptp(taus)) == 0.0:  # one unit for the whole registry (the usual case)
-            groups[round(float(taus[0]), 6)] = list(range(len(cands)))
-        else:
-            for i, t in enumerate(taus.tolist()):
-                groups.setdefault(round(t, 6), []).append(i)
+        groups = _tau_groups(tau_lines, len(cands))
         results: list[tuple[float, int, bool, tuple[str, float], float, float]] = []
         folds: dict[float, _Fold] = {}
         scored = 0
@@ -563,7 +677,8 @@ class RegistryDecoder:
         if ok and open_check and len(cands) < 10000:
             ok = self._open_check(found.folds[best[5]], frozenset(cands), found.exposure_tau,
                                   best[3], rho1)  # fmt: skip
-        conf = float(np.clip(np.log(ratio) / np.log(self.ratio_full), 0.0, 1.0)) if ok else 0.0
+        # (a scalar clipped in Python: np.clip's wrapper costs more than the decision)
+        conf = min(max(float(np.log(ratio) / np.log(self.ratio_full)), 0.0), 1.0) if ok else 0.0
         return RegistryMatch(
             uid=cands[best[1]] if ok else None,
             best_uid=cands[best[1]],
@@ -632,38 +747,37 @@ class RegistryDecoder:
         tail = float(np.sqrt(np.dot(ya[lo:] ** 2, wts[lo:])) * ka[lo:].max(initial=0.0))
         tail *= float(np.sqrt(energy))
         num = aw @ (ya[:lo] * ka[:lo]).astype(np.float32)
-        den = np.sqrt(np.maximum(a2w @ (k[:lo] * k[:lo]).astype(np.float32), 1e-30)) * ynorm
-        cand_u = np.flatnonzero((num + tail) > den * np.float32(thr * 0.999))
-        bound = np.full(10000, -np.inf)
+        num += tail
+        sq = a2w @ (k[:lo] * k[:lo]).astype(np.float32)
+        np.maximum(sq, 1e-30, out=sq)
+        den = np.sqrt(sq, out=sq) * ynorm
+        den *= np.float32(thr * 0.999)
+        cand_u = np.flatnonzero(num > den)
+        partial: FloatArray | None = None  # the all-UID ordering of a partial fold
         if not fold.full or cand_u.size > _OPEN_SELECT:
             aw32, a2w32 = _all_magnitudes32(self.bins_per_tau)
             num = aw32 @ (ya * ka).astype(np.float32)
             den = np.sqrt(np.maximum(a2w32 @ (k * k).astype(np.float32), 1e-30)) * ynorm
             if not fold.full:  # not a bound for a partial fold: an ordering only
-                bound = np.asarray(num / den, dtype=np.float64)
+                partial = np.asarray(num / den, dtype=np.float64)
             cand_u = np.flatnonzero(num > den * np.float32(thr * 0.999))
         if fold.full and cand_u.size > self.open_max + len(cands):
             return float("inf"), -1  # (float32's margin aside) more than open_max to score
-        if fold.full and cand_u.size:
-            bw, b2w = _all_magnitudes(self.bins_per_tau)
-            bound[cand_u] = (bw[cand_u] @ (ya * ka)) / np.maximum(
-                np.sqrt(b2w[cand_u] @ (k * k)) * ynorm, 1e-18
-            )
-        inside = np.fromiter((int(u) for u in cands), dtype=np.intp, count=len(cands))
-        bound[inside] = -np.inf
-        if fold.full:
-            order = np.flatnonzero(bound > thr)
-            order = order[np.argsort(-bound[order])]
+        inside = _inside_mask(cands)
+        if partial is None:
+            order, bound = self._exact_bounds(cand_u, inside, ya * ka, k * k, ynorm, thr)
         else:  # the bound does not hold for a partial fold: the best bounds only
-            order = np.argpartition(-bound, self.open_max)[: self.open_max]
-            order = order[np.argsort(-bound[order])]
+            partial[inside] = -np.inf
+            order = np.argpartition(-partial, self.open_max)[: self.open_max]
+            order = order[np.argsort(-partial[order])]
+            bound = partial[order]
         if order.size > self.open_max:
             return float("inf"), -1
         both = np.array([0, 1], dtype=np.intp)
         best, best_u = thr, -1
         for a in range(0, order.size, 128):
             u = order[a : a + 128].astype(np.intp)
-            if fold.full and not bound[u[0]] > best:
+            if fold.full and not bound[a] > best:
                 break
             uu = np.concatenate([u, u])
             rho, _ = self._score(fold, allg[uu] * k, np.repeat(both, u.size))
@@ -673,6 +787,27 @@ class RegistryDecoder:
             if first and best > thr:
                 break
         return best, best_u
+
+    def _exact_bounds(
+        self,
+        cand_u: NDArray[np.intp],
+        inside: NDArray[np.bool_],
+        yk: FloatArray,
+        k2: FloatArray,
+        ynorm: float,
+        thr: float,
+    ) -> tuple[NDArray[np.intp], FloatArray]:
+        """The outsiders among ``cand_u`` (increasing UIDs) whose exact phase-free bound
+        (whole-period fold: ``yk = |Y| |K|``, ``k2 = K^2``) exceeds ``thr``, best first, and
+        their bounds; the UIDs in the registry (``inside`` (10000,)) left out."""
+        if cand_u.size == 0:
+            return cand_u, np.zeros(0)
+        bw, b2w = _all_magnitudes(self.bins_per_tau)
+        bound = (bw[cand_u] @ yk) / np.maximum(np.sqrt(b2w[cand_u] @ k2) * ynorm, 1e-18)
+        keep = (bound > thr) & ~inside[cand_u]
+        order, bound = cand_u[keep], bound[keep]
+        rank = np.argsort(-bound)
+        return order[rank], bound[rank]
 
     def _match_group(
         self,
@@ -689,14 +824,14 @@ class RegistryDecoder:
         fold = self._fold(y, tau)
         if int(fold.n.min()) < 8 or float(fold.syy.min()) <= 1e-18:
             return None
-        g, ga_w, ga2_w = _registry_tables(cands, self.bins_per_tau)  # (U, F)
+        g, ga_w, _ = _registry_tables(cands, self.bins_per_tau)  # (U, F)
         n_f = g.shape[1]
-        kspec, kabs_t, k2_t, kinds, sizes = _kernel_tables(n_f, round(float(exposure_tau), 3))
+        kspec, kabs_t, _, kinds, sizes = _kernel_tables(n_f, round(float(exposure_tau), 3))
         n_u = g.shape[0]
         # Phase-free bound on rho per (candidate, kernel): |Y| |G K| summed over frequencies.
         ya = np.abs(fold.y_spec[0])
         bound_num = ga_w @ (ya[:, None] * kabs_t)  # (U, J)
-        norm_m = np.sqrt(ga2_w @ k2_t)  # (U, J)
+        norm_m = _template_norms(cands, self.bins_per_tau, round(float(exposure_tau), 3))
         ynorm = np.sqrt(float(np.dot(ya * ya, _spec_weights(n_f, nb))))
         bound = bound_num / np.maximum(norm_m * ynorm, 1e-18)
         # Best so far per candidate: rho, direction, kernel (kind 0 box / 1 disc, size), phase.
@@ -790,26 +925,11 @@ class RegistryDecoder:
         expo_r = round(float(exposure_tau), 3)
         for scales in ((0.9, 0.95, 1.05, 1.1), (0.975, 1.025)):
             top = np.argsort(-b_rho)[: self.refine]
-            eu: list[int] = []
-            specs3: list[FloatArray] = []
-            k3: list[int] = []
-            s3: list[float] = []
-            for u in top:
-                size = float(b_size[u])
-                if size <= 0 or not np.isfinite(b_rho[u]):
-                    continue
-                for sc in scales:
-                    eu.append(int(u))
-                    k3.append(int(b_kind[u]))
-                    s3.append(size * sc)
-                    specs3.append(
-                        _kernel_one(("box", "disc")[int(b_kind[u])], round(size * sc, 4), n_f,
-                                    expo_r)
-                    )  # fmt: skip
-            if eu:
-                eu_a = np.asarray(eu, dtype=np.intp)
-                run(eu_a, np.asarray(specs3), np.asarray(k3, dtype=np.intp), np.asarray(s3),
-                    b_dir[eu_a].copy())  # fmt: skip
+            refine = _refined_kernels(top.tolist(), b_rho[top].tolist(), b_kind[top].tolist(),
+                                      b_size[top].tolist(), scales, n_f, expo_r)  # fmt: skip
+            if refine is not None:
+                eu_a, specs3, k3, s3 = refine
+                run(eu_a, specs3, k3, s3, b_dir[eu_a])
         seen = np.flatnonzero(np.isfinite(b_rho))
         seen = seen[np.argsort(-b_rho[seen])][:4]  # the decision needs the best two UIDs
         rows = [
@@ -1015,7 +1135,7 @@ class RegistryDecoder:
         taus = self.tau_for(cands, context, v)
         if not taus or v.size < 8:
             return 0.0
-        y, _ = self._prepare(v, float(np.median(taus)))
+        y, _ = self._prepare(v, _median(taus))
         return float(np.dot(y, y)) / y.size
 
     def _search_values(
@@ -1030,7 +1150,7 @@ class RegistryDecoder:
             return None
         expo = 0.0
         if context.exposure_us is not None and context.row_time_us:
-            expo = float(context.exposure_us) / (float(np.median(taus)) * context.row_time_us)
+            expo = float(context.exposure_us) / (_median(taus) * context.row_time_us)
         return self._search(values, cands, taus, expo, hopeless)
 
     def _match_values(

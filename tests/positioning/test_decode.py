@@ -258,3 +258,22 @@ def test_stripe_profile_same_for_rotated_copies() -> None:
     assert reg_t.stripes_along == "cols"
     a, b = stripe_profile(crop.image, reg), stripe_profile(rot, reg_t)
     assert np.array_equal(a.values, b.values) and np.array_equal(a.lines, b.lines)
+
+
+def test_vectorised_chords_bit_identical_to_the_scalar_chord() -> None:
+    from app.positioning.decode import _chords
+    from app.positioning.roi import ellipse_chord
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        ell = (float(rng.uniform(50, 500)), float(rng.uniform(50, 500)),
+               float(rng.uniform(5, 300)), float(rng.uniform(5, 300)),
+               float(rng.uniform(-3.2, 3.2)))  # fmt: skip
+        rows = np.arange(int(ell[1]) - 320, int(ell[1]) + 320, dtype=np.float64)
+        lo, hi, ok = _chords(ell, rows)
+        for v, a, b, inside in zip(rows.tolist(), lo.tolist(), hi.tolist(), ok.tolist(),
+                                   strict=True):  # fmt: skip
+            want = ellipse_chord(ell, v, "rows")
+            assert inside == (want is not None)
+            if want is not None:
+                assert (a, b) == want

@@ -116,3 +116,71 @@ def test_open_set_check_and_exact_search_agree_with_the_staged_one() -> None:
     # it the decoder never answers here
     others = [u for u in REG if u != REG[30]]
     assert RegistryDecoder().match_profile(values, others, 4.0, exposure_tau=0.25).uid is None  # type: ignore[union-attr]
+
+
+def test_symmetric_grid_is_linspace_exactly() -> None:
+    from app.positioning.registry_decoder import _symmetric_grid
+
+    for n in range(0, 3000):
+        assert np.array_equal(_symmetric_grid(n), np.linspace(-1.0, 1.0, n)), n
+
+
+def test_tau_groups_and_median_match_numpy() -> None:
+    from app.positioning.registry_decoder import _median, _tau_groups
+
+    for taus in ([4.0] * 5, [4.0, 4.0, 6.0], [6.0, 4.0, 4.0, 6.0], [4.0000001, 4.0]):
+        assert _median(list(taus)) == float(np.median(taus))
+        want: dict[float, list[int]] = {}
+        for i, t in enumerate(taus):
+            want.setdefault(round(t, 6), []).append(i)
+        assert _tau_groups(list(taus), len(taus)) == want
+        assert _tau_groups(np.asarray(taus), len(taus)) == want
+    assert _tau_groups(4.0, 3) == {4.0: [0, 1, 2]}
+
+
+def _score_reference(dec: RegistryDecoder, fold, m_spec, dirs):  # type: ignore[no-untyped-def]
+    """:meth:`RegistryDecoder._score` as first written (kept to pin its arithmetic)."""
+    from app.positioning.itf import FRAME_TAU
+    from app.positioning.registry_decoder import _spec_weights
+
+    nb = FRAME_TAU * dec.bins_per_tau
+    num = np.fft.irfft(np.conj(fold.y_spec[dirs]) * m_spec, nb, axis=1)
+    if fold.full:
+        var = (m_spec.real**2 + m_spec.imag**2) @ _spec_weights(m_spec.shape[1], nb) / nb
+        den = var[:, None]
+    else:
+        m = np.fft.irfft(m_spec, nb, axis=1)
+        m2 = np.fft.rfft(m * m, axis=1)
+        cc = np.conj(fold.w_spec[dirs])
+        s1 = np.fft.irfft(cc * m_spec, nb, axis=1)
+        s2 = np.fft.irfft(cc * m2, nb, axis=1)
+        den = s2 - s1 * s1 / np.maximum(fold.n[dirs], 1)[:, None]
+    rho = num / np.sqrt(np.maximum(fold.syy[dirs][:, None] * den, 1e-18))
+    best = np.argmax(rho, axis=1)
+    return rho[np.arange(rho.shape[0]), best], best
+
+
+def test_fold_and_score_bit_identical_to_the_reference_formulas() -> None:
+    from app.positioning.registry_decoder import _all_templates, _kernel_one
+
+    crop, reg = _crop(REG[5], 3, motion_blur_px=24.0, motion_angle_deg=45.0)
+    values = stripe_profile(crop.image, reg, margin=1.0).values
+    dec = RegistryDecoder()
+    g = _all_templates(dec.bins_per_tau)[[int(u) for u in REG[:12]]]
+    k = _kernel_one("box", 2.5, g.shape[1], 0.25)
+    dirs = np.tile(np.array([0, 1], dtype=np.intp), 6)
+    for part in (values, values[: values.size // 3]):  # a whole period, then a partial one
+        y, _ = dec._prepare(part, 6.0)
+        fold = dec._fold(y, 6.0)
+        nb = fold.y_spec.shape[1] * 2 - 2
+        pos = np.arange(y.size, dtype=np.float64) * (dec.bins_per_tau / 6.0)
+        b = np.minimum(np.mod(pos, nb).astype(np.intp), nb - 1)
+        cnt = np.bincount(b, minlength=nb)
+        seen = cnt > 0
+        mean = np.where(seen, np.bincount(b, weights=y, minlength=nb) / np.maximum(cnt, 1), 0.0)
+        mean[seen] -= float(mean[seen].sum()) / max(int(seen.sum()), 1)
+        assert np.array_equal(fold.y_spec[0], np.fft.rfft(mean))
+        assert fold.full == (part is values)
+        m_spec = g * k
+        got, want = dec._score(fold, m_spec, dirs), _score_reference(dec, fold, m_spec, dirs)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
