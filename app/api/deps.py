@@ -138,3 +138,23 @@ async def require_reader_or_own_agent(
 
 
 AgentReaderDep = Annotated[Principal | None, Depends(require_reader_or_own_agent)]
+
+
+async def own_agent_state(
+    agent_id: IdPath,
+    request: Request,
+    creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> AppState:
+    """``require_own_agent`` and ``get_state`` in one dependency, for the routes every fix
+    takes (each dependency FastAPI resolves costs about as much as a pose solve)."""
+    state: AppState = request.app.state.vlp
+    if creds is None:
+        raise _unauthorized("missing bearer token (Authorization: Bearer <token>)")
+    principal = await resolve_token_async(state, creds.credentials)
+    if principal is None:
+        raise _unauthorized("invalid or revoked token")
+    await require_own_agent(agent_id, principal)
+    return state
+
+
+OwnAgentStateDep = Annotated[AppState, Depends(own_agent_state)]

@@ -5,7 +5,14 @@ from __future__ import annotations
 from fastapi import APIRouter, Response, status
 from pydantic import BaseModel
 
-from app.api.deps import AdminDep, IdPath, OwnAgentDep, ReaderDep, SessionDep, StateDep
+from app.api.deps import (
+    AdminDep,
+    IdPath,
+    OwnAgentStateDep,
+    ReaderDep,
+    SessionDep,
+    StateDep,
+)
 from app.db.models import Agent
 from app.schemas.agent import (
     AgentCreate,
@@ -112,7 +119,7 @@ def create_token(data: TokenCreate, session: SessionDep, _: AdminDep) -> TokenCr
     responses={422: {"description": "Invalid input or no pose could be solved"}},
 )
 async def post_observation(
-    agent_id: IdPath, obs: ObservationIn, state: StateDep, _: OwnAgentDep
+    agent_id: IdPath, obs: ObservationIn, state: OwnAgentStateDep
 ) -> Response:
     # Solved together with whatever else arrives at the same time (see MicroBatcher).
     outcome = await state.observations.submit((agent_id, obs))
@@ -128,7 +135,7 @@ async def post_observation(
     responses={422: {"description": "The body is not a valid batch (nothing was processed)"}},
 )
 async def post_observation_batch(
-    agent_id: IdPath, batch: ObservationBatchIn, state: StateDep, _: OwnAgentDep
+    agent_id: IdPath, batch: ObservationBatchIn, state: OwnAgentStateDep
 ) -> Response:
     """Each observation goes through the same pipeline as a single POST (solved, fused into the
     track, streamed, stored); one that cannot be solved is reported in its slot and the rest
