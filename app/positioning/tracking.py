@@ -53,9 +53,11 @@ Status: from the time since the last accepted fix: ``ok`` up to ``degraded_after
 from __future__ import annotations
 
 import bisect
+import functools
 import math
+import operator
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -124,6 +126,10 @@ def chi2_quantile(p: float, dof: int) -> float:
     return 0.5 * (lo + hi)
 
 
+# Every tracker derives its gates from the same few (p, dof): the bisection is worth caching.
+_chi2_cached = functools.cache(chi2_quantile)
+
+
 @dataclass(frozen=True)
 class Ellipse:
     """Accuracy ellipse: semi-axes in metres, ``angle_deg`` of the major axis CCW from +x."""
@@ -144,9 +150,13 @@ def ellipse_from_cov(cov: ArrayLike, k: float = 1.0) -> Ellipse:
     Semi-axes are ``k * sqrt(eigenvalues)``; the angle of the major axis is in (-90, 90]
     degrees, CCW from +x. Use :func:`ellipse_k_for_confidence` for a confidence level.
     """
-    c = np.asarray(cov, dtype=np.float64).reshape(2, 2)
+    c = np.asarray(cov, dtype=np.float64).reshape(2, 2).tolist()
+    return _ellipse(c[0][0], 0.5 * (c[0][1] + c[1][0]), c[1][1], k)
+
+
+def _ellipse(a: float, b: float, d: float, k: float) -> Ellipse:
+    """:func:`ellipse_from_cov` of ``[[a, b], [b, d]]``."""
     # Closed form for the symmetric 2 x 2 (every pose message has one: eigh costs more).
-    a, b, d = float(c[0, 0]), 0.5 * (float(c[0, 1]) + float(c[1, 0])), float(c[1, 1])
     mean, half = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
     hi, lo = max(mean + half, 0.0), max(mean - half, 0.0)
     angle = 0.5 * math.degrees(math.atan2(2.0 * b, a - d))  # major axis, in (-90, 90]
@@ -261,9 +271,13 @@ class TrackState:
 # ----------------------------------------------------------------------------- internals
 
 
-@dataclass
+@dataclass(slots=True)
 class _Core:
-    """Everything a replay must restore (the checkpoint)."""
+    """Everything a replay must restore (the checkpoint).
+
+    Once an array is a core's ``x`` or ``p`` it is never written in place (every filter step
+    builds new ones), so copies share the arrays: a checkpoint per measurement stays cheap.
+    """
 
     t: float
     x: FloatArray
@@ -275,10 +289,19 @@ class _Core:
     last_delta_ts: float | None = None
 
     def copy(self) -> _Core:
-        return replace(self, x=self.x.copy(), p=self.p.copy())
+        return _Core(
+            self.t,
+            self.x,
+            self.p,
+            self.initialised,
+            self.last_fix_ts,
+            self.rejections,
+            self.z_fix,
+            self.last_delta_ts,
+        )
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 5x more, on every measurement
 class _Meas:
     ts: float
     kind: Literal["fix", "odo", "delta", "heading"]
@@ -288,11 +311,32 @@ class _Meas:
     yaw_var: float | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class _Entry:
     key: tuple[float, int]
     meas: _Meas
     after: _Core = field(repr=False)
+
+
+_entry_key = operator.attrgetter("key")
+
+
+def _select_cols(p: FloatArray, sel: slice) -> FloatArray:
+    """``P H^T`` for the ``H`` that measures ``x[sel]``: those columns of ``P``, exactly as the
+    product gives them (adding 0.0 turns a -0.0 into the product's +0.0; in place on the
+    contiguous copy, which is cheaper than on the strided view)."""
+    cols = p[:, sel].copy()
+    cols += 0.0
+    return cols
+
+
+def _symmetrised(p: FloatArray) -> FloatArray:
+    """``0.5 * (p + p.T)`` of a square ``p``, as a new array. Elementwise the same sums, but
+    numpy adds two contiguous operands faster than it adds a transposed view."""
+    t = p.T.copy()
+    t += p
+    t *= 0.5
+    return t
 
 
 def _finite(a: FloatArray) -> bool:
@@ -302,9 +346,53 @@ def _finite(a: FloatArray) -> bool:
 def _valid_cov(c: FloatArray) -> bool:
     """Finite, symmetric (to float noise) and positive definite.
 
-    Runs for every fix: a Cholesky attempt and one elementwise test cost a fraction of
-    ``np.allclose`` + ``eigvalsh``.
+    Runs for every fix, on a 3 x 3, where numpy's per-call overhead is most of the cost: plain
+    floats accept the usual case, and numpy decides everything else.
     """
+    if c.shape == (3, 3) and _clearly_valid3(c.tolist()):
+        return True
+    return _valid_cov_np(c)
+
+
+def _clearly_valid3(v: list[list[float]]) -> bool:
+    """:func:`_valid_cov_np` would accept the 3 x 3 ``v``, with a margin.
+
+    The symmetry test is numpy's, elementwise. The Cholesky pivots of the symmetric part must
+    exceed 1e-4 of their diagonal entry (two coordinates correlated up to 0.99995 pass):
+    rounding moves a pivot by ~1e-13 of it, so numpy's factorisation succeeds as well. Near the
+    boundary, beyond it, or where under- or overflow could interfere this says False.
+    """
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = v
+    if not math.isfinite(a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22):
+        return False
+    if not (
+        _close(a01, a10)
+        and _close(a10, a01)
+        and _close(a02, a20)
+        and _close(a20, a02)
+        and _close(a12, a21)
+        and _close(a21, a12)
+    ):
+        return False
+    if not (1e-150 < a00 < 1e150 and 1e-150 < a11 < 1e150 and 1e-150 < a22 < 1e150):
+        return False
+    # the symmetric part's lower triangle
+    s10, s20, s21 = 0.5 * (a10 + a01), 0.5 * (a20 + a02), 0.5 * (a21 + a12)
+    l00 = math.sqrt(a00)
+    l10, l20 = s10 / l00, s20 / l00
+    d1 = a11 - l10 * l10
+    if not d1 > 1e-4 * a11:
+        return False
+    l21 = (s21 - l20 * l10) / math.sqrt(d1)
+    return a22 - l20 * l20 - l21 * l21 > 1e-4 * a22
+
+
+def _close(a: float, b: float) -> bool:
+    """numpy's elementwise ``|a - b| <= 1e-12 + 1e-6 |b|`` of :func:`_valid_cov_np`."""
+    return abs(a - b) <= 1e-12 + 1e-6 * abs(b)
+
+
+def _valid_cov_np(c: FloatArray) -> bool:
     if not _finite(c) or not (np.abs(c - c.T) <= 1e-12 + 1e-6 * np.abs(c.T)).all():
         return False
     try:
@@ -334,12 +422,19 @@ class AgentTracker:
         self._ik = self._n - 3  # k_v
         self._ib = self._n - 2  # b_w
         self._ikw = self._n - 1  # k_w
+        # H of a fix's position and of a yaw measurement (constant selections)
+        self._h_pos = np.eye(self._n)[: len(self._ip)]
+        self._h_yaw = np.eye(self._n)[self._iyaw : self._iyaw + 1]
         self._follow = (not self._3d) if c.velocity_follows_yaw is None else c.velocity_follows_yaw
+        # x, y position and velocity, yaw and yaw rate indices, looked up once per predict step
+        self._motion_idx = (*self._ip[:2], *self._iv[:2], self._iyaw, self._iw)
         dof = 3 if self._3d else 2
         self._gate_pos = (
-            c.gate_chi2 if c.gate_chi2 is not None else chi2_quantile(c.gate_probability, dof)
+            c.gate_chi2 if c.gate_chi2 is not None else _chi2_cached(c.gate_probability, dof)
         )
-        self._gate_1 = chi2_quantile(c.gate_probability, 1)
+        self._gate_1 = _chi2_cached(c.gate_probability, 1)
+        self._gate_pos_dist = math.sqrt(self._gate_pos)
+        self._gate_1_dist = math.sqrt(self._gate_1)
         self._qa = c.accel_sigma_mps2**2
         self._qz = c.vertical_accel_sigma_mps2**2
         self._qw = math.radians(c.yaw_accel_sigma_dps2) ** 2
@@ -353,6 +448,18 @@ class AgentTracker:
             ]
         )
         self._q_terms = self._process_noise_terms()
+        # (3, n * n): one vector-matrix product with [dt^3, dt^2, dt] gives Q(dt) flattened.
+        self._q_stack = np.stack(self._q_terms).reshape(3, -1)
+        odo_r = np.diag(
+            [
+                c.odo_speed_sigma_mps**2,
+                c.odo_lateral_sigma_mps**2,
+                math.radians(c.odo_omega_sigma_dps) ** 2,
+            ]
+        )
+        odo_r.flags.writeable = False  # shared by every odometry measurement without a cov
+        self._odo_r_default: FloatArray = odo_r
+        self._odo_r_diag = odo_r.diagonal()
         self._core = _Core(-math.inf, np.zeros(self._n), np.eye(self._n))
         self._base = self._core.copy()  # checkpoint before the oldest buffered entry
         self._entries: list[_Entry] = []
@@ -389,7 +496,9 @@ class AgentTracker:
         """
         pos = np.asarray(position, dtype=np.float64).reshape(3)
         r = np.asarray(cov, dtype=np.float64).reshape(3, 3)
-        if not (_finite(pos) and _valid_cov(r) and math.isfinite(ts)):
+        px, py, pz = pos.tolist()
+        finite = math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)
+        if not (finite and _valid_cov(r) and math.isfinite(ts)):
             return FixResult(False, math.nan, "invalid")
         yaw = yaw_var = None
         if yaw_deg is not None:
@@ -412,15 +521,22 @@ class AgentTracker:
         v_left]`` (2,). ``omega_dps``: yaw rate, deg/s, CCW positive. ``cov`` (3, 3) over
         ``[v_forward (m/s), v_left (m/s), omega (deg/s)]``; default from the config sigmas.
         """
-        vb = np.atleast_1d(np.asarray(v, dtype=np.float64)).ravel()
-        if vb.size == 1:
-            vb = np.array([vb[0], 0.0])
-        if vb.size != 2 or not (_finite(vb) and math.isfinite(omega_dps) and math.isfinite(ts)):
+        if isinstance(v, float | int):  # the usual scalar speed: no arrays needed to check it
+            v_fwd, v_left = float(v), 0.0
+        else:
+            vb = np.atleast_1d(np.asarray(v, dtype=np.float64)).ravel()
+            if vb.size == 1:
+                vb = np.array([vb[0], 0.0])
+            if vb.size != 2:
+                return FixResult(False, math.nan, "invalid")
+            v_fwd, v_left = vb.tolist()
+        finite = math.isfinite(v_fwd) and math.isfinite(v_left) and math.isfinite(omega_dps)
+        if not (finite and math.isfinite(ts)):
             return FixResult(False, math.nan, "invalid")
         r = self._odo_cov(cov)
         if r is None:
             return FixResult(False, math.nan, "invalid")
-        z = np.array([vb[0], vb[1], math.radians(omega_dps)])
+        z = np.array([v_fwd, v_left, math.radians(omega_dps)])
         return self._ingest(_Meas(float(ts), "odo", z, r))
 
     def update_odometry_delta(
@@ -480,34 +596,33 @@ class AgentTracker:
         if not core.initialised:
             return None
         now = core.t if ts_now is None else float(ts_now)
-        if now > core.t:
-            core = core.copy()
-            self._predict(core, now)
-        x, p = core.x, core.p
-        pos = np.zeros(3)
-        vel = np.zeros(3)
-        pos[: len(self._ip)] = x[self._ip]
-        vel[: len(self._iv)] = x[self._iv]
-        if not self._3d:
-            pos[2] = core.z_fix
+        # Plain floats: indexing a numpy array element by element costs more than one tolist().
+        x, p, t = core.x.tolist(), core.p, core.t
+        if now > t:
+            p, t = self._propagate(x, p, now - t), now
+        if self._3d:
+            pos, vel = np.array(x[0:3]), np.array(x[3:6])
+        else:
+            pos, vel = np.array([x[0], x[1], core.z_fix]), np.array([x[2], x[3], 0.0])
         cov_xy = p[:2, :2].copy()
-        ell = ellipse_from_cov(cov_xy)
+        (c00, c01), (c10, c11) = cov_xy.tolist()
+        yaw_var = float(p[self._iyaw, self._iyaw])
         return TrackState(
-            ts=core.t,
+            ts=t,
             position=pos,
             velocity=vel,
-            yaw_deg=math.degrees(_wrap(float(x[self._iyaw]))),
-            yaw_rate_dps=math.degrees(float(x[self._iw])),
-            yaw_sigma_deg=math.degrees(math.sqrt(max(float(p[self._iyaw, self._iyaw]), 0.0))),
+            yaw_deg=math.degrees(_wrap(x[self._iyaw])),
+            yaw_rate_dps=math.degrees(x[self._iw]),
+            yaw_sigma_deg=math.degrees(math.sqrt(max(yaw_var, 0.0))),
             cov_xy=cov_xy,
-            ellipse=ell,
-            accuracy_m=math.sqrt(max(float(np.trace(cov_xy)), 0.0)),
-            speed_mps=float(np.linalg.norm(vel)),
+            ellipse=_ellipse(c00, 0.5 * (c01 + c10), c11, 1.0),
+            accuracy_m=math.sqrt(max(c00 + c11, 0.0)),
+            speed_mps=math.sqrt(vel.dot(vel)),  # as np.linalg.norm computes it
             status=self.status(now),
             last_fix_ts=core.last_fix_ts,
-            odo_scale=1.0 + float(x[self._ik]),
-            odo_omega_bias_dps=math.degrees(float(x[self._ib])),
-            odo_omega_scale=1.0 + float(x[self._ikw]),
+            odo_scale=1.0 + x[self._ik],
+            odo_omega_bias_dps=math.degrees(x[self._ib]),
+            odo_omega_scale=1.0 + x[self._ikw],
         )
 
     def status(self, ts_now: float) -> Status:
@@ -534,8 +649,7 @@ class AgentTracker:
             res = self._apply(self._core, m)
             self._entries.append(_Entry(key, m, self._core.copy()))
         else:
-            keys = [e.key for e in self._entries]
-            idx = bisect.bisect_right(keys, key)
+            idx = bisect.bisect_right(self._entries, key, key=_entry_key)
             core = (self._entries[idx - 1].after if idx > 0 else self._base).copy()
             self._entries.insert(idx, _Entry(key, m, core))  # `after` set below
             res = FixResult(False, math.nan, "invalid")
@@ -553,16 +667,21 @@ class AgentTracker:
     def _prune(self) -> None:
         c = self.config
         horizon = self._newest - c.max_lag_s
+        entries = self._entries
+        n, over = len(entries), len(entries) - c.max_buffer
         n_drop = 0
-        while n_drop < len(self._entries) and (
-            self._entries[n_drop].key[0] < horizon or len(self._entries) - n_drop > c.max_buffer
-        ):
+        while n_drop < n and (n_drop < over or entries[n_drop].key[0] < horizon):
             n_drop += 1
         if n_drop:
-            self._base = self._entries[n_drop - 1].after
-            del self._entries[:n_drop]
+            self._base = entries[n_drop - 1].after
+            del entries[:n_drop]
 
     # ------------------------------------------------------------------ filter steps
+    #
+    # Products use ndarray.dot rather than @: on these small 2-D operands numpy makes the same
+    # BLAS call either way (gemm, gemv or dot, so the same bits), and dot skips the generalised
+    # ufunc machinery that costs more than the arithmetic. Never write A.dot(A.T): numpy would
+    # switch to syrk for that.
 
     def _apply(self, core: _Core, m: _Meas) -> FixResult:
         if m.kind == "delta":
@@ -573,7 +692,8 @@ class AgentTracker:
                 self._init_from_fix(core, m, keep_yaw=False)
                 return FixResult(True, 0.0, "initialised")
             return FixResult(False, math.nan, "not_initialised")
-        self._predict(core, m.ts)
+        if m.ts > core.t:  # a fix usually comes with odometry of the same time: no step then
+            self._predict(core, m.ts)
         if m.kind == "fix":
             return self._apply_fix(core, m)
         if m.kind == "odo":
@@ -581,8 +701,7 @@ class AgentTracker:
             return FixResult(True, math.sqrt(d2), "ok")
         # heading
         d2, applied = self._update_yaw(core, float(m.z[0]), float(m.r[0, 0]), self._gate_1)
-        gate = math.sqrt(self._gate_1)
-        return FixResult(applied, math.sqrt(d2), "ok" if applied else "gated", gate)
+        return FixResult(applied, math.sqrt(d2), "ok" if applied else "gated", self._gate_1_dist)
 
     def _apply_delta(self, core: _Core, m: _Meas) -> FixResult:
         t0, core.last_delta_ts = core.last_delta_ts, m.ts
@@ -607,15 +726,8 @@ class AgentTracker:
         return FixResult(True, math.sqrt(d2), "ok")
 
     def _odo_cov(self, cov: ArrayLike | None) -> FloatArray | None:
-        c = self.config
         if cov is None:
-            return np.diag(
-                [
-                    c.odo_speed_sigma_mps**2,
-                    c.odo_lateral_sigma_mps**2,
-                    math.radians(c.odo_omega_sigma_dps) ** 2,
-                ]
-            )
+            return self._odo_r_default
         r = np.asarray(cov, dtype=np.float64).reshape(3, 3).copy()
         if not _valid_cov(r):
             return None
@@ -654,13 +766,13 @@ class AgentTracker:
         core.z_fix = float(m.z[2])
 
     def _apply_fix(self, core: _Core, m: _Meas) -> FixResult:
-        gate = math.sqrt(self._gate_pos)
-        k = len(self._ip)
-        h = np.zeros((k, self._n))
-        h[np.arange(k), self._ip] = 1.0
-        y = m.z[:k] - core.x[self._ip]
-        s = h @ core.p @ h.T + m.r[:k, :k]
-        d2 = float(y @ smallmat.solve(s, y))
+        gate = self._gate_pos_dist
+        k = len(self._ip)  # the position is x[:k]
+        y = m.z[:k] - core.x[:k]
+        r = m.r[:k, :k]
+        pht = _select_cols(core.p, slice(0, k))
+        s = pht[:k] + r
+        d2 = float(y.dot(smallmat.solve(s, y)))
         dist = math.sqrt(max(d2, 0.0))
         lost = core.last_fix_ts is None or m.ts - core.last_fix_ts > self.config.lost_after_s
         if lost:
@@ -672,7 +784,7 @@ class AgentTracker:
                 self._init_from_fix(core, m, keep_yaw=True)
                 return FixResult(True, dist, "reinitialised_after_rejections", gate)
             return FixResult(False, dist, "gated", gate)
-        self._kalman(core, y, h, m.r[:k, :k])
+        self._kalman_pos(core, y, pht, s, r)
         core.rejections = 0
         core.last_fix_ts = m.ts
         core.z_fix = float(m.z[2])
@@ -686,33 +798,32 @@ class AgentTracker:
         self, core: _Core, yaw: float, var: float, gate_chi2: float | None
     ) -> tuple[float, bool]:
         """Yaw update (gated when ``gate_chi2`` is given): (squared Mahalanobis, applied)."""
-        h = np.zeros((1, self._n))
-        h[0, self._iyaw] = 1.0
-        y = np.array([_wrap(yaw - float(core.x[self._iyaw]))])
-        d2 = float(y[0] ** 2 / (float(core.p[self._iyaw, self._iyaw]) + var))
+        i = self._iyaw
+        y = np.array([_wrap(yaw - float(core.x[i]))])
+        d2 = float(y[0] ** 2 / (float(core.p[i, i]) + var))
         if gate_chi2 is not None and d2 > gate_chi2:
             return d2, False
-        self._kalman(core, y, h, np.array([[var]]))
+        self._kalman_yaw(core, y, var)
         return d2, True
 
     def _update_odo(self, core: _Core, z: FloatArray, r: FloatArray) -> float:
         """Body velocity + yaw rate update; returns the squared Mahalanobis distance."""
-        x = core.x
-        vx, vy = float(x[self._iv[0]]), float(x[self._iv[1]])
-        yaw = float(x[self._iyaw])
+        x = core.x.tolist()
+        vx, vy = x[self._iv[0]], x[self._iv[1]]
+        yaw = x[self._iyaw]
         c, s = math.cos(yaw), math.sin(yaw)
-        g = 1.0 + float(x[self._ik])
+        g = 1.0 + x[self._ik]
         fwd = c * vx + s * vy
         lat = -s * vx + c * vy
-        w = float(x[self._iw])
-        gw = 1.0 + float(x[self._ikw])
-        hx = np.array([g * fwd, g * lat, gw * w + float(x[self._ib])])
+        w = x[self._iw]
+        gw = 1.0 + x[self._ikw]
+        z0, z1, z2 = z.tolist()
+        y = np.array([z0 - g * fwd, z1 - g * lat, z2 - (gw * w + x[self._ib])])  # z - h(x)
         h = np.zeros((3, self._n))
         h[0, self._iv[0]], h[0, self._iv[1]], h[0, self._iyaw] = g * c, g * s, g * lat
         h[1, self._iv[0]], h[1, self._iv[1]], h[1, self._iyaw] = -g * s, g * c, -g * fwd
         h[0, self._ik], h[1, self._ik] = fwd, lat
         h[2, self._iw], h[2, self._ib], h[2, self._ikw] = gw, 1.0, w
-        y = z - hx
         return self._kalman(core, y, h, r)
 
     def _kalman(self, core: _Core, y: FloatArray, h: FloatArray, r: FloatArray) -> float:
@@ -721,24 +832,70 @@ class AgentTracker:
         Joseph form for the covariance; returns the squared Mahalanobis distance.
         """
         p = core.p
-        pht = p @ h.T
-        s = h @ pht + r
+        pht = p.dot(h.T)
+        s = h.dot(pht) + r
         # One inverse of the small (m <= 3) innovation covariance serves the gain and the
         # distance: cheaper than two solves, and as accurate for these well-conditioned S.
-        s_inv = smallmat.inv(0.5 * (s + s.T))
-        k_gain = pht @ s_inv
-        d2 = float(y @ s_inv @ y)
-        core.x = core.x + k_gain @ y
-        core.x[self._iyaw] = _wrap(float(core.x[self._iyaw]))
-        i_kh = self._eye - k_gain @ h
-        p_new = i_kh @ p @ i_kh.T + k_gain @ r @ k_gain.T
-        core.p = 0.5 * (p_new + p_new.T)
+        s_inv = smallmat.inv(_symmetrised(s))
+        k_gain = pht.dot(s_inv)
+        d2 = float(y.dot(s_inv).dot(y))
+        # K R: for the default (diagonal) odometry noise each entry is one product, which a
+        # broadcast multiply gives bit for bit, and cheaper.
+        kr = k_gain * self._odo_r_diag if r is self._odo_r_default else k_gain.dot(r)
+        self._correct(core, k_gain, y, self._eye - k_gain.dot(h), kr)
         return d2
+
+    def _kalman_pos(
+        self, core: _Core, y: FloatArray, pht: FloatArray, s: FloatArray, r: FloatArray
+    ) -> None:
+        """:meth:`_kalman` for a measurement of the position ``x[:k]`` itself, given
+        ``pht = P H^T`` (:func:`_select_cols`) and ``s = H P H^T + R``.
+
+        With such an ``H`` the products ``P H^T`` and ``H P H^T`` only pick entries, so slicing
+        gives them bit for bit, without the two products.
+        """
+        s_inv = smallmat.inv(_symmetrised(s))
+        k_gain = pht.dot(s_inv)
+        i_kh = self._eye - k_gain.dot(self._h_pos)
+        self._correct(core, k_gain, y, i_kh, k_gain.dot(r))
+
+    def _kalman_yaw(self, core: _Core, y: FloatArray, var: float) -> None:
+        """:meth:`_kalman_pos` for the yaw ``x[iyaw]`` (innovation ``y`` (1,), variance ``var``).
+
+        ``S`` is 1 x 1: its inverse is ``1 / S`` (what ``smallmat.inv`` returns for it) and the
+        gain ``P H^T S^-1`` one product per entry, so floats and an elementwise product give
+        them bit for bit.
+        """
+        i = self._iyaw
+        pht = _select_cols(core.p, slice(i, i + 1))
+        s = float(pht[i, 0]) + var
+        k_gain = pht * (1.0 / (0.5 * (s + s)))
+        i_kh = self._eye - k_gain.dot(self._h_yaw)
+        self._correct(core, k_gain, y, i_kh, k_gain * var)  # K R, one product per entry
+
+    def _correct(
+        self, core: _Core, k_gain: FloatArray, y: FloatArray, i_kh: FloatArray, kr: FloatArray
+    ) -> None:
+        """State and Joseph-form covariance update from gain ``K``, innovation, ``I - K H`` and
+        ``K R``."""
+        x = core.x + k_gain.dot(y)
+        x[self._iyaw] = _wrap(float(x[self._iyaw]))
+        p_new = i_kh.dot(core.p).dot(i_kh.T)
+        p_new += kr.dot(k_gain.T)
+        core.x = x
+        core.p = _symmetrised(p_new)
 
     def _predict(self, core: _Core, ts: float) -> None:
         total = ts - core.t
         if total <= 0.0:
             return
+        x = core.x.tolist()
+        core.p = self._propagate(x, core.p, total)
+        core.x, core.t = np.array(x), ts
+
+    def _propagate(self, x: list[float], p: FloatArray, total: float) -> FloatArray:
+        """Advance the state ``x`` (floats, in place) and return the covariance ``p`` advanced
+        by ``total`` > 0 seconds."""
         # The straight-line model is exact in one step whatever the interval; the turning one
         # is integrated in steps, at most MAX_PREDICT_STEPS of them, so that an agent heard
         # from after a long gap costs no more than one that reports often.
@@ -748,9 +905,12 @@ class AgentTracker:
         else:
             steps = 1
         dt = total / steps
+        # Q(dt) = dt^3 Q3 + dt^2 Q2 + dt Q1 in one product: no entry is non-zero in more than
+        # one term, so each is one rounded product either way, bit for bit.
+        q = np.array([dt**3, dt**2, dt]).dot(self._q_stack).reshape(self._n, self._n)
         for _ in range(steps):
-            self._predict_step(core, dt)
-        core.t = ts
+            p = self._predict_step(x, p, dt, q)
+        return p
 
     def _process_noise_terms(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(Q3, Q2, Q1) with the process noise of a step ``Q(dt) = dt^3 Q3 + dt^2 Q2 + dt Q1``.
@@ -773,15 +933,16 @@ class AgentTracker:
             q2[j, i] += qq / 2.0
             q1[j, j] += qq
         q1[self._ik :, self._ik :] += np.diag(self._qcal)
+        # _predict relies on this (see there).
+        assert int(np.count_nonzero(np.stack([q3, q2, q1]), axis=0).max()) <= 1
         return q3, q2, q1
 
-    def _predict_step(self, core: _Core, dt: float) -> None:
-        x = core.x.copy()
+    def _predict_step(self, x: list[float], p: FloatArray, dt: float, q: FloatArray) -> FloatArray:
+        """Advance the state ``x`` (in place) and covariance ``p`` (returned) by ``dt``, with
+        process noise ``q`` (n, n) = Q(dt)."""
         f = self._eye.copy()
-        ipx, ipy = self._ip[0], self._ip[1]
-        ivx, ivy = self._iv[0], self._iv[1]
-        iyaw, iw = self._iyaw, self._iw
-        vx, vy, w = float(x[ivx]), float(x[ivy]), float(x[iw])
+        ipx, ipy, ivx, ivy, iyaw, iw = self._motion_idx
+        vx, vy, w = x[ivx], x[ivy], x[iw]
         if self._follow:
             th = w * dt
             c, s = math.cos(th), math.sin(th)
@@ -802,12 +963,10 @@ class AgentTracker:
             x[ipy] += dt * vy
             f[ipx, ivx] = f[ipy, ivy] = dt
         if self._3d:
-            x[2] += dt * float(x[5])
+            x[2] += dt * x[5]
             f[2, 5] = dt
-        x[iyaw] = _wrap(float(x[iyaw]) + dt * w)
+        x[iyaw] = _wrap(x[iyaw] + dt * w)
         f[iyaw, iw] = dt
-        q3, q2, q1 = self._q_terms
-        q = (dt**3) * q3 + (dt**2) * q2 + dt * q1
-        p = f @ core.p @ f.T + q
-        core.x = x
-        core.p = 0.5 * (p + p.T)
+        p = f.dot(p).dot(f.T)
+        p += q
+        return _symmetrised(p)

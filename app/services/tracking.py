@@ -169,13 +169,15 @@ def _feed_odometry(tracker: AgentTracker, ts: float, odo: dict[str, Any]) -> Non
 
 
 def track_json(state: TrackState, status: str) -> dict[str, Any]:
+    # tolist() gives the same Python floats as float() per element, in one call per array.
+    x, y, z = state.position.tolist()
     return {
         "ts": state.ts,
-        "x": float(state.position[0]),
-        "y": float(state.position[1]),
-        "z": float(state.position[2]),
+        "x": x,
+        "y": y,
+        "z": z,
         "yaw_deg": state.yaw_deg,
-        "velocity": [float(v) for v in state.velocity[:2]],
+        "velocity": state.velocity[:2].tolist(),
         "speed_mps": state.speed_mps,
         "accuracy_m": state.accuracy_m,
         "ellipse": {
@@ -183,7 +185,7 @@ def track_json(state: TrackState, status: str) -> dict[str, Any]:
             "semi_minor_m": state.ellipse.semi_minor_m,
             "angle_deg": state.ellipse.angle_deg,
         },
-        "cov_xy": [[float(c) for c in row] for row in state.cov_xy],
+        "cov_xy": state.cov_xy.tolist(),
         "status": status,
         "last_fix_ts": state.last_fix_ts,
     }
