@@ -50,6 +50,7 @@ def serve(
     import uvicorn
 
     from app.core.logging import configure_logging
+    from app.core.runtime import tune_gc
     from app.db.migrate import upgrade
     from app.main import create_app
 
@@ -57,8 +58,10 @@ def serve(
     configure_logging(settings.log_format, settings.log_level)
     if migrate:
         upgrade(settings.sqlalchemy_url)
+    app = create_app(settings)
+    tune_gc(settings.gc_threshold)
     uvicorn.run(
-        create_app(settings),
+        app,
         host=host or settings.host,
         port=port or settings.port,
         log_level="warning",

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEV_ADMIN_TOKEN = "dev-admin-token"
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -21,6 +21,18 @@ class Settings(BaseSettings):
     """Typed configuration; every field reads ``VLP_<NAME>`` from the environment."""
 
     model_config = SettingsConfigDict(env_prefix="VLP_", env_file=".env", extra="ignore")
+
+    @field_validator("gc_threshold", mode="before")
+    @classmethod
+    def _gc_threshold(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            parts = [p.strip() for p in value.split(",") if p.strip()]
+            if not parts:
+                return None
+            if len(parts) != 3 or not all(p.isdigit() and int(p) > 0 for p in parts):
+                raise ValueError("VLP_GC_THRESHOLD: three positive integers (a,b,c), or empty")
+            return tuple(int(p) for p in parts)
+        return value
 
     env: Literal["development", "production"] = "development"
     database_url: str = Field(default_factory=default_database_url)
@@ -47,6 +59,9 @@ class Settings(BaseSettings):
     # Observations that arrive together (every socket and request of a replica) are solved as
     # one batch of at most this many: a batched solve costs a fraction of one-by-one solves.
     solve_batch_max: int = Field(default=256, ge=1, le=4096)
+    # Cyclic garbage collector thresholds of `vlp serve` (see app.core.runtime.tune_gc), as
+    # "gen0,gen1,gen2"; "" keeps Python's defaults.
+    gc_threshold: Annotated[tuple[int, int, int] | None, NoDecode] = (10_000, 20, 20)
     # Pose history is written in batches by a background writer.
     history_flush_s: float = Field(default=0.5, gt=0)
     # Pixel noise assumed by the solvers when estimating accuracy.
