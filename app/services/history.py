@@ -7,6 +7,7 @@ import logging
 import time
 from typing import Any
 
+import psycopg
 from anyio import to_thread
 from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
@@ -95,13 +96,28 @@ class HistoryWriter:
     def _write(self, batch: list[dict[str, Any]]) -> None:
         with self._factory() as session:
             try:
-                session.execute(insert(PoseRecord), batch)
+                _insert(session, batch)
                 session.commit()
-            except IntegrityError:
+            except (IntegrityError, psycopg.IntegrityError):
                 # An agent was deleted since its fix was queued: keep the others.
                 session.rollback()
                 alive = set(session.scalars(select(Agent.id)))
                 kept = [r for r in batch if r["agent_id"] in alive]
                 if kept:
-                    session.execute(insert(PoseRecord), kept)
+                    _insert(session, kept)
                     session.commit()
+
+
+def _insert(session: Session, rows: list[dict[str, Any]]) -> None:
+    """Insert pose records in the session's transaction: COPY on PostgreSQL (half the cost
+    of a multi-row INSERT per row), a Core executemany elsewhere (the ORM's bulk path adds a
+    third again). Every record has the same keys (``flows._fuse`` makes them)."""
+    if session.get_bind().dialect.name != "postgresql":
+        session.execute(insert(PoseRecord.__table__), rows)
+        return
+    columns = list(rows[0])
+    raw = session.connection().connection.driver_connection
+    sql = f"COPY {PoseRecord.__tablename__} ({', '.join(columns)}) FROM STDIN"
+    with raw.cursor() as cur, cur.copy(sql) as copy:
+        for row in rows:
+            copy.write_row([row[c] for c in columns])
