@@ -14,8 +14,10 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
   *missed*, never bunched up). HTTP: one keep-alive connection per agent (a raw asyncio HTTP/1.1
   client: cheaper than httpx, so the client is less of a bottleneck), one request in flight.
   HTTP batch: the same, but one POST to ``/observations/batch`` per ``--batch`` ticks.
-  WS: one ingest socket per agent, sends on schedule without waiting for acks (at most
-  ``--max-inflight`` unacked), acks matched in order.
+  WS: one ingest socket per agent, sends on schedule without waiting for acks, but at most
+  ``--max-inflight`` (default 2) unacked: a tick with more outstanding is missed, as a
+  flow-controlled agent does (``--max-inflight 50``: an agent on a fixed clock, which leaves
+  the shedding to the server); acks matched in order.
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
   each sending its next observation as soon as the previous answer/ack came back: capacity.
 
@@ -1195,7 +1197,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--rate", type=float, default=10.0, help="per agent, Hz")
     ap.add_argument("--max-duration", type=float, default=None, help="max phase, s (0: skip)")
     ap.add_argument("--max-agents", type=int, default=None, help="agents in the max phase")
-    ap.add_argument("--max-inflight", type=int, default=50, help="WS: unacked per socket")
+    ap.add_argument(
+        "--max-inflight",
+        type=int,
+        default=2,
+        help="WS: unacked per socket; a tick with more outstanding is missed (flow control, "
+        "as docs/api.md recommends); e.g. 50 for agents that send on a fixed clock",
+    )
     ap.add_argument("--drain", type=float, default=3.0, help="s to wait for answers at the end")
     ap.add_argument("--clients", type=int, default=0, help="client processes (0: auto)")
     ap.add_argument("--no-profile", action="store_true", help="skip py-spy")
