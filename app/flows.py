@@ -87,9 +87,22 @@ def _solve_request(
         heading_deg=obs.heading_deg,
         camera_height_m=_camera_height(obs, agent, state.settings.phone_height_m),
         pixel_sigma=state.settings.pixel_sigma,
-        initial_pose=state.tracks.initial_pose(agent.id),
+        initial_pose=state.tracks.initial_pose(agent.id, _seed_max_age_s(obs)),
     )
     return request, used, unknown
+
+
+def _seed_max_age_s(obs: ObservationIn) -> float:
+    """How old the agent's last pose may be to seed its next solve.
+
+    A seed only starts the search; what it converges to must fit the pixels (and gravity). With
+    gravity the tilt is pinned, so the planar flip pose cannot pass for the true one and an old
+    seed is as good as a new one: an overloaded replica that reaches each agent only every few
+    seconds then keeps the cheap warm solve instead of falling into the full search (~20 times
+    the cost) exactly when it is short of time. Without gravity the flip is told apart by
+    continuity alone, so the seed must be recent.
+    """
+    return 30.0 if obs.gravity_cam is not None else 2.0
 
 
 def _solve(
@@ -403,7 +416,7 @@ async def process_observation(state: AppState, agent_id: int, obs: ObservationIn
 
 
 #: In one solve round an agent contributes at most this many observations, all seeded from its
-#: pose before the round (2 s at 10 Hz: no older than ``TrackBook.initial_pose`` allows).
+#: pose before the round (1.6 s at 10 Hz: younger than any seed age ``_seed_max_age_s`` allows).
 ROUND_PER_AGENT = 16
 
 Outcome = ObservationOut | ServiceError

@@ -119,3 +119,17 @@ def test_a_batch_of_one_agent_gives_an_answer_per_observation(client: TestClient
     seqs = [x["result"]["seq"] for x in results if x["status"] == 200]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # streamed in order
 
+
+
+def test_an_old_pose_seeds_the_next_solve_only_with_gravity(client: TestClient) -> None:
+    create_lamps(client, LAMPS)
+    agent_id, headers = create_agent(client, height_m=0.2)
+    body = _stream(1, 0, time.time())  # with gravity
+    r = client.post(f"/api/v1/agents/{agent_id}/observations", json=body, headers=headers)
+    assert r.status_code == 200, r.text
+    tracks = client.app.state.vlp.tracks  # type: ignore[attr-defined]
+    tracks.tracks[agent_id].last_pose_server_s -= 10.0  # an overloaded server, 10 s later
+    with_gravity = ObservationIn.model_validate(body)
+    without = ObservationIn.model_validate({k: v for k, v in body.items() if k != "gravity_cam"})
+    assert tracks.initial_pose(agent_id, flows._seed_max_age_s(with_gravity)) is not None
+    assert tracks.initial_pose(agent_id, flows._seed_max_age_s(without)) is None
