@@ -268,12 +268,7 @@ async def _ws_agent(
                         code, detail = 0, None
                     reason = str(detail.get("reason") or "?") if isinstance(detail, dict) else "?"
                     st.lat_ms.append((now - t0) * 1e3)
-                    if code == 422:
-                        st.rejected += 1
-                        st.reasons[f"422:{reason}"] += 1
-                    else:
-                        st.errors += 1
-                        st.reasons[f"{code}:{reason}"] += 1
+                    _tally(st, aid, ts, code if code != 200 else 0, reason)  # an error reply
                 acked.set()
         except ConnectionClosed:
             pass
