@@ -42,6 +42,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+try:  # the gufunc behind np.linalg.solve (see _solve)
+    from numpy.linalg import _umath_linalg
+
+    _SOLVE: Any = _umath_linalg.solve
+except (ImportError, AttributeError):  # pragma: no cover - another numpy
+    _SOLVE = None
+
 ImageArray = NDArray[np.uint8] | NDArray[np.floating]
 Ellipse = tuple[float, float, float, float, float]
 StripeAxis = Literal["rows", "cols"]
@@ -57,7 +64,7 @@ LineRecords = tuple[
 ]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class LampRegion:
     """One detected lamp.
 
@@ -77,6 +84,32 @@ class LampRegion:
     threshold: float
     background: float
     n_edge_points: int = 0
+
+    def __init__(
+        self,
+        bbox: tuple[int, int, int, int],
+        center: tuple[float, float],
+        cut_by_border: bool,
+        too_small: bool,
+        stripes_along: StripeAxis,
+        ellipse: Ellipse | None,
+        threshold: float,
+        background: float,
+        n_edge_points: int = 0,
+    ) -> None:
+        # The dataclass's frozen __init__ sets the fields one object.__setattr__ at a time:
+        # twice the cost of one update of the instance dict (a dozen regions a frame).
+        self.__dict__.update(
+            bbox=bbox,
+            center=center,
+            cut_by_border=cut_by_border,
+            too_small=too_small,
+            stripes_along=stripes_along,
+            ellipse=ellipse,
+            threshold=threshold,
+            background=background,
+            n_edge_points=n_edge_points,
+        )
 
     @property
     def diameter_px(self) -> float:
@@ -132,12 +165,13 @@ def _levels(
     if sample.dtype == np.uint8:
         if sample.strides[-1] != 1:  # OpenCV would copy it element by element
             sample = np.ascontiguousarray(sample)
-        hist = np.asarray(cv2.calcHist([sample], [0], None, [256], [0, 256])).ravel()
-        cum = hist.cumsum()
+        cum = cv2.calcHist([sample], [0], None, [256], [0, 256]).cumsum()
         total = int(cum[-1])
-        # (float64 levels: what searchsorted compares Python floats in)
-        p1, p10 = (float(v) for v in cum.searchsorted([0.01 * total, 0.10 * total]))
-        peak = float(hist.nonzero()[0][-1])
+        # 1st and 10th percentile, and the peak: the last bin holding samples is the first
+        # whose cumulative count is the total (float64 levels: what searchsorted compares
+        # Python floats in).
+        at = cum.searchsorted([0.01 * total, 0.10 * total, total]).tolist()
+        p1, p10, peak = float(at[0]), float(at[1]), float(at[2])
     else:
         f = sample.astype(np.float32)
         p1, p10 = (float(v) for v in np.percentile(f, [1.0, 10.0]))
@@ -225,6 +259,8 @@ def stripe_axis(
     h, w = img.shape[:2]
     if h < 2 or w < 2:  # no neighbour to compare with: a one-line image has no stripe axis
         return "rows" if w < 2 else "cols"
+    if img.dtype == np.uint8 and threshold < 255 and img.ndim == 2 and img.flags.c_contiguous:
+        return _stripe_axis_u8(img, threshold, stride, max_points)
     rows = _jittered(h, stride)  # in [0, h - 2]: each point is compared with the next row
     cols = _jittered(w, stride)
     base = img[rows][:, cols]
@@ -243,6 +279,47 @@ def stripe_axis(
         ri, ci = ri[keep], ci[keep]
     dv, du = _neighbour_steps(img, rows[ri], cols[ci])
     return "rows" if dv >= du else "cols"
+
+
+def _stripe_axis_u8(
+    img: NDArray[Any], threshold: float, stride: int, max_points: int
+) -> StripeAxis:
+    """:func:`stripe_axis` of a C-contiguous uint8 image (h, w >= 2, ``threshold`` < 255)
+    through flat indices: one gather for the sample, one for the points' neighbours; exact
+    integer sums of the steps (``cv2.norm``). ``v > threshold`` is ``v > floor(threshold)`` on
+    integers (numpy's uint8 loop; a float scalar would convert every sample)."""
+    h, w = img.shape
+    at = _jittered_at(h, w, stride)  # (n,) flat indices of the sample, row-major
+    flat = img.reshape(-1)
+    bright = (flat[at] > max(math.floor(threshold), -1)).nonzero()[0]
+    if bright.size == 0:
+        return "rows"
+    if bright.size > max_points:
+        bright = bright[_spread(int(bright.size), max_points)]
+    pts = at[bright]
+    # (3, N): the points' grey levels, the next row's and the next column's.
+    near = flat[pts + _neighbours(w)]
+    dv = cv2.norm(near[1], near[0], cv2.NORM_L1)
+    du = cv2.norm(near[2], near[0], cv2.NORM_L1)
+    return "rows" if dv >= du else "cols"
+
+
+@functools.lru_cache(maxsize=8)
+def _neighbours(w: int) -> NDArray[np.intp]:
+    """(3, 1) flat offsets of a pixel, the next row's and the next column's in a row of ``w``
+    (cached, read-only)."""
+    out = np.array([[0], [w], [1]], dtype=np.intp)
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _jittered_at(h: int, w: int, stride: int) -> NDArray[np.intp]:
+    """Flat indices (n_r n_c,) into a C-contiguous (h, w) image of the sample of
+    :func:`stripe_axis` (rows and columns :func:`_jittered`), row-major. Cached (read-only)."""
+    out = (_jittered(h, stride)[:, None] * w + _jittered(w, stride)).ravel()
+    out.setflags(write=False)
+    return out
 
 
 def _edge_points(
@@ -410,62 +487,115 @@ def _working(image: ImageArray, axis: StripeAxis) -> NDArray[Any]:
 
 
 def _sample_mask(
-    image: NDArray[Any], grid: NDArray[Any], axis: StripeAxis, s_r: int, s_c: int, thr: float
+    image: NDArray[Any],
+    grid: NDArray[Any],
+    axis: StripeAxis,
+    s_r: int,
+    s_c: int,
+    thr: float,
+    pad: int = 0,
 ) -> NDArray[np.uint8]:
     """The sampled mask of the working frame, ``working[::s_r, ::s_c] > thr`` (contiguous uint8,
-    nonzero = bright). ``grid`` is the row-stripe sample ``image[::s_r, ::s_c]``, contiguous;
-    for column stripes the image is sampled in its own memory order and the small mask is
-    transposed (OpenCV would copy a strided view element by element, more slowly than numpy's
-    strided copy)."""
+    nonzero = bright), between ``pad`` zero rows above and below: (n_r + 2 pad, n_c), the room
+    :func:`_components` dilates into. ``grid`` is the row-stripe sample ``image[::s_r, ::s_c]``,
+    contiguous; for column stripes the image is sampled in its own memory order and the small
+    mask is transposed (OpenCV would copy a strided view element by element, more slowly than
+    numpy's strided copy). OpenCV writes into the padded buffer's rows directly."""
     sample = grid if axis == "rows" else np.ascontiguousarray(image[::s_c, ::s_r])
-    if sample.dtype == np.uint8:
-        mask = _bright_u8(sample, thr)
-        return mask if axis == "rows" else np.asarray(cv2.transpose(mask), dtype=np.uint8)
-    bright = np.ascontiguousarray(sample > thr).view(np.uint8)
-    return bright if axis == "rows" else np.ascontiguousarray(bright.T)
+    n_r, n_c = sample.shape if axis == "rows" else sample.shape[::-1]
+    out = np.empty((n_r + 2 * pad, n_c), dtype=np.uint8)
+    out[:pad] = 0
+    out[n_r + pad :] = 0
+    inner = out[pad : n_r + pad]
+    if sample.dtype == np.uint8 and axis == "rows":
+        cv2.threshold(sample, float(thr), 255, cv2.THRESH_BINARY, dst=inner)
+    elif sample.dtype == np.uint8:
+        cv2.transpose(_bright_u8(sample, thr), dst=inner)
+    else:
+        bright = (sample > thr).view(np.uint8)
+        inner[...] = bright if axis == "rows" else bright.T
+    return out
 
 
 def _starts(sorted_keys: NDArray[Any]) -> NDArray[np.intp]:
     """Indices where a run of equal values starts in a sorted (n,) array (n >= 1)."""
-    return np.concatenate([[0], np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1])
+    change = np.empty(sorted_keys.size, dtype=np.bool_)
+    change[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=change[1:])
+    return change.nonzero()[0]
 
 
-@functools.lru_cache(maxsize=8)
-def _bridge_kernel(bridge: int) -> NDArray[np.uint8]:
-    """Vertical structuring element ``(2 bridge + 1, 1)`` of :func:`_components` (cached)."""
-    out = np.ones((2 * bridge + 1, 1), np.uint8)
-    out.setflags(write=False)
-    return out
+def _dilate_rows(padded: NDArray[np.uint8], bridge: int) -> NDArray[np.uint8]:
+    """Maximum (n_r, n_c) over ``2 bridge + 1`` consecutive rows of a mask between ``bridge``
+    zero rows above and below ((n_r + 2 bridge, n_c), :func:`_sample_mask`): the mask dilated
+    across the stripes (``cv2.dilate`` with a vertical line, on uint8 exactly), as row maxima of
+    growing spans (1, 2, 4, ... rows, then one overlapping pair): log2(bridge) + 2 contiguous
+    ``np.maximum`` calls instead of OpenCV's filter engine. The steps alternate between
+    ``padded``, which they overwrite, and one more buffer."""
+    n = 2 * bridge + 1
+    bufs = (padded, np.empty_like(padded))
+    cur, span, k = padded, 1, 1
+    while 2 * span < n:  # cur[i] = max of rows i .. i + span - 1
+        nxt = bufs[k][: cur.shape[0] - span]
+        np.maximum(cur[:-span], cur[span:], out=nxt)
+        cur, span, k = nxt, 2 * span, 1 - k
+    step = n - span  # span >= n / 2: two spans at i and i + step cover rows i .. i + n - 1
+    if not step:
+        return cur
+    out = bufs[k][: cur.shape[0] - step]
+    return np.maximum(cur[: cur.shape[0] - step], cur[step:], out=out)
 
 
 def _components(
-    mask: NDArray[np.uint8], bridge: int = 2
-) -> tuple[NDArray[Any], NDArray[Any], NDArray[Any], NDArray[Any]]:
-    """Stripe pieces of a sampled 0/255 mask, as one record per (piece, sampled line): the
-    piece (0..n-1), the line, and the first and last bright sample on it (4 arrays (R,),
-    sorted by piece, then line). Pieces are the 8-connected components of the mask dilated by
-    ``bridge`` samples across the stripes (stripes separated by a narrow space are one piece:
-    fewer pieces to merge). (``cv2.connectedComponents`` labels; everything else from the
-    bright samples: OpenCV's stats and ``np.nonzero`` are several times slower on these small
-    masks.)"""
-    nz = cv2.findNonZero(mask)
+    padded: NDArray[np.uint8], bridge: int = 2
+) -> tuple[NDArray[Any], NDArray[Any], NDArray[Any], NDArray[Any]] | None:
+    """Stripe pieces of a sampled mask (nonzero = bright; between ``bridge`` zero rows above
+    and below, :func:`_sample_mask`), as one record per (piece, sampled line): the piece
+    (numbered 1..n), the line, and the first and last bright sample on it (4 arrays (R,),
+    sorted by piece, then line); ``None`` if nothing is bright. Pieces are the 8-connected
+    components of the mask dilated by ``bridge`` samples across the stripes (stripes separated
+    by a narrow space are one piece: fewer pieces to merge); every piece holds a bright sample.
+    (``cv2.connectedComponents`` labels; everything else from the bright samples: OpenCV's
+    stats and ``np.nonzero`` are several times slower on these small masks.) The dilation
+    overwrites the mask."""
+    n_r = padded.shape[0] - 2 * bridge
+    nz = cv2.findNonZero(padded[bridge : bridge + n_r])
     if nz is None:
-        e = np.zeros(0, dtype=np.int64)
-        return e, e, e, e
-    nz = nz.reshape(-1, 2)
-    grown = cv2.dilate(mask, _bridge_kernel(bridge)) if bridge > 0 else mask
-    _, labels = cv2.connectedComponents(grown, connectivity=8, ltype=cv2.CV_16U)
-    xs, ys = nz[:, 0], nz[:, 1]
-    lab = _gather(labels, ys, xs)
-    # The samples come row-major, so a stable sort by label alone orders them by (piece,
-    # line, column); numpy sorts 16-bit keys stably by radix, much faster than 64-bit keys.
+        return None
+    nz = nz.reshape(-1, 2)  # (col, row) int32, row-major
+    # Runs of bright samples along the lines (a run is in one piece): each sample as one int64
+    # col + row * 2^32 grows by exactly 1 along a run (1-D gathers are the fast ones).
+    packed = nz.view(np.int64).reshape(-1)
+    brk = np.empty(packed.size, dtype=np.bool_)
+    brk[0] = True
+    np.not_equal(packed[1:] - packed[:-1], 1, out=brk[1:])
+    at = brk.nonzero()[0]
+    runs = packed[at]  # first sample of each run
+    run_x, run_y = runs.view(np.int32)[0::2], runs.view(np.int32)[1::2]
+    run_end = np.maximum.reduceat(nz[:, 0], at)
+    grown = _dilate_rows(padded, bridge) if bridge > 0 else padded
+    # Labelling costs per pixel: runs of empty rows are cut to one (the first, which keeps the
+    # pieces above and below apart), which changes no component. Kept: the lines within
+    # bridge + 1 above or bridge below a bright line (a grown line or the one after it), from
+    # cumulative counts of the runs' lines: cum[i] counts those on lines <= i - bridge - 2.
+    span = 2 * bridge + 2
+    cum = np.bincount(run_y + (bridge + 2), minlength=n_r + span).cumsum()
+    keep = cum[span : span + n_r] > cum[:n_r]
+    _, labels = cv2.connectedComponents(
+        grown.take(keep.nonzero()[0], axis=0), connectivity=8, ltype=cv2.CV_16U
+    )
+    # Each run's label, at its first sample's place in the kept lines.
+    line_at = (keep.cumsum() - 1) * padded.shape[1]
+    lab = labels.reshape(-1)[line_at[run_y] + run_x]
+    # The runs come row-major, so a stable sort by label alone orders them by (piece, line,
+    # column); numpy sorts 16-bit keys stably by radix, much faster than 32-bit keys.
     order = lab.argsort(kind="stable")
-    lab, xs, ys = lab[order], xs[order], ys[order]
-    key = lab.astype(np.int64) * mask.shape[0] + ys
-    st = _starts(key)
-    ends = np.concatenate([st[1:], [key.size]]) - 1
+    lab = lab[order]
+    runs = runs[order].view(np.int32)
+    run_x, run_y, run_end = runs[0::2], runs[1::2], run_end[order]
+    st = _starts(np.multiply(lab, n_r, dtype=np.int64) + run_y)
     # (int32 / uint16 records: the values are pixel and piece indices, far below 2^31)
-    return lab[st] - 1, ys[st], xs[st], xs[ends]
+    return lab[st], run_y[st], run_x[st], np.maximum.reduceat(run_end, st)
 
 
 def _joinable(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.bool_]:
@@ -510,9 +640,9 @@ def _merged_boxes(
     return np.asarray(merged, dtype=np.float64)
 
 
-def _merge_groups(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.intp]:
-    """Group index (n,) of each stripe piece; ``boxes`` (n, 4) half-open pixel boxes
-    (r0, r1, c0, c1), rows across the stripes.
+def _merge_groups(boxes: Sequence[Sequence[float]], min_gap: float) -> list[int]:
+    """Group index of each stripe piece; ``boxes`` (n, 4) half-open pixel boxes
+    (r0, r1, c0, c1), rows across the stripes (an array or lists).
 
     Two boxes join when they overlap along the stripes by >= 0.3 of the narrower one and the
     gap across the stripes is at most ``max(min_gap, 0.8 x`` the wider one's width) (dark
@@ -522,10 +652,11 @@ def _merge_groups(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.intp
     member. A frame has a few pieces per lamp: up to ``_SMALL_MERGE`` pieces the pairs are
     tested in plain Python (each numpy call costs as much as dozens of scalar tests); beyond,
     every step is a vectorised pairwise test and a transitive closure."""
-    if boxes.shape[0] <= _SMALL_MERGE:
-        return np.asarray(_merge_groups_small(boxes.tolist(), min_gap), dtype=np.intp)
-    group = np.arange(boxes.shape[0], dtype=np.intp)
-    b = boxes
+    if len(boxes) <= _SMALL_MERGE:
+        rows = boxes.tolist() if isinstance(boxes, np.ndarray) else [list(b) for b in boxes]
+        return _merge_groups_small(rows, min_gap)
+    b = np.asarray(boxes, dtype=np.float64)
+    group = np.arange(b.shape[0], dtype=np.intp)
     while b.shape[0] > 1:
         adj = _joinable(b, min_gap)
         n_adj = int(np.count_nonzero(adj))
@@ -537,7 +668,8 @@ def _merge_groups(boxes: NDArray[np.float64], min_gap: float) -> NDArray[np.intp
         inv = new_id[smallest]
         group = inv[group]
         b = _merged_boxes(b, inv, int(new_id[-1]) + 1)
-    return group
+    out: list[int] = group.tolist()
+    return out
 
 
 _SMALL_MERGE = 32  # pieces: the plain Python merge is faster up to about here
@@ -546,40 +678,65 @@ _SMALL_MERGE = 32  # pieces: the plain Python merge is faster up to about here
 def _merge_groups_small(boxes: list[list[float]], min_gap: float) -> list[int]:
     """:func:`_merge_groups` for a few boxes, in plain Python: union-find over the pairs that
     can overlap along the stripes (boxes sorted by their first column: a box's candidates end
-    at the first one starting past its last column)."""
-    group = list(range(len(boxes)))
+    at the first one starting past its last column). After the first round only pairs with a
+    box that grew are tested again (two unchanged boxes were found apart already)."""
+    n = len(boxes)
+    group = list(range(n))
     cur = boxes
-    while len(cur) > 1:
-        n = len(cur)
-        root = list(range(n))
-        by_c0 = sorted(range(n), key=lambda k: cur[k][2])
-        for a, i in enumerate(by_c0):
+    first_round = True
+    grown: set[int] = set()  # the boxes merged in the last round
+    while n > 1:
+        root = list(range(n))  # union-find; a tree's root is its smallest member
+        order = sorted(range(n), key=[b[2] for b in cur].__getitem__)
+        joined = False
+        for a, i in enumerate(order):
             r0, r1, c0, c1 = cur[i]
             wi = c1 - c0
-            for j in by_c0[a + 1 :]:
+            seen_i = not first_round and i not in grown
+            for j in order[a + 1 :]:
                 s0, s1, d0, d1 = cur[j]
                 if d0 > c1:  # so do all later ones: no overlap
                     break
+                if seen_i and j not in grown:
+                    continue
                 wj = d1 - d0
+                small, big = (wi, wj) if wi < wj else (wj, wi)
                 overlap = (c1 if c1 < d1 else d1) - d0  # d0 >= c0
                 gap = (r0 if r0 > s0 else s0) - (r1 if r1 < s1 else s1)
-                if overlap >= 0.3 * (wi if wi < wj else wj) and gap <= max(
-                    0.8 * (wi if wi > wj else wj), min_gap
-                ):
+                reach = 0.8 * big if 0.8 * big > min_gap else min_gap
+                if overlap >= 0.3 * small and gap <= reach:
                     ri, rj = _find(root, i), _find(root, j)
-                    root[max(ri, rj)] = min(ri, rj)
-        label = [_find(root, i) for i in range(n)]
-        smallest = sorted(set(label))
-        if len(smallest) == n:
+                    if ri < rj:
+                        root[rj] = ri
+                    elif rj < ri:
+                        root[ri] = rj
+                    joined = True
+        if not joined:
             break
-        new_id = {r: k for k, r in enumerate(smallest)}
-        inv = [new_id[r] for r in label]
-        group = [inv[g] for g in group]
-        merged = [[math.inf, -math.inf, math.inf, -math.inf] for _ in smallest]
-        for k, (r0, r1, c0, c1) in zip(inv, cur, strict=True):
-            m = merged[k]
-            m[0], m[1], m[2], m[3] = min(m[0], r0), max(m[1], r1), min(m[2], c0), max(m[3], c1)
+        # Groups numbered 0..k-1 in order of their smallest member (the roots, met first).
+        label = [0] * n
+        merged: list[list[float]] = []
+        first_round, grown = False, set()  # (a new set: the merged boxes' numbers)
+        for i in range(n):
+            r = root[i]
+            if r == i:
+                label[i] = len(merged)
+                merged.append(list(cur[i]))
+                continue
+            k = label[i] = label[_find(root, r)]
+            m, (b0, b1, b2, b3) = merged[k], cur[i]
+            if b0 < m[0]:
+                m[0] = b0
+            if b1 > m[1]:
+                m[1] = b1
+            if b2 < m[2]:
+                m[2] = b2
+            if b3 > m[3]:
+                m[3] = b3
+            grown.add(k)
+        group = [label[g] for g in group]
         cur = merged
+        n = len(cur)
     return group
 
 
@@ -592,9 +749,9 @@ def _find(root: list[int], i: int) -> int:
 
 def _lamp_lines(
     piece: NDArray[Any],
-    line_row: NDArray[Any],
-    cf: NDArray[Any],
-    cl: NDArray[Any],
+    line: NDArray[Any],
+    first: NDArray[Any],
+    last: NDArray[Any],
     s_r: int,
     s_c: int,
     n_rs: int,
@@ -605,40 +762,55 @@ def _lamp_lines(
 
     Returns one record per (lamp, sampled line), sorted by lamp then line: the line, its first
     and last bright sample; and per lamp the number of its records and the index of its first
-    (``None`` if no lamp is left)."""
+    (``None`` if no lamp is left). The few pieces' boxes and groups are plain Python lists;
+    the records are combined (one sort) only if pieces were merged or dropped."""
     ps = _starts(piece)
-    pe = np.concatenate([ps[1:], [piece.size]])
-    boxes = np.empty((ps.size, 4))
-    boxes[:, 0] = line_row[ps] * s_r
-    boxes[:, 1] = (line_row[pe - 1] + 1) * s_r
-    boxes[:, 2] = np.minimum.reduceat(cf, ps) * s_c
-    boxes[:, 3] = (np.maximum.reduceat(cl, ps) + 1) * s_c
-    n_samples = np.add.reduceat(cl - cf + 1, ps)  # an upper bound of the bright samples
-    piece_group = _merge_groups(boxes, min_gap=2.0 * s_r)
-    n_groups = int(piece_group.max()) + 1
-    keep = np.bincount(piece_group, weights=n_samples, minlength=n_groups) >= max(min_bright_px, 1)
-    if n_groups == ps.size and keep.all():  # one piece per lamp: the records are per lamp
-        return line_row, cf, cl, pe - ps, ps
-    if not keep.any():
+    ps_l = ps.tolist()
+    counts = [b - a for a, b in zip(ps_l, [*ps_l[1:], int(piece.size)], strict=True)]
+    # Per piece: first and last line, first and last sample, an upper bound of the bright
+    # samples (the sum of last - first + 1 over its records).
+    boxes = zip(
+        line[ps].tolist(),
+        np.maximum.reduceat(line, ps).tolist(),
+        np.minimum.reduceat(first, ps).tolist(),
+        np.maximum.reduceat(last, ps).tolist(),
+        strict=True,
+    )
+    group = _merge_groups(
+        [[r0 * s_r, (r1 + 1) * s_r, c0 * s_c, (c1 + 1) * s_c] for r0, r1, c0, c1 in boxes],
+        min_gap=2.0 * s_r,
+    )
+    n_groups = max(group) + 1
+    total = [0] * n_groups
+    for g, n in zip(group, np.add.reduceat(last - first, ps).tolist(), strict=True):
+        total[g] += n
+    for g, n in zip(group, counts, strict=True):
+        total[g] += n
+    least = max(min_bright_px, 1)
+    keep = [t >= least for t in total]
+    if n_groups == len(group) and all(keep):  # one piece per lamp: the records are per lamp
+        return line, first, last, np.array(counts), ps
+    if not any(keep):
         return None
-    grp = (np.cumsum(keep) - 1)[piece_group[piece]]  # groups renumbered 0..G-1
-    if not keep.all():
-        sel = keep[piece_group[piece]]
-        grp, line_row, cf, cl = grp[sel], line_row[sel], cf[sel], cl[sel]
-    n_g = int(keep.sum())
-    key = grp * n_rs + line_row
-    if n_g < ps.size:  # pieces were merged: combine their records line by line
-        order = np.argsort(key, kind="stable")
-        key = key[order]
-        st = _starts(key)
-        cf = np.minimum.reduceat(cf[order], st)
-        cl = np.maximum.reduceat(cl[order], st)
-        key = key[st]
-    line_grp = key // n_rs
-    line_row = key - line_grp * n_rs
-    per = np.bincount(line_grp, minlength=n_g)
-    off = np.concatenate([[0], np.cumsum(per)[:-1]])
-    return line_row, cf, cl, per, off
+    new_id, n_g = [], 0
+    for k in keep:
+        new_id.append(n_g if k else -1)
+        n_g += k
+    # Lamp of each record (pieces are numbered from 1; a dropped lamp's -1).
+    grp = np.array([-1] + [new_id[g] for g in group])[piece]
+    if n_g < n_groups:
+        sel = grp >= 0
+        grp, line, first, last = grp[sel], line[sel], first[sel], last[sel]
+    # Combine the lamps' records line by line.
+    key = grp * n_rs + line
+    order = key.argsort(kind="stable")
+    key = key[order]
+    st = _starts(key)
+    key = key[st]
+    lamp = key // n_rs
+    per = np.bincount(lamp, minlength=n_g)
+    return (key - lamp * n_rs, np.minimum.reduceat(first[order], st),
+            np.maximum.reduceat(last[order], st), per, per.cumsum() - per)  # fmt: skip
 
 
 def _pick_lines(
@@ -663,12 +835,50 @@ def _slots(m: int) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
     return k, centre
 
 
+@functools.lru_cache(maxsize=32)
+def _window_offsets(lw: int, n: int) -> NDArray[np.int32]:
+    """(lw, 2 n) column offsets of the windows at the left ends of ``n`` lines, then at their
+    right ends, one window a column, read from outside the lamp inwards: step k is +k at a
+    run's left end and -k at its right end. Cached (read-only)."""
+    steps = np.empty((lw, 2, n), dtype=np.int32)
+    steps[:, 0] = np.arange(lw)[:, None]
+    steps[:, 1] = -np.arange(lw)[:, None]
+    out = steps.reshape(lw, 2 * n)
+    out.setflags(write=False)
+    return out
+
+
 @functools.lru_cache(maxsize=16)
-def _window_offsets(lw: int) -> NDArray[np.intp]:
-    """(2, lw) column offsets of a window read from outside the lamp inwards: at a run's left
-    end (0, 1, 2, ...) and at its right end (0, -1, -2, ...). Cached (read-only)."""
-    ar = np.arange(lw, dtype=np.intp)
-    out = np.stack([ar, -ar])
+def _first_weights(lw: int) -> NDArray[Any]:
+    """(lw, 1) weights ``lw - k`` of :func:`_first_true` (cached, read-only)."""
+    out = np.arange(lw, 0, -1, dtype=np.uint8 if lw < 256 else np.int32)[:, None]
+    out.setflags(write=False)
+    return out
+
+
+def _first_true(mask: NDArray[np.bool_]) -> NDArray[np.intp]:
+    """Per column of ``mask`` (..., lw, S), the first row that is true, 0 if none (what
+    ``argmax`` along axis -2 gives): the maximum of ``lw - k`` over the true rows k, as
+    elementwise maxima of whole rows (numpy's argmax would copy the transpose and loop per
+    column), turned back into k by a table."""
+    lw = mask.shape[-2]
+    top = np.maximum.reduce(mask * _first_weights(lw), axis=-2)
+    return _first_rows(lw)[top]
+
+
+@functools.lru_cache(maxsize=16)
+def _first_rows(lw: int) -> NDArray[np.intp]:
+    """(lw + 1,) table of :func:`_first_true`: row ``(lw - t) % lw`` for the maximum t."""
+    out = (lw - np.arange(lw + 1)) % lw
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _row_of(value: int, n: int) -> NDArray[np.int32]:
+    """(1, n) int32 ``value`` (cached, read-only): numpy's int32 minimum / maximum are
+    vectorised with an array operand, not with a scalar one."""
+    out = np.full((1, n), value, dtype=np.int32)
     out.setflags(write=False)
     return out
 
@@ -679,61 +889,90 @@ def _chord_windows(
     first: NDArray[Any],
     last: NDArray[Any],
     s_c: int,
-) -> tuple[NDArray[np.intp], NDArray[Any]]:
-    """Full-resolution windows at both ends of the bright run on each line ``rows`` (any
-    shape S), ``first`` / ``last`` its first / last bright sample: columns (S, 2, lw) (clipped to
-    the image) and their grey levels, read from the sample outside the run inwards, past the
-    first bright sample (``lw = 2 s_c + 2``)."""
+) -> tuple[NDArray[np.int32], NDArray[Any]]:
+    """Full-resolution windows at both ends of the bright run on each line ``rows`` (G, m),
+    ``first`` / ``last`` its first / last bright sample: columns (lw, S) (clipped to the image)
+    and their grey levels, S = 2 G m windows in (end, lamp, line) order, each read from the
+    sample outside the run inwards, past the first bright sample (``lw = 2 s_c + 2``). (One
+    window a column: every step runs along all windows at once; int32 columns.)"""
     lw = 2 * s_c + 2
-    start = np.empty((*first.shape, 2, 1), dtype=np.intp)
-    start[..., 0, 0] = (first - 1) * s_c
-    start[..., 1, 0] = (last + 1) * s_c
-    cols = start + _window_offsets(lw)
-    np.maximum(cols, 0, out=cols)  # clip: np.clip's wrapper costs more than both ufuncs
-    np.minimum(cols, img.shape[1] - 1, out=cols)
-    return cols, _gather(img, rows[..., None, None], cols)
+    n = first.size
+    start = np.empty((2, n), dtype=np.int32)  # (first - 1, last + 1) * s_c
+    np.multiply(first.reshape(-1) - 1, s_c, out=start[0])
+    np.multiply(last.reshape(-1) + 1, s_c, out=start[1])
+    cols = start.reshape(1, -1) + _window_offsets(lw, n)
+    np.maximum(cols, _row_of(0, 2 * n), out=cols)
+    np.minimum(cols, _row_of(img.shape[1] - 1, 2 * n), out=cols)
+    # Flat indices: the image (C-contiguous, or the transposed view of one) as a 1-D array.
+    if not (img.flags.c_contiguous or img.flags.f_contiguous):
+        return cols, np.asarray(img[np.tile(rows.reshape(-1), 2), cols])
+    step_r, step_c = (st // img.itemsize for st in img.strides)
+    at = (cols if step_c == 1 else cols * step_c).reshape(lw, 2, n) + rows.reshape(-1) * step_r
+    return cols, img.ravel(order="K")[at.reshape(lw, 2 * n)]
 
 
 def _window_edges(
-    cols: NDArray[np.intp], vals: NDArray[Any], bg: float, thr: float
-) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.intp], NDArray[np.bool_]]:
-    """Per window (shape (S, lw) of :func:`_chord_windows`): the sub-pixel column where the grey
-    level first crosses half way from ``bg`` to the window's maximum (interpolated between the
-    pixels either side) and whether it is a real crossing; the column of the first pixel above
-    ``thr`` and whether there is one. Each (S,)."""
-    shape, lw = vals.shape[:-1], vals.shape[-1]
-    v = vals.reshape(-1, lw)
-    c = cols.reshape(-1)
-    peak = np.maximum.reduce(v, axis=1)
-    level = peak.astype(np.float32)
-    half = 0.5 * (np.float32(bg) + level)
-    j = (v > half[:, None]).argmax(axis=1)
-    inside = j > 0  # the window starts below half: a real crossing
-    at = np.arange(0, v.size, lw)
-    i1 = at + j
-    i0 = i1 - inside
-    vf = v.reshape(-1)
-    v1 = vf[i1].astype(np.float32)
-    v0 = vf[i0].astype(np.float32)
-    u1, u0 = c[i1], c[i0]
+    cols: NDArray[np.int32], vals: NDArray[Any], bg: float, thr: float, used: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.int32], NDArray[np.bool_]]:
+    """Per window (a column of the (lw, S) windows of :func:`_chord_windows`; ``used``: which
+    of the S / 2 lines count): the sub-pixel column where the grey level first crosses half way
+    from ``bg`` to the window's maximum (interpolated between the pixels either side) and
+    whether it is a real crossing on a used line with a pixel above ``thr``; the column of the
+    first pixel above ``thr`` and whether there is one on a used line. Each (S,).
+
+    The pixel pair either side of the crossing is read as one gather; for a window that starts
+    above half (no crossing) the pair's first is another window's pixel: its edge is some
+    finite column that is never used (:func:`_fit_conics` weighs it 0). uint8 levels are
+    compared with integers (``v > x`` is ``v > floor(x)``: numpy's integer loops)."""
+    lw, n = vals.shape
+    u8 = vals.dtype == np.uint8
+    peak = np.maximum.reduce(vals, axis=0)
+    half = peak.astype(np.float32)
+    half += np.float32(bg)
+    half *= 0.5
+    # Per window the first pixel above half (j) and the first above thr (k), found together.
+    above = np.empty((2, lw, n), dtype=np.bool_)
+    np.greater(vals, half.astype(np.uint8) if u8 else half, out=above[0])
+    np.greater(vals, max(math.floor(thr), -1) if u8 else thr, out=above[1])
+    j, k = _first_true(above)
+    # (2, S) flat indices of the pixels before and at the crossing
+    pair = j * n + _pair_base(n)
+    vv = vals.reshape(-1)[pair].astype(np.float32)
+    uu = cols.reshape(-1)[pair]
+    v0, v1, u0, u1 = vv[0], vv[1], uu[0], uu[1]
     step = v1 - v0
-    np.maximum(step, np.float32(1e-6), out=step)
+    np.maximum(step, _EPS32, out=step)
     frac = (half - v0) / step
     np.maximum(frac, 0.0, out=frac)
     np.minimum(frac, 1.0, out=frac)
     edge = u0 + (u1 - u0) * frac
-    ok = inside & (u1 != u0) & (level > thr)
-    first_lit = c[at + (v > thr).argmax(axis=1)]
-    lit = peak > thr
-    return (edge.reshape(shape), ok.reshape(shape), first_lit.reshape(shape),
-            lit.reshape(shape))  # fmt: skip
+    lit_lines = (peak > thr).reshape(2, -1)  # (end, line)
+    lit_lines &= used.reshape(1, -1)
+    lit = lit_lines.reshape(-1)
+    # (j > 0: the window starts below half, a real crossing)
+    ok = (j > 0) & (u1 != u0) & lit
+    first_lit = cols.reshape(-1)[k * n + _pair_base(n)[1]]
+    return edge, ok, first_lit, lit
+
+
+_EPS32 = np.float32(1e-6)
+
+
+@functools.lru_cache(maxsize=32)
+def _pair_base(n: int) -> NDArray[np.intp]:
+    """(2, n) flat offsets into (lw, n) windows of the pixels before and at row 0 of each
+    window: ``(k - n, k)`` for window k (cached, read-only)."""
+    out: NDArray[np.intp] = np.arange(n) + np.array([[-n], [0]])
+    out.setflags(write=False)
+    return out
 
 
 def _fit_conics(
     edge_u: NDArray[np.float64], rows: NDArray[Any], valid: NDArray[np.bool_]
 ) -> list[list[float]]:
     """Batched algebraic ellipse fits to the outline points of G lamps: columns ``edge_u``
-    (G, m, 2) at both ends of the lamps' lines ``rows`` (G, m), where ``valid`` (G, m, 2).
+    (2, G, m) at the left and right ends of the lamps' lines ``rows`` (G, m), where ``valid``
+    (2, G, m).
 
     Least squares for the conic ``A x^2 + B xy + C y^2 + D x + E y = 1`` in coordinates
     centred on each lamp's mean point (which lies inside the disc, so the constant term cannot
@@ -746,38 +985,50 @@ def _fit_conics(
     arrays of a dozen lamps. (u and v go through each step together, as (G, 2, N).)"""
     g, m = rows.shape
     grid = np.empty((g, 2, m, 2))  # lamp, coordinate (u, v), line, end
-    grid[:, 0] = edge_u
-    grid[:, 1] = rows[..., None]
+    grid[:, 0, :, 0], grid[:, 0, :, 1] = edge_u
+    grid[:, 1, :, 0] = grid[:, 1, :, 1] = rows
     pts = grid.reshape(g, 2, 2 * m)
-    w = valid.reshape(g, 2 * m).astype(np.float64)
-    cnt = np.add.reduce(w, axis=1)
+    w = np.empty((g, 2 * m))
+    w[:, 0::2], w[:, 1::2] = valid
+    out = np.empty((g, 11))  # the results, see above; means, scale and count written there
+    cnt = np.add.reduce(w, axis=1, out=out[:, 10])
     safe = np.maximum(cnt, 1.0)[:, None]
     w2 = w[:, None]
-    mean = np.add.reduce(pts * w2, axis=2) / safe  # (G, 2)
+    mean = np.divide(np.add.reduce(pts * w2, axis=2), safe, out=out[:, 7:9])  # (G, 2)
     xy = (pts - mean[:, :, None]) * w2
     sq = xy * xy
-    scale = np.sqrt(np.add.reduce(sq[:, 0] + sq[:, 1], axis=1, keepdims=True) / safe) + 1e-9
+    scale = out[:, 9:10]
+    np.add(np.sqrt(np.add.reduce(sq[:, 0] + sq[:, 1], axis=1, keepdims=True) / safe), 1e-9,
+           out=scale)  # fmt: skip
     xy /= scale[:, :, None]
     x, y = xy[:, 0], xy[:, 1]
     design = np.empty((g, 2 * m, 5))
     np.multiply(x, x, out=design[..., 0])
     np.multiply(x, y, out=design[..., 1])
     np.multiply(y, y, out=design[..., 2])
-    design[..., 3:] = xy.transpose(0, 2, 1)
+    design[..., 3] = x
+    design[..., 4] = y
     dt = design.transpose(0, 2, 1)
     ata = dt @ design
     ata += _RIDGE
-    out = np.empty((g, 11))
     p = out[:, :5]
-    p[...] = np.linalg.solve(ata, dt @ w[..., None])[..., 0]
+    p[...] = _solve(ata, dt @ w[..., None])[..., 0]
     diff = p[:, 0] - p[:, 2]
-    out[:, 5] = np.hypot(0.5 * diff, 0.5 * p[:, 1])
-    out[:, 6] = 0.5 * np.arctan2(p[:, 1], diff)
-    out[:, 7:9] = mean
-    out[:, 9] = scale[:, 0]
-    out[:, 10] = cnt
+    np.hypot(0.5 * diff, 0.5 * p[:, 1], out=out[:, 5])
+    np.multiply(0.5, np.arctan2(p[:, 1], diff), out=out[:, 6])
     fits: list[list[float]] = out.tolist()
     return fits
+
+
+def _solve(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.solve`` of stacked float64 systems (G, n, n), (G, n, k) that are
+    nonsingular (positive definite: normal equations plus a ridge), through the gufunc it
+    calls with these arguments (the same LAPACK results): its wrapper's checks and
+    error-state switch cost several times the dozen 5 x 5 solves of a frame."""
+    if _SOLVE is None:  # pragma: no cover - a numpy without the private gufunc
+        return np.asarray(np.linalg.solve(a, b))
+    out: NDArray[np.float64] = _SOLVE(a, b, signature="dd->d")
+    return out
 
 
 _LEFT_RIGHT = np.array([1, -1])  # window ends: the left's column, the right's negated
@@ -798,51 +1049,94 @@ def _conic_ellipse(fit: Sequence[float]) -> Ellipse | None:
     lam_hi, lam_lo = mean_l + half_gap, mean_l - half_gap
     if not (f0 < 0 and lam_lo > 1e-12):
         return None
-    ell = (mu + x0 * s, mv + y0 * s, math.sqrt(-f0 / max(lam_hi, 1e-12)) * s,
-           math.sqrt(-f0 / max(lam_lo, 1e-12)) * s, theta)  # fmt: skip
-    return ell if all(math.isfinite(v) for v in ell) else None
+    cu, cv = mu + x0 * s, mv + y0 * s
+    ea, eb = math.sqrt(-f0 / lam_hi) * s, math.sqrt(-f0 / lam_lo) * s  # lam_hi >= lam_lo > 0
+    fin = math.isfinite
+    if fin(cu) and fin(cv) and fin(ea) and fin(eb) and fin(theta):
+        return cu, cv, ea, eb, theta
+    return None
 
 
 def _extent_across(
     img: NDArray[Any],
-    line_row: NDArray[Any],
-    cf: NDArray[Any],
-    cl: NDArray[Any],
-    per: NDArray[np.intp],
-    off: NDArray[np.intp],
+    lines: list[int],
+    firsts: list[int],
+    lasts: list[int],
     s_r: int,
     s_c: int,
     thr: float,
-) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """First and last + 1 full-resolution row (G,) of each lamp: the rows between its first
-    (last) bright sampled line and the sampled line before (after) it that hold a pixel above
-    ``thr`` over that line's chord extend it."""
+) -> tuple[list[int], list[int]]:
+    """First and last + 1 full-resolution row of each of G lamps, from its first and last line
+    records (``lines``, ``firsts``, ``lasts``: sampled line, first and last bright sample; 2G
+    each, all lamps' first records, then all last): the rows between its first (last) bright
+    sampled line and the sampled line before (after) it that hold a pixel above ``thr`` over
+    that line's chord, a sample wider, extend it.
+
+    The few rows and chords are plain Python (a numpy call costs more than a dozen lamps'
+    arithmetic); the pixels are one copy of the rows and one ``reduceat`` of their chords
+    (:func:`_segments_lit`). Columns past the image repeat its border column and rows outside
+    the image its border row: neither changes "any pixel lit", and the border row is also
+    tested at its own distance, so clamping gives the same rows as skipping them."""
     h, w = img.shape
-    n_g = per.size
-    ends = np.concatenate([off, off + per - 1])  # each lamp's first, then last line record
-    edge = line_row[ends] * s_r
-    r_top, r_bot = edge[:n_g], edge[n_g:] + 1
+    n_g = len(lines) // 2
+    edge = [ln * s_r for ln in lines]
+    top, bot = edge[:n_g], [e + 1 for e in edge[n_g:]]
     if s_r <= 1:
-        return r_top, r_bot
-    dk = np.arange(1, s_r)
-    rows = np.concatenate([edge[:n_g, None] - dk, edge[n_g:, None] + dk])  # (2G, s_r - 1)
-    lo, hi = (cf[ends] - 1) * s_c, (cl[ends] + 1) * s_c  # the end line's chord, a sample wider
-    # Columns past a chord's end repeat its last one, and rows outside the image the border
-    # row: neither changes "any pixel lit", and the border row is also tested at its own
-    # distance, so clamping the extent to the image below gives the same rows as skipping
-    # them (without masks).
-    cols = np.minimum(lo[:, None] + np.arange(int((hi - lo).max()) + 1), hi[:, None])
-    np.maximum(rows, 0, out=rows)
-    np.minimum(rows, h - 1, out=rows)
-    np.maximum(cols, 0, out=cols)
-    np.minimum(cols, w - 1, out=cols)
-    v = _gather(img, rows[:, :, None], cols[:, None, :])
-    far = np.where(np.logical_or.reduce(v > thr, axis=2), dk, 0).max(axis=1)
-    return np.maximum(r_top - far[:n_g], 0), np.minimum(r_bot + far[n_g:], h)
+        return top, bot
+    rows: list[int] = []  # (end, distance) order
+    chords: list[int] = []  # first and last + 1 column of each row's chord, as flat indices
+    at = 0  # into the rows one after the other (a row of w pixels each)
+    for k, (e, a, b) in enumerate(zip(edge, firsts, lasts, strict=True)):
+        lo, hi = (a - 1) * s_c, (b + 1) * s_c
+        lo, hi = lo if lo > 0 else 0, (hi if hi < w - 1 else w - 1) + 1
+        step = -1 if k < n_g else 1
+        for d in range(1, s_r):
+            r = e + step * d
+            rows.append(0 if r < 0 else (r if r < h else h - 1))
+            chords += (at + lo, at + hi)
+            at += w
+    lit = _segments_lit(img, rows, chords, thr)
+    far = []  # the farthest lit row of each end
+    for k in range(0, len(lit), s_r - 1):
+        f = s_r - 1
+        while f and not lit[k + f - 1]:
+            f -= 1
+        far.append(f)
+    top = [t - f if t > f else 0 for t, f in zip(top, far[:n_g], strict=True)]
+    bot = [b + f if b + f < h else h for b, f in zip(bot, far[n_g:], strict=True)]
+    return top, bot
+
+
+def _segments_lit(img: NDArray[Any], rows: list[int], chords: list[int], thr: float) -> list[bool]:
+    """Whether each row ``rows[i]`` holds a pixel above ``thr`` in its chord: flat indices
+    ``chords[2 i]`` to ``chords[2 i + 1] - 1`` into the rows laid one after the other (columns
+    within the image). A C-contiguous image: the rows are copied whole with a spare row after
+    them, and every chord's maximum is one ``reduceat`` over that block (the chords ascending,
+    so the stretches between them are at most a row). A column-stripe image's working frame, a
+    transposed view: a gather of each chord's pixels (padded to the widest with its last
+    column)."""
+    w = img.shape[1]
+    if img.flags.c_contiguous:
+        block = img.take([*rows, 0], axis=0).reshape(-1)
+        top = np.fmax.reduceat(block, chords)[::2]  # fmax: NaN is no light
+    else:
+        lo, hi = (np.array(chords).reshape(-1, 2) - _arange(len(rows))[:, None] * w).T
+        cols = np.minimum(lo[:, None] + _arange(int((hi - lo).max())), hi[:, None] - 1)
+        top = np.fmax.reduce(_gather(img, np.array(rows)[:, None], cols), axis=1)
+    lit: list[bool] = (top > thr).tolist()
+    return lit
+
+
+@functools.lru_cache(maxsize=16)
+def _arange(n: int) -> NDArray[np.intp]:
+    """``np.arange(n)``, cached (read-only)."""
+    out = np.arange(n)
+    out.setflags(write=False)
+    return out
 
 
 def _sampled_region(
-    box: Sequence[int],
+    box: tuple[int, int, int, int],
     ell: Ellipse | None,
     n_points: int,
     h: int,
@@ -860,7 +1154,7 @@ def _sampled_region(
     across them than along (a tilted disc's image is a mild ellipse; dark stripes may hide its
     top or bottom, never widen it), nor a flat cap (e.g. the bright top of a cut lamp)."""
     r0, r1, c0, c1 = box
-    span = max(r1 - r0, c1 - c0)
+    span = r1 - r0 if r1 - r0 > c1 - c0 else c1 - c0
     half_w = 0.5 * (c1 - c0)
     ok = False
     if ell is not None:
@@ -869,7 +1163,8 @@ def _sampled_region(
         # The disc's half extents along u and v (only compared with tolerances of pixels).
         ext_u, ext_v = math.hypot(ea * ca, eb * sa), math.hypot(ea * sa, eb * ca)
         ok = (
-            min(ea, eb) > 0.5
+            ea > 0.5
+            and eb > 0.5
             and c0 - span <= cu <= c1 + span
             and r0 - span <= cv <= r1 + span
             and abs(ext_u - half_w) <= 0.25 * half_w + 2.0
@@ -879,7 +1174,7 @@ def _sampled_region(
     if ok and ell is not None:
         cut = cut or cu - ext_u < -1.0 or cv - ext_v < -1.0 or cu + ext_u > w or cv + ext_v > h
         center = (cu, cv)
-        diameter = 2.0 * max(ea, eb)
+        diameter = 2.0 * (ea if ea > eb else eb)
     else:
         # Without a plausible outline the disc may run out of the image across the stripes
         # through dark stripes: near that border, call it cut (its centre is unreliable).
@@ -887,18 +1182,9 @@ def _sampled_region(
         center = (0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1))
         diameter = float(span)
         ell = None
-    bbox, center, ell = _to_image_frame(axis, (r0, r1, c0, c1), center, ell)
-    return LampRegion(
-        bbox=bbox,
-        center=center,
-        cut_by_border=cut,
-        too_small=diameter < min_diameter_px,
-        stripes_along=axis,
-        ellipse=ell,
-        threshold=thr,
-        background=bg,
-        n_edge_points=n_points,
-    )
+    bbox, center, ell = _to_image_frame(axis, box, center, ell)
+    # (positional: the fields in order, bbox to n_edge_points)
+    return LampRegion(bbox, center, cut, diameter < min_diameter_px, axis, ell, thr, bg, n_points)
 
 
 def detect_regions(
@@ -920,17 +1206,18 @@ def detect_regions(
     ``edge_lines`` bright sampled lines per lamp.
 
     Steps (rows = across the stripes, in the working frame): a sampled mask (every ``stride``
-    column, every ``stride // 3`` row, so narrow stripes are not skipped); its 8-connected
-    components are stripe pieces, merged into lamps by :func:`_merge_groups`; per lamp and
+    column, every ``stride // 3`` row, so narrow stripes are not skipped); the 8-connected
+    components of its dilation across the stripes are stripe pieces (:func:`_components`, one
+    label per run of bright samples), merged into lamps by :func:`_merge_groups`; per lamp and
     bright sampled line, the first / last bright sample bound the chord's ends, which are found
     at full resolution in a short window there (the first pixel above the threshold for the
-    bbox, the sub-pixel half-level crossing for the outline); the rows between the first (last)
-    bright sampled line and the one before (after) it are checked at full resolution for the
-    bbox; all ellipses are fitted at once (:func:`_fit_conics`). Every step is vectorised over
-    the lamps except the last few scalar operations per lamp (:func:`_conic_ellipse`,
-    :func:`_sampled_region`), which build the results. Bright tests on uint8 go through
-    ``cv2.threshold`` and image reads through flat indices (:func:`_bright_u8`,
-    :func:`_gather`): on a 1600 x 1200 frame each numpy call counts (about 1 ms in all).
+    bbox, the sub-pixel half-level crossing for the outline, :func:`_window_edges`); the rows
+    between the first (last) bright sampled line and the one before (after) it are checked at
+    full resolution for the bbox (:func:`_extent_across`); all ellipses are fitted at once
+    (:func:`_fit_conics`). Work on pixels, samples and windows is vectorised; work on the
+    dozen pieces, lamps and lamp ends (boxes, merges, extents, the results) is plain Python:
+    on a 1600 x 1200 frame each numpy call counts (about 2 us each in a frame of ~0.7 ms),
+    and costs as much as the arithmetic of a dozen lamps.
     """
     image = _working(_grey(image), "rows")  # (H, W) or ValueError
     s_c = max(stride, 1)  # along the stripes
@@ -946,32 +1233,36 @@ def detect_regions(
     axis = stripes_along or stripe_axis(image, thr, stride)
     img = _working(image, axis)
     h, w = img.shape
-    mask = _sample_mask(image, grid, axis, s_r, s_c, thr)
-    piece, line_row, cf, cl = _components(mask, bridge=3)
-    if piece.size == 0:
+    bridge = 3
+    mask = _sample_mask(image, grid, axis, s_r, s_c, thr, pad=bridge)
+    pieces = _components(mask, bridge)
+    if pieces is None:
         return []
-    lamps = _lamp_lines(piece, line_row, cf, cl, s_r, s_c, mask.shape[0], min_bright_px)
+    lamps = _lamp_lines(*pieces, s_r, s_c, mask.shape[0] - 2 * bridge, min_bright_px)
     if lamps is None:
         return []
     line_row, cf, cl, per, off = lamps
     idx, used = _pick_lines(per, off, max(int(edge_lines), 4))
     rows = line_row[idx] * s_r
     cols, vals = _chord_windows(img, rows, cf[idx], cl[idx], s_c)
-    edge_u, ok, first_lit, lit = _window_edges(cols, vals, bg, thr)  # each (G, m, 2)
-    ok &= used[..., None]
-    lit &= used[..., None]
-    fits = _fit_conics(edge_u, rows, ok)
+    g_m = (2, *idx.shape)  # (end, lamp, line)
+    edge_u, ok, first_lit, lit = _window_edges(cols, vals, bg, thr, used)
+    fits = _fit_conics(edge_u.reshape(g_m), rows, ok.reshape(g_m))
     # Bbox along the stripes: the first pixel above the threshold in the left windows, the
     # last in the right ones (their negated columns: one masked minimum for both); a lamp
-    # whose windows hold none keeps the sampled extent of its first line.
-    ends = np.where(lit, first_lit * _LEFT_RIGHT, np.array([w, 1])).min(axis=1)
-    r_top, r_bot = _extent_across(img, line_row, cf, cl, per, off, s_r, s_c, thr)
-    boxes = zip(r_top.tolist(), r_bot.tolist(), ends.tolist(), off.tolist(), strict=True)
+    # whose windows of either end hold none (w: then c0 >= c1) keeps the sampled extent of
+    # its first line.
+    ends = np.where(lit.reshape(g_m), first_lit.reshape(g_m) * _LEFT_RIGHT[:, None, None], w)
+    c0s, neg_lasts = np.minimum.reduce(ends, axis=2).tolist()
+    ends = np.concatenate([off, off + per - 1])  # each lamp's first, then last line record
+    e_first, e_last = cf[ends].tolist(), cl[ends].tolist()
+    tops, bots = _extent_across(img, line_row[ends].tolist(), e_first, e_last, s_r, s_c, thr)
+    boxes = zip(tops, bots, c0s, neg_lasts, e_first, e_last, strict=False)
     regions = []
-    for (top, bot, (c0, neg_last), first), fit in zip(boxes, fits, strict=True):
+    for (top, bot, c0, neg_last, first, last), fit in zip(boxes, fits, strict=True):
         c1 = 1 - neg_last
         if c0 >= c1:
-            c0, c1 = int(cf[first]) * s_c, int(cl[first]) * s_c + 1
+            c0, c1 = first * s_c, last * s_c + 1
         box = (top, bot, c0, c1)
         ell = _conic_ellipse(fit)
         regions.append(
