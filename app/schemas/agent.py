@@ -19,8 +19,8 @@ class CameraSpec(BaseModel):
     height: int = Field(gt=0, le=20000)
     fx: Finite = Field(gt=0, le=1e6)
     fy: Finite = Field(gt=0, le=1e6)
-    cx: Finite
-    cy: Finite
+    cx: Finite = Field(ge=-1e6, le=1e6)
+    cy: Finite = Field(ge=-1e6, le=1e6)
     dist: list[Finite] | None = Field(
         default=None, min_length=4, max_length=5, description="OpenCV k1, k2, p1, p2[, k3]"
     )

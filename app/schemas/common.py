@@ -12,6 +12,14 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 # constraint lives on the type, not in a validator, so that ``Finite | None = Field(gt=0)``
 # still shows up in the OpenAPI schema as ``exclusiveMinimum`` (a validator hid it).
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Bounds on physical quantities: a finite but absurd value (1e308) would pass ``Finite`` and
+# then overflow to inf in the arithmetic downstream (a filter's covariance, a distance),
+# poisoning an agent's track for good. Sites are at most 100 km across, 1 km high.
+Horizontal = Annotated[float, Field(allow_inf_nan=False, ge=-1e5, le=1e5)]
+Vertical = Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+Pixel = Annotated[float, Field(allow_inf_nan=False, ge=-1e7, le=1e7)]
+# a gravity component: a unit vector's or m/s^2 as an accelerometer gives it
+Gravity = Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
 # Object ids: positive and within a 32-bit INTEGER column (PostgreSQL), so that a huge id is a
 # 422 rather than an overflow (a 500) in the database driver.
 MAX_ID = 2**31 - 1

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from app.schemas.common import INPUT, Finite, Id
+from app.schemas.common import INPUT, Finite, Horizontal, Id
 
 
 class ZoneCreate(BaseModel):
@@ -15,7 +15,7 @@ class ZoneCreate(BaseModel):
 
     name: str = Field(min_length=1, max_length=100)
     floor: str = Field(pattern=r"^[A-Za-z0-9_.\- ]{1,64}$")
-    polygon: list[Annotated[list[Finite], Field(min_length=2, max_length=2)]] = Field(
+    polygon: list[Annotated[list[Horizontal], Field(min_length=2, max_length=2)]] = Field(
         min_length=3, max_length=1000, description="[[x, y], ...] in metres, >= 3 vertices"
     )
     safety_distance_m: Finite = Field(gt=0, le=100)

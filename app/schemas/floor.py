@@ -10,13 +10,13 @@ from datetime import datetime
 
 from pydantic import BaseModel, Field
 
-from app.schemas.common import INPUT, Finite
+from app.schemas.common import INPUT, Finite, Pixel
 
 
 class PlanTransform(BaseModel):
     model_config = INPUT
 
-    origin_px: list[Finite] = Field(
+    origin_px: list[Pixel] = Field(
         min_length=2, max_length=2, description="(u, v) pixel of world (0, 0)"
     )
     px_per_m: Finite = Field(gt=0, le=100_000)
@@ -25,7 +25,7 @@ class PlanTransform(BaseModel):
 class PlanTransformUpdate(BaseModel):
     model_config = INPUT
 
-    origin_px: list[Finite] | None = Field(default=None, min_length=2, max_length=2)
+    origin_px: list[Pixel] | None = Field(default=None, min_length=2, max_length=2)
     px_per_m: Finite | None = Field(default=None, gt=0, le=100_000)
 
 

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, Field
 
 from app.schemas.agent import PoseOut
-from app.schemas.common import INPUT, Finite, Timestamp
+from app.schemas.common import INPUT, Finite, Gravity, Horizontal, Timestamp, Vertical
 
 
 class LampSighting(BaseModel):
@@ -21,21 +21,25 @@ class LampSighting(BaseModel):
 class Odometry(BaseModel):
     model_config = INPUT
 
-    v: Finite | None = Field(default=None, description="Linear velocity, m/s")
-    omega: Finite | None = Field(default=None, description="Angular velocity, rad/s")
-    dx: Finite | None = None
-    dy: Finite | None = None
-    dyaw_deg: Finite | None = None
-    cov: list[Finite] | None = Field(default=None, max_length=9)
+    v: Finite | None = Field(default=None, ge=-100, le=100, description="Linear velocity, m/s")
+    omega: Finite | None = Field(
+        default=None, ge=-100, le=100, description="Angular velocity, rad/s"
+    )
+    dx: Finite | None = Field(default=None, ge=-1e3, le=1e3, description="Displacement, m")
+    dy: Finite | None = Field(default=None, ge=-1e3, le=1e3, description="Displacement, m")
+    dyaw_deg: Finite | None = Field(default=None, ge=-3600, le=3600)
+    cov: list[Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]] | None = Field(
+        default=None, max_length=9
+    )
 
 
 class ClaimedPose(BaseModel):
     model_config = INPUT
 
-    x: Finite
-    y: Finite
-    z: Finite | None = None
-    yaw_deg: Finite | None = None
+    x: Horizontal
+    y: Horizontal
+    z: Vertical | None = None
+    yaw_deg: Finite | None = Field(default=None, ge=-720, le=720)
 
 
 class ObservationIn(BaseModel):
@@ -43,7 +47,7 @@ class ObservationIn(BaseModel):
 
     ts: Timestamp
     lamps: list[LampSighting] = Field(max_length=256)
-    gravity_cam: list[Finite] | None = Field(default=None, min_length=3, max_length=3)
+    gravity_cam: list[Gravity] | None = Field(default=None, min_length=3, max_length=3)
     heading_deg: Finite | None = Field(default=None, ge=-720, le=720)
     odometry: Odometry | None = None
     pose: ClaimedPose | None = None

@@ -13,7 +13,7 @@ from starlette.types import Message
 from app.api.deps import IdPath, OwnAgentDep, StateDep
 from app.api.limits import read_limited
 from app.flows import FrameMeta, process_frames
-from app.schemas.common import INPUT, UPLOAD_RESPONSES, Finite, Timestamp
+from app.schemas.common import INPUT, UPLOAD_RESPONSES, Finite, Gravity, Pixel, Timestamp
 from app.services.errors import Invalid, UnsupportedMedia
 
 router = APIRouter(prefix="/api/v1", tags=["frames"], responses=UPLOAD_RESPONSES)
@@ -23,16 +23,16 @@ class FrameMetaIn(BaseModel):
     model_config = INPUT
 
     ts: Timestamp
-    crop_offset: list[Finite] | None = Field(
+    crop_offset: list[Pixel] | None = Field(
         default=None,
         min_length=2,
         max_length=2,
         description="[x, y] of a single crop in the sensor",
     )
-    crop_offsets: list[list[Finite]] | None = Field(
+    crop_offsets: list[list[Pixel]] | None = Field(
         default=None, max_length=256, description="[x, y] per image, in order"
     )
-    gravity_cam: list[Finite] | None = Field(default=None, min_length=3, max_length=3)
+    gravity_cam: list[Gravity] | None = Field(default=None, min_length=3, max_length=3)
     heading_deg: Finite | None = Field(default=None, ge=-720, le=720)
 
 
