@@ -562,6 +562,34 @@ class Fleet:
         return time.monotonic() - t0
 
 
+async def _warm(agents: list[AgentCred], urls: dict[int, str]) -> tuple[float, int]:
+    """One observation per agent to the replica that serves it (``urls`` by agent id), so
+    that a phase measures a fleet that has been running: an agent's first fix has no pose to
+    start from and takes the full search (~20 times a tracked fix), which in a phase of a
+    few seconds with 1,000 agents was most of the replicas' work. (seconds, failures)"""
+    import httpx
+
+    t0 = time.monotonic()
+    sem = asyncio.Semaphore(16)
+    failed = 0
+    async with httpx.AsyncClient(timeout=30.0) as client:
+
+        async def one(a: AgentCred) -> None:
+            nonlocal failed
+            body = f'{{"ts":{time.time():.6f},{a.rests[0]}'.encode()
+            async with sem:
+                r = await client.post(
+                    f"{urls[a.id]}{API}/agents/{a.id}/observations",
+                    content=body,
+                    headers={"Authorization": f"Bearer {a.token}",
+                             "content-type": "application/json"},
+                )  # fmt: skip
+            failed += r.status_code != 200
+
+        await asyncio.gather(*(one(a) for a in agents))
+    return time.monotonic() - t0, failed
+
+
 # ============================================================================ phases
 
 
@@ -812,9 +840,10 @@ def _stop_all(reps: list[ServerProcess]) -> None:
 class Phase:
     """One load phase: listener + client processes against running replicas."""
 
-    def __init__(self, args: argparse.Namespace, workdir: Path) -> None:
+    def __init__(self, args: argparse.Namespace, workdir: Path, log: list[str]) -> None:
         self.args = args
         self.workdir = workdir
+        self.log = log
         self.ctx = mp.get_context("spawn")
         self.procs: list[Any] = []
 
@@ -856,6 +885,12 @@ class Phase:
             specs[j % n_clients]["agents"].append(
                 {"id": a.id, "token": a.token, "port": reps[a.id % n_rep].port, "rests": a.rests}
             )
+        warm_s, warm_failed = asyncio.run(
+            _warm(agents, {a.id: reps[a.id % n_rep].base_url for a in agents})
+        )
+        self.log.append(f"{name}: warmed {len(agents)} agents in {warm_s:.1f} s"
+                        + (f" ({warm_failed} failed)" if warm_failed else ""))  # fmt: skip
+        _wait_idle(reps)
         listener = Listener(
             f"{reps[0].ws_url}/ws/v1/positions?token={ADMIN}",
             self.workdir / f"ws-{name}.json",
@@ -1238,7 +1273,7 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[PhaseRe
     fleet = Fleet(args.seed)
     results: list[PhaseResult] = []
     reps: list[ServerProcess] = []
-    phase = Phase(args, workdir)
+    phase = Phase(args, workdir, log)
     try:
         t0 = time.monotonic()
         infra.create()
