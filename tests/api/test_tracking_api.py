@@ -180,3 +180,13 @@ def test_history_formats_and_filters(live: TestClient) -> None:
     _, other = create_agent(live, "other")
     assert live.get(url, headers=other).status_code == 403
     assert live.get(url, headers=headers).status_code == 200
+
+
+def test_track_route_reads_trackers_on_the_event_loop() -> None:
+    # Trackers are updated on the event loop; a sync route would read them from a worker
+    # thread, possibly between a filter's state and covariance updates.
+    import inspect
+
+    from app.api.routes.coop import get_track
+
+    assert inspect.iscoroutinefunction(get_track)

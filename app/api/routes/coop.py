@@ -20,7 +20,9 @@ router = APIRouter(prefix="/api/v1", tags=["tracking and cooperation"], response
 
 
 @router.get("/agents/{agent_id}/track", summary="The agent's fused track now")
-def get_track(agent_id: IdPath, state: StateDep, _: AgentReaderDep) -> dict[str, Any]:
+async def get_track(agent_id: IdPath, state: StateDep, _: AgentReaderDep) -> dict[str, Any]:
+    # On the event loop, which is where trackers are updated: a sync route would run in a
+    # worker thread and could read a filter between its state and covariance updates.
     fused = state.tracks.state(agent_id)
     if fused is None:
         latest = state.latest.get(agent_id)
