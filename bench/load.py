@@ -21,6 +21,10 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
   each sending its next observation as soon as the previous answer/ack came back: capacity.
 
+Before each phase every agent of it sends one observation (unmeasured) to its replica: the
+figures are those of a fleet that has been running, not of 1,000 first fixes (no pose to start
+from: the full search, ~20 times a tracked fix).
+
 Agents go to replica ``agent_id % replicas`` (the reverse proxy's sticky routing). The load
 runs in ``--clients`` separate processes (spawned; default: one per 250 agents, at least 2).
 A dashboard listener process on replica 0 stamps every pose message of ``/ws/v1/positions``
