@@ -178,6 +178,7 @@ class AppState:
             self._process_observations,
             max_items=self.settings.solve_batch_max,
             on_batch=SOLVE_BATCH.observe,
+            linger_s=self.settings.solve_batch_linger_ms / 1e3,
         )
         self.tracks = TrackBook(
             self.settings.degraded_after_s,

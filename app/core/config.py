@@ -59,6 +59,10 @@ class Settings(BaseSettings):
     # Observations that arrive together (every socket and request of a replica) are solved as
     # one batch of at most this many: a batched solve costs a fraction of one-by-one solves.
     solve_batch_max: int = Field(default=256, ge=1, le=4096)
+    # A batch of observations that arrived while the previous batch ran waits up to this long
+    # for 16 (small batches cost several times more per fix; 0: never wait). A lone caller
+    # that waits for each answer, and an idle replica, never wait.
+    solve_batch_linger_ms: float = Field(default=5.0, ge=0, le=100)
     # Cyclic garbage collector thresholds of `vlp serve` (see app.core.runtime.tune_gc), as
     # "gen0,gen1,gen2"; "" keeps Python's defaults.
     gc_threshold: Annotated[tuple[int, int, int] | None, NoDecode] = (10_000, 20, 20)

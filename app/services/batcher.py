@@ -1,10 +1,17 @@
-"""Micro-batching: many callers' items processed by one call, without a timer.
+"""Micro-batching: many callers' items processed by one call.
 
 The pose solve of one observation is mostly fixed per-call overhead (tiny matrices), so the
 observations of every agent that arrive together are solved together. Callers submit items
 and await their results; items submitted while a batch is being processed (or within the same
 event-loop turn) go together into the next call. An idle service adds no delay: the first item
-starts a batch at once.
+after a pause starts a batch at once.
+
+Where items arrived while a batch ran (several callers at once) but too few to fill the next
+one, the batcher lingers (``linger_s``, until ``linger_items`` wait). Without it, at ~1,000
+observations/s a replica solved batches of one or two, each paying the whole fixed cost (a
+batch of one costs ~0.5 ms, one of 16 ~0.1 ms an item): it spent 1.5 times the CPU per fix of
+a saturated replica. A lone caller that waits for each answer before sending the next (no
+item arrives while its batch runs) never waits.
 """
 
 from __future__ import annotations
@@ -24,13 +31,22 @@ class MicroBatcher(Generic[T, R]):
         process: Callable[[list[T]], Awaitable[list[R]]],
         max_items: int = 256,
         on_batch: Callable[[int], None] | None = None,
+        *,
+        linger_s: float = 0.0,
+        linger_items: int = 16,
     ) -> None:
-        """``process`` gets a list of items and returns one result per item, in order."""
+        """``process`` gets a list of items and returns one result per item, in order.
+
+        ``linger_s`` > 0: a batch of the items that arrived while the previous one ran waits up
+        to ``linger_s`` for ``linger_items`` (see the module doc)."""
         self._process = process
         self.max_items = max_items
         self._on_batch = on_batch
+        self.linger_s = linger_s
+        self.linger_items = min(linger_items, max_items)
         self._waiting: list[tuple[T, asyncio.Future[R]]] = []
         self._runner: asyncio.Task[None] | None = None
+        self._filled: asyncio.Future[None] | None = None  # set once linger_items wait
         self.batches = 0
         self.items = 0
 
@@ -53,6 +69,9 @@ class MicroBatcher(Generic[T, R]):
 
     def _enqueue(self, entries: list[tuple[T, asyncio.Future[R]]]) -> None:
         self._waiting.extend(entries)
+        filled = self._filled
+        if filled is not None and not filled.done() and len(self._waiting) >= self.linger_items:
+            filled.set_result(None)
         if self._runner is None or self._runner.done():
             self._runner = asyncio.create_task(self._drain(), name="micro-batcher")
 
@@ -69,8 +88,13 @@ class MicroBatcher(Generic[T, R]):
         self._waiting = []
 
     async def _drain(self) -> None:
+        loop = asyncio.get_running_loop()
+        follows = False  # whether this batch's items arrived while the previous one ran
         while self._waiting:
             await asyncio.sleep(0)  # one loop turn: sockets with a message ready add it
+            if follows:
+                await self._linger(loop)
+            follows = True
             batch = self._waiting[: self.max_items]
             del self._waiting[: self.max_items]
             try:
@@ -90,6 +114,18 @@ class MicroBatcher(Generic[T, R]):
             for (_, future), result in zip(batch, results, strict=True):
                 if not future.done():
                     future.set_result(result)
+
+    async def _linger(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Wait up to ``linger_s`` for ``linger_items`` to be waiting."""
+        if self.linger_s <= 0 or len(self._waiting) >= self.linger_items:
+            return
+        self._filled = loop.create_future()
+        try:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self.linger_s):
+                    await self._filled
+        finally:
+            self._filled = None
 
     @staticmethod
     def _fail(batch: list[tuple[T, asyncio.Future[R]]], exc: BaseException) -> None:

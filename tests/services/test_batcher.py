@@ -86,3 +86,69 @@ def test_stop_cancels_what_is_waiting() -> None:
         assert await batcher.submit_many([]) == []
 
     run(main())
+
+
+def test_a_batch_that_follows_another_lingers_until_it_fills() -> None:
+    async def main() -> None:
+        rec = Recorder(delay_s=0.02)
+        batcher = MicroBatcher(rec, linger_s=1.0, linger_items=4)
+        loop = asyncio.get_running_loop()
+        first = asyncio.create_task(batcher.submit("a"))
+        await asyncio.sleep(0.005)  # "a" is being processed; "b" arrives meanwhile
+        second = asyncio.create_task(batcher.submit("b"))
+        await first
+        await asyncio.sleep(0.05)  # the batch of "b" lingers for more
+        assert rec.calls == [["a"]]
+        t0 = loop.time()
+        rest = [asyncio.create_task(batcher.submit(x)) for x in "cde"]
+        await asyncio.gather(second, *rest)
+        assert loop.time() - t0 < 0.5  # filled: it went at once, not after linger_s
+        assert rec.calls == [["a"], ["b", "c", "d", "e"]]
+
+    run(main())
+
+
+def test_a_lingering_batch_goes_after_linger_s_when_it_does_not_fill() -> None:
+    async def main() -> None:
+        rec = Recorder(delay_s=0.02)
+        batcher = MicroBatcher(rec, linger_s=0.05, linger_items=16)
+        loop = asyncio.get_running_loop()
+        first = asyncio.create_task(batcher.submit("a"))
+        await asyncio.sleep(0.005)
+        t0 = loop.time()
+        assert await asyncio.gather(first, batcher.submit("b")) == ["done:a", "done:b"]
+        # "b" waited for "a" (~0.015 s more), then lingered 0.05 s, then took 0.02 s
+        assert 0.07 <= loop.time() - t0 < 0.5
+        assert rec.calls == [["a"], ["b"]]
+
+    run(main())
+
+
+def test_a_lone_caller_and_an_idle_batcher_never_linger() -> None:
+    async def main() -> None:
+        rec = Recorder()
+        batcher = MicroBatcher(rec, linger_s=1.0)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        for i in range(20):  # each waits for its answer before sending the next
+            assert await batcher.submit(i) == f"done:{i}"
+        assert loop.time() - t0 < 0.5
+        assert rec.calls == [[i] for i in range(20)]
+
+    run(main())
+
+
+def test_stop_while_lingering_cancels_the_waiting_callers() -> None:
+    async def main() -> None:
+        rec = Recorder(delay_s=0.02)
+        batcher = MicroBatcher(rec, linger_s=10.0)
+        first = asyncio.create_task(batcher.submit("a"))
+        await asyncio.sleep(0.005)
+        second = asyncio.create_task(batcher.submit("b"))
+        await first
+        await asyncio.sleep(0.01)  # "b" lingers
+        await batcher.stop()
+        with pytest.raises(asyncio.CancelledError):
+            await second
+
+    run(main())
