@@ -191,6 +191,30 @@ class ServerProcess:
 # ------------------------------------------------------------------------------ stream listener
 
 
+def _stamp(
+    msg: dict[str, Any],
+    now: float,
+    last_seq: int | None,
+    info: dict[str, Any],
+    rows: list[tuple[Any, ...]],
+) -> int | None:
+    """Count one stream message (a seq gap, a pose's arrival); the last seq seen."""
+    info["messages"] += 1
+    kind = msg.get("type")
+    if kind == "snapshot":
+        return int(msg["seq"])
+    if kind != "heartbeat":
+        seq = int(msg["seq"])
+        if last_seq is not None and seq != last_seq + 1:
+            info["seq_gaps"] += 1
+        last_seq = seq
+    if kind == "pose":
+        data = msg["data"]
+        ts = float(msg.get("ts", data["ts"]))
+        rows.append((int(data["agent_id"]), ts, now))
+    return last_seq
+
+
 def _listen(url: str, out_path: str, clock: str, ready: Any, stop: Any) -> None:
     """Child process: stamp every stream message until ``stop``; dump them as JSON.
 
@@ -222,20 +246,9 @@ def _listen(url: str, out_path: str, clock: str, ready: Any, stop: Any) -> None:
                     try:
                         async for text in ws:
                             now = now_fn()
-                            msg = json.loads(text)
-                            info["messages"] += 1
-                            kind = msg.get("type")
-                            if kind == "snapshot":
-                                last_seq = int(msg["seq"])
-                            elif kind != "heartbeat":
-                                seq = int(msg["seq"])
-                                if last_seq is not None and seq != last_seq + 1:
-                                    info["seq_gaps"] += 1
-                                last_seq = seq
-                            if kind == "pose":
-                                data = msg["data"]
-                                ts = float(msg.get("ts", data["ts"]))
-                                rows.append((int(data["agent_id"]), ts, now))
+                            # a frame per message, or (``batch=1``) a message per line
+                            for line in str(text).split("\n"):
+                                last_seq = _stamp(json.loads(line), now, last_seq, info, rows)
                     finally:
                         watcher.cancel()
                 if not stop.is_set():

@@ -27,7 +27,7 @@ from: the full search, ~20 times a tracked fix).
 
 Agents go to replica ``agent_id % replicas`` (the reverse proxy's sticky routing). The load
 runs in ``--clients`` separate processes (spawned; default: one per 250 agents, at least 2).
-A dashboard listener process on replica 0 stamps every pose message of ``/ws/v1/positions``
+A dashboard listener process on replica 0 stamps every pose message of ``/ws/v1/positions?batch=1``
 (wall clock); observations carry ``ts = time.time()`` taken just before the send, so
 ingest->dashboard latency is ``arrival - ts`` for every message matched by (agent_id, ts) to an
 accepted send. Server CPU is read from ``/proc/<pid>/stat`` of the replicas (and, separately,
@@ -896,7 +896,7 @@ class Phase:
                         + (f" ({warm_failed} failed)" if warm_failed else ""))  # fmt: skip
         _wait_idle(reps)
         listener = Listener(
-            f"{reps[0].ws_url}/ws/v1/positions?token={ADMIN}",
+            f"{reps[0].ws_url}/ws/v1/positions?batch=1&token={ADMIN}",
             self.workdir / f"ws-{name}.json",
             clock="time",
             ctx=self.ctx,

@@ -107,7 +107,7 @@ async def run_phase(
         if rec.status in (200, None):  # None: timed out client-side, may still be streamed
             sent.setdefault(rec.agent_id, {})[round(rec.ts * 1e4)] = (rec.ts, rec.sent_at)
 
-    ws_url = f"ws://127.0.0.1:{server.port}/ws/v1/positions?token={ADMIN}"
+    ws_url = f"ws://127.0.0.1:{server.port}/ws/v1/positions?batch=1&token={ADMIN}"
     listener = Listener(ws_url, workdir / f"ws-{name}.json")
     listener.start()
     cpu0 = {"server": 0.0, "client": 0.0, "t": 0.0}

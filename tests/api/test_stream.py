@@ -90,6 +90,44 @@ def test_resume_replays_missed_messages_or_sends_a_snapshot(client: TestClient) 
         ws.receive_json()
 
 
+def test_batch_mode_sends_what_is_queued_together_a_message_per_line(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app.api.routes import stream
+
+    create_lamps(client, LAMPS)
+    agent_id, headers = create_agent(client)
+    lamps = sightings(Pose.from_ypr(0.6, 0.6, 0.2))
+    with client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&batch=1") as ws:
+        snap = ws.receive_text()
+        assert "\n" not in snap and json.loads(snap)["type"] == "snapshot"
+        last = json.loads(snap)["seq"]
+    seqs = [post(client, agent_id, headers, lamps=lamps).json()["seq"] for _ in range(5)]
+    monkeypatch.setattr(stream, "BATCH_LINES", 4)  # a burst longer than a frame is split
+    with client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&since={last}&batch=1") as ws:
+        frames = [ws.receive_text().split("\n") for _ in range(2)]
+        assert [len(f) for f in frames] == [4, 2]  # resumed + 5 poses
+        msgs = [json.loads(line) for f in frames for line in f]
+        assert msgs[0] == {"type": "resumed", "seq": last, "replayed": 5}
+        assert [m["seq"] for m in msgs[1:]] == seqs
+        assert all(m["type"] == "pose" and m["data"]["agent_id"] == agent_id for m in msgs[1:])
+        # live messages too, in seq order whatever the framing
+        more = [post(client, agent_id, headers, lamps=lamps).json()["seq"] for _ in range(3)]
+        got: list[int] = []
+        while len(got) < 3:
+            got += [json.loads(line)["seq"] for line in ws.receive_text().split("\n")]
+        assert got == more
+
+
+def test_batch_mode_takes_0_or_1(client: TestClient) -> None:
+    with client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&batch=0") as ws:
+        assert ws.receive_json()["type"] == "snapshot"
+    with pytest.raises(WebSocketDisconnect) as exc, \
+            client.websocket_connect(f"/ws/v1/positions?token={ADMIN}&batch=yes") as ws:
+        ws.receive_json()
+    assert exc.value.code == 1008
+
+
 async def test_a_seq_jump_makes_clients_resync() -> None:
     hub = StreamHub()
     hub.publish("pose", {"i": 1})

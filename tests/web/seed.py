@@ -64,10 +64,9 @@ def create_agent(
     return int(out["id"]), str(out["token"])
 
 
-def observe(
-    base: str, agent_id: int, token: str, x: float, y: float, yaw_deg: float = 0.0
-) -> dict[str, Any]:
-    """Post decoded lamps as the robot camera at (x, y, ROBOT_Z) sees them (PnP fix)."""
+def observation(x: float, y: float, yaw_deg: float = 0.0, ts: float | None = None
+                ) -> dict[str, Any]:
+    """Decoded lamps as the robot camera at (x, y, ROBOT_Z) sees them (a PnP fix)."""
     cam = ROBOT_CAMERA_TESTBED
     pose = Pose.from_ypr(x, y, ROBOT_Z, yaw_deg=yaw_deg)
     lamps = testbed_lamps()
@@ -78,14 +77,32 @@ def observe(
         for lp, (u, v), ok in zip(lamps, uv, front, strict=True)
         if ok and 0 <= u < cam.width and 0 <= v < cam.height
     ]
-    body = {
-        "ts": time.time(),
+    return {
+        "ts": time.time() if ts is None else ts,
         "lamps": seen,
         "gravity_cam": gravity_in_camera(pose.r_wc).tolist(),
     }
-    r = httpx.post(
-        f"{api(base)}/agents/{agent_id}/observations", json=body, headers=auth(token), timeout=10
-    )
+
+
+def observe(
+    base: str, agent_id: int, token: str, x: float, y: float, yaw_deg: float = 0.0
+) -> dict[str, Any]:
+    """Post the observation of the robot camera at (x, y) (see :func:`observation`)."""
+    r = httpx.post(f"{api(base)}/agents/{agent_id}/observations",
+                   json=observation(x, y, yaw_deg), headers=auth(token), timeout=10)  # fmt: skip
+    r.raise_for_status()
+    out: dict[str, Any] = r.json()
+    return out
+
+
+def observe_batch(
+    base: str, agent_id: int, token: str, points: list[tuple[float, float]]
+) -> dict[str, Any]:
+    """Post the observations at ``points`` (oldest first, 0.1 s apart) in one batch."""
+    t0 = time.time() - 0.1 * len(points)
+    body = {"observations": [observation(x, y, ts=t0 + 0.1 * i) for i, (x, y) in enumerate(points)]}
+    r = httpx.post(f"{api(base)}/agents/{agent_id}/observations/batch", json=body,
+                   headers=auth(token), timeout=10)  # fmt: skip
     r.raise_for_status()
     out: dict[str, Any] = r.json()
     return out

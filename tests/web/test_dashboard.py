@@ -96,6 +96,29 @@ def test_dashboard_renders_lamps_and_agents_and_follows_observations(
     screenshot(page, "dashboard-phone.png")
 
 
+def test_dashboard_reads_several_messages_a_frame(server: LiveServer, page: Page) -> None:
+    """The dashboard asks for ``batch=1``: a burst (here one batch POST) arrives as one frame,
+    a message per line, and every line is applied in order (no gap, no resync)."""
+    robot, token = seed.create_agent(server.base, server.admin, "web-robot-burst")
+    seed.observe(server.base, robot, token, 0.4, 0.4)
+    frames: list[str] = []
+    page.on("websocket", lambda ws: ws.on("framereceived", lambda f: frames.append(str(f))))
+    page.goto(f"{server.base}/#floor={seed.FLOOR}")
+    expect(live_indicator(page)).to_have_text(LIVE)
+    icon = marker(page, robot, "web-robot-burst")
+    expect(icon).to_be_visible()
+    page.wait_for_timeout(300)
+    before = centre(icon)
+    path = [(0.4 + 0.2 * i, 0.4 + 0.1 * i) for i in range(1, 7)]
+    out = seed.observe_batch(server.base, robot, token, path)
+    assert out["accepted"] == len(path), out
+    wait_moved(page, icon, before, min_px=40)
+    burst = [f for f in frames if f.count('"type":"pose"') > 1]
+    assert burst and all(line.startswith("{") for line in burst[0].split("\n")), frames
+    expect(live_indicator(page)).to_have_text(LIVE)  # no gap made it resync
+    assert abs(server.get(f"agents/{robot}")["last_pose"]["x"] - path[-1][0]) < 0.05
+
+
 def test_dashboard_reconnects_after_server_restart(server: LiveServer, page: Page) -> None:
     robot, robot_token = seed.create_agent(server.base, server.admin, "web-robot-restart")
     seed.observe(server.base, robot, robot_token, 0.4, 1.4)

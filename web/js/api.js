@@ -96,9 +96,10 @@ export async function apiFetch(path, options = {}) {
   return options.raw ? response : parseBody(response);
 }
 
-/** ws(s)://host/ws/v1/positions[?token=...] */
+/** ws(s)://host/ws/v1/positions?batch=1[&token=...] (batch: a frame may carry several
+ * messages, one per line; PositionStream splits them). */
 export function positionsSocketUrl(token) {
   const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-  const query = token ? `?token=${encodeURIComponent(token)}` : "";
-  return `${scheme}//${location.host}/ws/v1/positions${query}`;
+  const query = token ? `&token=${encodeURIComponent(token)}` : "";
+  return `${scheme}//${location.host}/ws/v1/positions?batch=1${query}`;
 }

@@ -69,7 +69,7 @@ export class PositionStream {
       opened = true;
       this.armSilenceTimer();
     };
-    socket.onmessage = (event) => this.receive(event.data);
+    socket.onmessage = (event) => this.receive(event.data, socket);
     socket.onclose = (event) => {
       if (this.socket !== socket) return; // an old socket we already replaced
       this.socket = null;
@@ -104,16 +104,21 @@ export class PositionStream {
     this.silenceTimer = setTimeout(() => this.resync(), SILENCE_TIMEOUT_MS);
   }
 
-  receive(text) {
+  /** One frame of ``socket``: a message, or (batch mode) several, one JSON object per line. */
+  receive(text, socket = this.socket) {
+    if (socket !== this.socket) return; // an old socket we already replaced
     this.armSilenceTimer();
-    let msg;
-    try {
-      msg = JSON.parse(text);
-    } catch {
-      return; // not JSON: ignore
+    for (const line of String(text).split("\n")) {
+      if (socket !== this.socket) return; // a gap made us resync: the rest is stale
+      let msg;
+      try {
+        msg = JSON.parse(line);
+      } catch {
+        continue; // not JSON: ignore
+      }
+      if (!msg || typeof msg.type !== "string") continue;
+      if (this.acceptSequence(msg)) this.onMessage(msg);
     }
-    if (!msg || typeof msg.type !== "string") return;
-    if (this.acceptSequence(msg)) this.onMessage(msg);
   }
 
   /** Ordering rules from the contract; returns whether the message should be applied. */

@@ -14,6 +14,17 @@ from app.state import AppState
 router = APIRouter(tags=["stream"])
 
 
+#: Most messages one frame carries in batch mode (a burst after a stall is split).
+BATCH_LINES = 256
+
+
+def _batch_mode(websocket: WebSocket) -> bool | None:
+    """``?batch=1``: a frame may carry several messages, one JSON object per line; ``0`` or
+    absent: one message per frame. None for any other value."""
+    raw = websocket.query_params.get("batch", "0")
+    return {"0": False, "1": True, "false": False, "true": True}.get(raw.lower())
+
+
 def _since(websocket: WebSocket) -> int | None:
     raw = websocket.query_params.get("since")
     if raw is None or raw == "":
@@ -28,7 +39,9 @@ def _since(websocket: WebSocket) -> int | None:
 @router.websocket("/ws/v1/positions")
 async def positions(websocket: WebSocket) -> None:
     """Snapshot (or, with ``?since=SEQ``, the missed messages), then every live message;
-    heartbeats keep idle links alive."""
+    heartbeats keep idle links alive. With ``?batch=1`` what is queued together goes out in
+    one frame, a message per line: one frame per burst rather than per fix (sending a frame
+    costs the server ~50 us, the same for a line or for hundreds)."""
     principal = await websocket_viewer(websocket)
     if principal is False:
         await websocket.close(
@@ -41,14 +54,17 @@ async def positions(websocket: WebSocket) -> None:
             code=status.WS_1008_POLICY_VIOLATION, reason="since must be a non-negative integer seq"
         )
         return
+    batched = _batch_mode(websocket)
+    if batched is None:
+        await websocket.close(code=status.WS_1008_POLICY_VIOLATION, reason="batch must be 0 or 1")
+        return
     state: AppState = websocket.app.state.vlp
     await websocket.accept()
     sub, first = state.hub.subscribe(lambda: list(state.latest.values()), since)
     receiver = asyncio.create_task(_drain_client(websocket))
     try:
-        for text in first:
-            await websocket.send_text(text)
-        await _pump(websocket, state, sub, receiver)
+        await _send_all(websocket, first, batched)
+        await _pump(websocket, state, sub, receiver, batched)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
@@ -59,7 +75,11 @@ async def positions(websocket: WebSocket) -> None:
 
 
 async def _pump(
-    websocket: WebSocket, state: AppState, sub: Subscriber, receiver: asyncio.Task[None]
+    websocket: WebSocket,
+    state: AppState,
+    sub: Subscriber,
+    receiver: asyncio.Task[None],
+    batched: bool,
 ) -> None:
     # Set when the hub drops this client for being too slow; watched while a send is pending,
     # since a client that stopped reading leaves that send blocked for good.
@@ -89,7 +109,7 @@ async def _pump(
                     reason="client too slow; reconnect for a fresh snapshot",
                 )
                 return
-            sender = asyncio.ensure_future(_send_all(websocket, batch))
+            sender = asyncio.ensure_future(_send_all(websocket, batch, batched))
             done, _ = await asyncio.wait(
                 {sender, overflow, receiver}, return_when=asyncio.FIRST_COMPLETED
             )
@@ -106,9 +126,13 @@ async def _pump(
         overflow.cancel()
 
 
-async def _send_all(websocket: WebSocket, batch: list[str]) -> None:
-    for text in batch:
-        await websocket.send_text(text)
+async def _send_all(websocket: WebSocket, batch: list[str], batched: bool) -> None:
+    if not batched:
+        for text in batch:
+            await websocket.send_text(text)
+        return
+    for i in range(0, len(batch), BATCH_LINES):
+        await websocket.send_text("\n".join(batch[i : i + BATCH_LINES]))
 
 
 async def _drain_client(websocket: WebSocket) -> None:
