@@ -27,13 +27,13 @@ from: the full search, ~20 times a tracked fix).
 
 Agents go to replica ``agent_id % replicas`` (the reverse proxy's sticky routing). The load
 runs in ``--clients`` separate processes (spawned; default: one per 250 agents, at least 2).
-A dashboard listener process on replica 0 stamps every pose message of ``/ws/v1/positions?batch=1``
-(wall clock); observations carry ``ts = time.time()`` taken just before the send, so
-ingest->dashboard latency is ``arrival - ts`` for every message matched by (agent_id, ts) to an
-accepted send. Server CPU is read from ``/proc/<pid>/stat`` of the replicas (and, separately,
-of all ``postgres`` and ``redis-server`` processes: machine-wide). With py-spy installed
-(``.venv/bin/pip install py-spy``) the one-replica max phases are profiled and the samples are
-broken down by pipeline stage.
+A dashboard listener process on replica 0 stamps every pose message of
+``/ws/v1/positions?batch=1`` (wall clock); observations carry ``ts = time.time()`` taken just
+before the send, so ingest->dashboard latency is ``arrival - ts`` for every message matched by
+(agent_id, ts) to an accepted send. Server CPU is read from ``/proc/<pid>/stat`` of the
+replicas (and, separately, of all ``postgres`` and ``redis-server`` processes: machine-wide).
+With py-spy installed (``.venv/bin/pip install py-spy``) the one-replica max phases are
+profiled and the samples are broken down by pipeline stage.
 
 Writes ``var/bench/load.md`` (tables, goals, profile) and ``var/bench/load.png`` (CDFs).
 """

@@ -9,8 +9,8 @@ after a pause starts a batch at once.
 Where items arrived while a batch ran (several callers at once) but too few to fill the next
 one, the batcher lingers (``linger_s``, until ``linger_items`` wait). Without it, at ~1,000
 observations/s a replica solved batches of one or two, each paying the whole fixed cost (a
-batch of one costs ~0.5 ms, one of 16 ~0.1 ms an item): it spent 1.5 times the CPU per fix of
-a saturated replica. A lone caller that waits for each answer before sending the next (no
+batch of one costs ~0.5 ms, one of 16 ~0.1 ms an item): it spent more than twice the CPU per
+fix of a saturated replica. A lone caller that waits for each answer before sending the next (no
 item arrives while its batch runs) never waits.
 """
 

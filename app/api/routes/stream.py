@@ -22,7 +22,7 @@ def _batch_mode(websocket: WebSocket) -> bool | None:
     """``?batch=1``: a frame may carry several messages, one JSON object per line; ``0`` or
     absent: one message per frame. None for any other value."""
     raw = websocket.query_params.get("batch", "0")
-    return {"0": False, "1": True, "false": False, "true": True}.get(raw.lower())
+    return {"0": False, "1": True}.get(raw)
 
 
 def _since(websocket: WebSocket) -> int | None:
