@@ -743,6 +743,7 @@ def _decode_frames(
                     "method": lamp.method,
                     "reversed": lamp.reversed,
                     "cut_by_border": lamp.cut_by_border,
+                    "center_reliable": lamp.center_reliable,
                 }
             )
     return {"lamps": found, "decode_ms": (time.perf_counter() - t0) * 1e3}
@@ -770,13 +771,15 @@ async def process_frames(
             f"decoding took longer than {state.settings.frame_decode_timeout_s:g} s per image",
         ) from exc
     DECODE_SECONDS.observe(decoded["decode_ms"] / 1e3)
-    # The best-centred sighting of each lamp (a lamp may appear in two crops).
+    # The best-centred sighting of each lamp (a lamp may appear in two crops); a lamp cut by
+    # the border only where most of its fitted disc is in the image (else its centre can be
+    # tens of pixels off).
     best: dict[str, dict[str, Any]] = {}
     for lamp in decoded["lamps"]:
         uid = lamp["uid"]
-        if uid is not None and (
-            uid not in best or (best[uid]["cut_by_border"] and not lamp["cut_by_border"])
-        ):
+        if uid is None or not lamp["center_reliable"]:
+            continue
+        if uid not in best or (best[uid]["cut_by_border"] and not lamp["cut_by_border"]):
             best[uid] = lamp
     obs = ObservationIn(
         ts=meta.ts,

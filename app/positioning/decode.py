@@ -650,8 +650,9 @@ class DecodedLamp:
     ``center`` ``(u, v)`` the sub-pixel disc centre; ``bbox`` ``(x, y, w, h)``; ``confidence``
     in [0, 1]; ``method`` the decoder that won, or why there is no identity
     (``"undecoded"``, ``"too-small"``); ``reversed`` whether the code was read backwards
-    (None for FDMA / undecoded); ``cut_by_border`` the lamp is cut by the image border (its
-    centre is less reliable).
+    (None for FDMA / undecoded); ``cut_by_border`` the lamp is cut by the image border;
+    ``center_reliable`` its centre is good enough to position from (inside the image, or cut
+    with most of its fitted disc inside: :func:`app.positioning.roi.centre_reliable`).
     """
 
     uid: str | None
@@ -662,6 +663,7 @@ class DecodedLamp:
     method: str
     reversed: bool | None
     cut_by_border: bool
+    center_reliable: bool = True
 
 
 @dataclass(frozen=True)
@@ -739,7 +741,7 @@ def decode_image(
     import time
 
     t0 = time.perf_counter()
-    from app.positioning.roi import detect_regions
+    from app.positioning.roi import centre_reliable, detect_regions
 
     img = np.asarray(image)
     if img.ndim == 3:
@@ -791,6 +793,7 @@ def decode_image(
                 method=res.decoder if res is not None else method,
                 reversed=(res.reversed if res.kind == "itf" else None) if res else None,
                 cut_by_border=reg.cut_by_border,
+                center_reliable=centre_reliable(reg, img.shape[1], img.shape[0]),
             )
         )
     lamps.sort(key=lambda d: (d.center[1], d.center[0]))

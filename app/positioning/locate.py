@@ -51,17 +51,18 @@ def locate_image(
     min_confidence: float = 0.0,
 ) -> LocateResult:
     """Decode ``image`` against the registry ``lamps`` and solve the camera pose from the
-    decoded lamps that are not cut by the border (each identity used once: the most confident
-    detection)."""
+    decoded lamps whose centre is reliable (inside the image, or cut by the border with most of
+    the fitted disc inside); each identity used once: an uncut detection first, then the most
+    confident."""
     t0 = time.perf_counter()
     rt = row_time_us if row_time_us is not None else camera.row_time_us
     registry = [RegistryLamp(m.uid, m.frequency_hz, m.unit_us) for m in lamps]
     dec = decode_image(image, row_time_us=rt, registry=registry, exposure_us=camera.exposure_us)
     by_uid = {m.uid: m for m in lamps if m.uid is not None}
     by_freq = {float(m.frequency_hz): m for m in lamps if m.frequency_hz is not None}
-    best: dict[str, tuple[float, MapLamp, tuple[float, float]]] = {}
+    best: dict[str, tuple[tuple[bool, float], MapLamp, tuple[float, float]]] = {}
     for d in dec.lamps:
-        if d.cut_by_border or d.confidence < min_confidence:
+        if not d.center_reliable or d.confidence < min_confidence:
             continue
         lamp = by_uid.get(d.uid) if d.uid is not None else None
         key = d.uid
@@ -70,8 +71,9 @@ def locate_image(
             key = f"{d.frequency_hz:g}Hz"
         if lamp is None or key is None:
             continue
-        if key not in best or d.confidence > best[key][0]:
-            best[key] = (d.confidence, lamp, d.center)
+        rank = (not d.cut_by_border, d.confidence)
+        if key not in best or rank > best[key][0]:
+            best[key] = (rank, lamp, d.center)
     used = sorted(best)
     world = np.array([best[k][1].position for k in used], dtype=np.float64).reshape(-1, 3)
     pixels = np.array([best[k][2] for k in used], dtype=np.float64).reshape(-1, 2)

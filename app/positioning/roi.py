@@ -118,6 +118,38 @@ class LampRegion:
         return float(max(self.bbox[2], self.bbox[3]))
 
 
+#: A lamp cut by the image border gives a centre to position from when at least this share of
+#: its fitted disc lies in the image: the outline is then fitted to enough of the rim (on the
+#: test bed, over 111 such lamps: centre error median 0.14 px, max 0.85 px at 0.5; with less
+#: of the disc, or no fitted outline (the bbox centre), errors reached tens of pixels).
+MIN_INSIDE_FOR_CENTRE = 0.6
+
+
+def disc_inside_fraction(ellipse: Ellipse, width: int, height: int, n: int = 16) -> float:
+    """Share (0..1) of the area of ``ellipse`` inside a ``width`` x ``height`` image, sampled on
+    ``n`` rings x ``2 n`` angles of equal area."""
+    cu, cv, a, b, th = ellipse
+    r = np.sqrt((np.arange(n) + 0.5) / n)[None, :]
+    ang = (2.0 * np.pi * (np.arange(2 * n) + 0.5) / (2 * n))[:, None]
+    x, y = a * r * np.cos(ang), b * r * np.sin(ang)
+    c, s = math.cos(th), math.sin(th)
+    u = cu + x * c - y * s
+    v = cv + x * s + y * c
+    inside = (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+    return float(inside.mean())
+
+
+def centre_reliable(region: LampRegion, width: int, height: int) -> bool:
+    """Whether ``region.center`` is good enough to position from: a lamp inside the image, or
+    one cut by the border whose fitted disc is at least :data:`MIN_INSIDE_FOR_CENTRE` inside."""
+    if not region.cut_by_border:
+        return True
+    return (
+        region.ellipse is not None
+        and disc_inside_fraction(region.ellipse, width, height) >= MIN_INSIDE_FOR_CENTRE
+    )
+
+
 def ellipse_chord(ellipse: Ellipse, line: float, along: StripeAxis) -> tuple[float, float] | None:
     """Ends of the chord of ``ellipse`` on image row ``v = line`` (``along="rows"``) or column
     ``u = line`` (``"cols"``): ``(lo, hi)`` in u (resp. v), or ``None`` if it misses."""

@@ -66,6 +66,34 @@ def test_full_frame_is_decoded_and_positioned(client: TestClient,
     assert out["decode_ms"] > 0 and out["method"] == "pnp"
 
 
+def test_cut_lamps_with_unreliable_centres_are_not_positioned_from(
+    client: TestClient, agent: tuple[int, dict[str, str]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app import flows
+    from app.positioning.decode import DecodedLamp, FrameDecode
+
+    agent_id, headers = agent
+    world = np.array([[lp["x"], lp["y"], lp["z"]] for lp in LAMPS])
+    uv, _ = CAM.project(world, TRUTH)
+    seen = [(lp["uid"], p) for lp, p in zip(LAMPS, uv, strict=True) if CAM.in_image(p[None])[0]]
+    assert len(seen) >= 5
+
+    def lamp(uid: str, centre: Any, cut: bool, reliable: bool) -> DecodedLamp:
+        return DecodedLamp(uid, None, (float(centre[0]), float(centre[1])), (0, 0, 10, 10), 0.9,
+                           "itf-registry", False, cut, reliable)  # fmt: skip
+
+    lamps = [lamp(u, p, False, True) for u, p in seen[:3]]
+    lamps.append(lamp(seen[3][0], seen[3][1] + 0.2, True, True))  # cut, most of it inside
+    lamps.append(lamp(seen[4][0], seen[4][1] + 60.0, True, False))  # cut: a bbox-ish centre
+    monkeypatch.setattr(flows, "decode_image", lambda *a, **k: FrameDecode(lamps, 1.0, 0.5))
+    r = _post(client, agent_id, headers, [_png(_frame())])
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["lamps_used"] == 4
+    assert [lp["center_reliable"] for lp in out["lamps"]] == [True, True, True, True, False]
+    assert np.hypot(out["pose"]["x"] - 0.62, out["pose"]["y"] - 0.62) < 0.01
+
+
 def test_crops_with_offsets_position_like_the_full_frame(
     client: TestClient, agent: tuple[int, dict[str, str]]
 ) -> None:
