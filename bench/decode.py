@@ -22,7 +22,9 @@ to the stripes, defocus of radius K. Columns:
 
 Success = the right UID; wrong = a wrong UID (not "no result"). Also: ROI time on 1600 x 1200
 frames (sampling detector vs the full-resolution reference, centre errors) and decode time per
-lamp. Writes ``<out>/decode.md`` and PNG plots ``<out>/decode_<sweep>.png``.
+lamp (the registry chain on 20 clear and blurred crops, best of 5 runs each), both measured
+first, before the sweep runs the peers. Writes ``<out>/decode.md`` and PNG plots
+``<out>/decode_<sweep>.png``.
 
 Run: ``.venv/bin/python bench/decode.py [--n 20] [--seed 0] [--out var/bench] [--quick]``
 """
@@ -230,6 +232,40 @@ def run_point(
     return tallies
 
 
+def decode_timing(
+    chain: list[Decoder], regdec: RegistryDecoder, ctx: DecodeContext, registry: list[str]
+) -> tuple[list[float], list[float], list[float], list[float]]:
+    """Decode time per lamp (decode only) on clear and blurred crops: the registry chain and the
+    registry decoder alone, best of 5 each; (chain wall, chain CPU, registry wall, registry
+    CPU) ms per crop."""
+    dec_t: list[float] = []
+    reg_t: list[float] = []
+    dec_c: list[float] = []
+    reg_c: list[float] = []
+    for i in range(20):
+        uid = registry[i % len(registry)]
+        crop = render_crop(uid, rng=1000 + i, motion_blur_px=float(i % 5) * 12,
+                           motion_angle_deg=45.0)  # fmt: skip
+        regs = detect_regions(crop.image)
+        if not regs:
+            continue
+        img, reg0 = crop.image, regs[0]
+        timed: list[tuple[Callable[[], object], list[float], list[float]]] = [
+            (lambda im=img, rg=reg0: _chain(chain, im, rg, ctx), dec_t, dec_c),  # type: ignore[misc]
+            (lambda im=img, rg=reg0: regdec.decode(im, rg, ctx), reg_t, reg_c),  # type: ignore[misc]
+        ]
+        for fn, wall, cpu in timed:
+            best_w, best_c = np.inf, np.inf
+            for _ in range(5):  # best of 5: the machine is shared (the minimum is what repeats)
+                t, c = time.perf_counter(), time.process_time()
+                fn()
+                best_w = min(best_w, (time.perf_counter() - t) * 1e3)
+                best_c = min(best_c, (time.process_time() - c) * 1e3)
+            wall.append(best_w)
+            cpu.append(best_c)
+    return dec_t, dec_c, reg_t, reg_c
+
+
 # ---- ROI timing ----------------------------------------------------------------------------
 
 
@@ -392,6 +428,12 @@ def main(argv: list[str] | None = None) -> int:
         for dfn in decoders.values():
             dfn(warm.image, wreg[0], registry[0])
 
+    # Timings first, in a process that has run only our own decoders (as a service worker):
+    # after the sweep (ZBar, zxing-cpp, the 10,000-UID matched filter on hundreds of crops) the
+    # same calls measured up to 0.4 ms slower per lamp, by the state those leave behind, not
+    # by anything the decoders do.
+    dec_t, dec_c, reg_t, reg_c = decode_timing(reg_chain, regdec, ctx_reg, registry)
+    roi = roi_bench(6 if args.quick else 20, args.seed)
     lines: list[str] = []
 
     def emit(s: str = "") -> None:
@@ -440,33 +482,6 @@ def main(argv: list[str] | None = None) -> int:
     for m in ("blind-chain", "reg-chain", "registry", "reg-missing", "classical"):
         emit(f"| wrong UIDs, {m} (max over points) | {wrong_max[m]:.2f} % | < 0.1 % | "
              f"{'PASS' if wrong_max[m] < 0.1 else 'FAIL'} | | | |")  # fmt: skip
-    # Decode time per lamp (decode only, on clear and blurred crops of the registry chain).
-    dec_t: list[float] = []
-    reg_t: list[float] = []
-    dec_c: list[float] = []
-    reg_c: list[float] = []
-    for i in range(20):
-        uid = registry[i % len(registry)]
-        crop = render_crop(uid, rng=1000 + i, motion_blur_px=float(i % 5) * 12,
-                           motion_angle_deg=45.0)  # fmt: skip
-        regs = detect_regions(crop.image)
-        if not regs:
-            continue
-        img, reg0 = crop.image, regs[0]
-        timed: list[tuple[Callable[[], object], list[float], list[float]]] = [
-            (lambda im=img, rg=reg0: _chain(reg_chain, im, rg, ctx_reg), dec_t, dec_c),  # type: ignore[misc]
-            (lambda im=img, rg=reg0: regdec.decode(im, rg, ctx_reg), reg_t, reg_c),  # type: ignore[misc]
-        ]
-        for fn, wall, cpu in timed:
-            best_w, best_c = np.inf, np.inf
-            for _ in range(3):  # best of 3: the machine is shared
-                t, c = time.perf_counter(), time.process_time()
-                fn()
-                best_w = min(best_w, (time.perf_counter() - t) * 1e3)
-                best_c = min(best_c, (time.process_time() - c) * 1e3)
-            wall.append(best_w)
-            cpu.append(best_c)
-    roi = roi_bench(6 if args.quick else 20, args.seed)
     emit("")
     emit("## Timing")
     emit("| item | value | goal | |")
