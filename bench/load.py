@@ -20,6 +20,9 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
   the shedding to the server); acks matched in order.
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
   each sending its next observation as soon as the previous answer/ack came back: capacity.
+- *knee* (``--knee K``, after a rated phase of the largest agent count that misses p99 <= 100
+  ms): K more rated phases bisecting the per-agent rate in (0, ``--rate``): the highest rate
+  that fleet sustains with every fix accepted and ingest->dashboard p99 <= 100 ms.
 
 Before each phase every agent of it sends one observation (unmeasured) to its replica: the
 figures are those of a fleet that has been running, not of 1,000 first fixes (no pose to start
@@ -626,6 +629,16 @@ class PhaseResult:
     clients: int
     setup_errors: dict[str, int]
     profile: dict[str, Any] | None = None
+    knee_probe: bool = False  # a phase of the --knee search
+
+    def meets_latency_goal(self) -> bool:
+        """Every offered fix accepted (99 %), none lost, ingest->dashboard p99 <= 100 ms."""
+        import numpy as np
+
+        if not math.isfinite(self.rate_hz) or self.errors:
+            return False
+        p99 = float(np.percentile(self.e2e_ms, 99)) if self.e2e_ms.size else math.inf
+        return self.accepted_per_s >= 0.99 * self.agents * self.rate_hz and p99 <= 100.0
 
     @property
     def offered(self) -> str:
@@ -1076,13 +1089,14 @@ def goals(results: list[PhaseResult]) -> str:
         r
         for r in results
         if r.transport == "ws" and math.isfinite(r.rate_hz) and r.agents >= 1000 and r.rate_hz >= 10
+        and not r.knee_probe
     ]
     lines = []
     if ws:
         for r in ws:
             offered = r.agents * r.rate_hz
             p99 = float(np.percentile(r.e2e_ms, 99)) if r.e2e_ms.size else math.inf
-            met = r.accepted_per_s >= 0.99 * offered and p99 <= 100.0
+            met = r.meets_latency_goal()
             lines.append(
                 f"- 1,000 agents x 10 Hz over WS ingest, p99 <= 100 ms ({r.replicas} replica"
                 f"{'s' if r.replicas > 1 else ''}): **{'met' if met else 'NOT met'}** — "
@@ -1091,6 +1105,7 @@ def goals(results: list[PhaseResult]) -> str:
             )
     else:
         lines.append("- 1,000 agents x 10 Hz over WS ingest: not run in this configuration")
+    lines += _knee_lines(results)
     http = [r for r in results if r.transport.startswith("http")]
     if http:
         best = max(http, key=lambda r: r.accepted_per_s)
@@ -1102,6 +1117,48 @@ def goals(results: list[PhaseResult]) -> str:
     else:
         lines.append("- >= 2,000 fixes/s over HTTP: not run in this configuration")
     return "\n".join(lines) + "\n"
+
+
+def _knee_lines(results: list[PhaseResult]) -> list[str]:
+    """One line per --knee search: the highest rate probed that met the latency goal."""
+    groups: dict[tuple[int, str, int], list[PhaseResult]] = {}
+    for r in results:
+        if r.knee_probe:
+            groups.setdefault((r.replicas, r.transport, r.agents), []).append(r)
+    lines = []
+    for (n_rep, transport, n), probes in groups.items():
+        ok = [r for r in probes if r.meets_latency_goal()]
+        tried = ", ".join(f"{r.rate_hz:g}" for r in sorted(probes, key=lambda r: r.rate_hz))
+        if ok:
+            best = max(ok, key=lambda r: r.rate_hz)
+            found = (f"up to **{best.rate_hz:g} Hz** ({n * best.rate_hz:,.0f} fixes/s, p99 "
+                     f"{pct(best.e2e_ms, 99, '{:.0f}')} ms)")  # fmt: skip
+        else:
+            found = "at none of the rates tried"
+        plural = "s" if n_rep > 1 else ""
+        lines.append(f"- {n:,} agents over {transport} ({n_rep} replica{plural}): p99 <= 100 ms "
+                     f"{found}; probed {tried} Hz")  # fmt: skip
+    return lines
+
+
+def _knee_search(
+    phase: Phase, reps: list[ServerProcess], agents: list[AgentCred], transport: str,
+    tag: str, args: argparse.Namespace, results: list[PhaseResult],
+) -> None:  # fmt: skip
+    """Bisect the per-agent rate in (0, --rate) for ``args.knee`` steps: the highest rate at
+    which ``agents`` still meet the latency goal (where the limit is, for the note)."""
+    lo, hi = 0.0, args.rate
+    for _ in range(args.knee):
+        rate = round((lo + hi) / 2.0, 3)
+        _wait_idle(reps)
+        r = phase.run(f"{tag}@{rate:g}Hz", reps, agents, transport, "rated", rate, args.duration)
+        r.knee_probe = True
+        results.append(r)
+        met = r.meets_latency_goal()
+        verdict = "meets" if met else "misses"
+        print(f"[{tag}@{rate:g}Hz] accepted {r.accepted_per_s:.0f}/s, e2e p99 "
+              f"{pct(r.e2e_ms, 99)} ms: {verdict} the goal", flush=True)  # fmt: skip
+        lo, hi = (rate, hi) if met else (lo, rate)
 
 
 def profile_md(results: list[PhaseResult]) -> str:
@@ -1238,6 +1295,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="WS: unacked per socket; a tick with more outstanding is missed (flow control, "
         "as docs/api.md recommends); e.g. 50 for agents that send on a fixed clock",
     )
+    ap.add_argument(
+        "--knee",
+        type=int,
+        default=0,
+        help="where the largest agent count misses p99 <= 100 ms: bisect its rate for this many "
+        "rated phases (e.g. 4) to find the highest that meets it",
+    )
     ap.add_argument("--drain", type=float, default=3.0, help="s to wait for answers at the end")
     ap.add_argument("--clients", type=int, default=0, help="client processes (0: auto)")
     ap.add_argument("--no-profile", action="store_true", help="skip py-spy")
@@ -1316,7 +1380,10 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[PhaseRe
                         f"e2e p99 {pct(r.e2e_ms, 99)} ms, load {r.load_end[0]:.1f}",
                         flush=True,
                     )
-                    if j == len(args.agents) - 1 and args.max_duration > 0:
+                    last = j == len(args.agents) - 1
+                    if last and args.knee > 0 and not r.meets_latency_goal():
+                        _knee_search(phase, reps, fleet.agents[:n], transport, tag, args, results)
+                    if last and args.max_duration > 0:
                         waited = _wait_idle(reps)
                         if waited is not None:
                             log.append(f"{tag}: replicas idle {waited:.1f} s after the phase")
