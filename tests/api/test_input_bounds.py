@@ -11,17 +11,12 @@ from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
 from app.positioning.geometry import Pose
-from tests.api.test_observations import LAMPS, post, sightings
-from tests.conftest import ADMIN_HEADERS, create_agent, create_lamps
+from tests.api.test_observations import post, sightings
+from tests.conftest import ADMIN_HEADERS
 
 HUGE = 1e308
 
 
-@pytest.fixture
-def scene(client: TestClient) -> tuple[TestClient, int, dict[str, str]]:
-    create_lamps(client, LAMPS)
-    agent_id, headers = create_agent(client, height_m=0.2)
-    return client, agent_id, headers
 
 BAD_OBSERVATION_FIELDS: list[tuple[str, dict[str, Any]]] = [
     ("odometry.v", {"odometry": {"v": HUGE}}),

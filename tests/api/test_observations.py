@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 
 from app.positioning.camera import CameraModel
 from app.positioning.geometry import Pose, gravity_in_camera
-from tests.conftest import ADMIN_HEADERS, CAMERA, create_agent, create_lamps, grid_lamps
+from tests.conftest import ADMIN_HEADERS, CAMERA, grid_lamps
 
 CAM = CameraModel(**CAMERA)
 LAMPS = grid_lamps()
@@ -28,11 +28,6 @@ def sightings(pose: Pose, lamps: list[dict[str, Any]] = LAMPS, noise: float = 0.
             for lp, p, k in zip(lamps, uv, keep, strict=True) if k]
 
 
-@pytest.fixture
-def scene(client: TestClient) -> tuple[TestClient, int, dict[str, str]]:
-    create_lamps(client, LAMPS)
-    agent_id, headers = create_agent(client, height_m=0.2)
-    return client, agent_id, headers
 
 
 def post(client: TestClient, agent_id: int, headers: dict[str, str], **body: Any) -> Any:
