@@ -220,9 +220,14 @@ def _listen(url: str, out_path: str, clock: str, ready: Any, stop: Any) -> None:
 
     rows: ``(agent_id, ts, arrival)`` per pose message, ``arrival`` from ``clock``
     (``perf_counter``: CLOCK_MONOTONIC, system-wide on Linux; ``time``: wall clock)."""
+    import orjson
     from websockets.asyncio.client import connect
     from websockets.exceptions import ConnectionClosed
 
+    with contextlib.suppress(ImportError):  # the listener shares the machine: keep it cheap
+        import uvloop
+
+        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
     now_fn = time.perf_counter if clock == "perf_counter" else time.time
     rows: list[tuple[Any, ...]] = []
     info: dict[str, Any] = {"seq_gaps": 0, "messages": 0, "disconnects": 0, "closed": None}
@@ -248,7 +253,7 @@ def _listen(url: str, out_path: str, clock: str, ready: Any, stop: Any) -> None:
                             now = now_fn()
                             # a frame per message, or (``batch=1``) a message per line
                             for line in str(text).split("\n"):
-                                last_seq = _stamp(json.loads(line), now, last_seq, info, rows)
+                                last_seq = _stamp(orjson.loads(line), now, last_seq, info, rows)
                     finally:
                         watcher.cancel()
                 if not stop.is_set():

@@ -17,7 +17,11 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
   WS: one ingest socket per agent, sends on schedule without waiting for acks, but at most
   ``--max-inflight`` (default 2) unacked: a tick with more outstanding is missed, as a
   flow-controlled agent does (``--max-inflight 50``: an agent on a fixed clock, which leaves
-  the shedding to the server); acks matched in order.
+  the shedding to the server); acks matched in order. The sockets are bench/_wsraw.py's (an
+  asyncio protocol, frames written straight to the transport) and one loop per client process
+  sends every agent's ticks: with the ``websockets`` client and a task per agent the load
+  generator took ~0.2 ms of CPU per fix, a quarter of this 2-core machine at saturation; now
+  ~0.1 ms with the listener.
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
   each sending its next observation as soon as the previous answer/ack came back: capacity.
 - *knee* (``--knee K``, after a rated phase of the largest agent count that misses p99 <= 100
@@ -233,106 +237,129 @@ def _tally(st: _AgentStats, aid: int, ts: float, code: int, reason: str) -> None
         st.reasons[f"{code}:{reason}"] += 1
 
 
-async def _ws_agent(
-    a: dict[str, Any],
-    mode: str,
-    rate: float,
-    t_start: float,
-    t_end: float,
-    st: _AgentStats,
-    max_inflight: int,
-    drain_s: float,
+class _WsAgent:
+    """One agent over WS ingest (bench/_wsraw.py): sends on schedule, or (back-to-back) the
+    next observation when the previous one's reply came back; replies matched in order."""
+
+    def __init__(self, a: dict[str, Any], mode: str, t_end: float, st: _AgentStats) -> None:
+        self.aid = a["id"]
+        self.port = a["port"]
+        self.path = f"/ws/v1/agents/{a['id']}?token={a['token']}"
+        self.rests = [r.encode() for r in a["rests"]]
+        self.mode, self.t_end, self.st = mode, t_end, st
+        self.pending: deque[tuple[float, float]] = deque()  # (ts, perf_counter at send)
+        self.i = 0
+        self.ws: Any = None
+
+    async def open(self) -> None:
+        from bench._wsraw import connect
+
+        self.ws = await connect("127.0.0.1", self.port, self.path, self.on_message)
+
+    def send_next(self) -> None:
+        ts = round(time.time(), 6)
+        rest = self.rests[self.i % len(self.rests)]
+        self.pending.append((ts, time.perf_counter()))
+        self.ws.send(b'{"id":%d,"ts":%.6f,' % (self.i, ts) + rest)
+        self.i += 1
+        self.st.sent += 1
+
+    def on_message(self, payload: bytes) -> None:
+        now = time.perf_counter()
+        st = self.st
+        if not self.pending:
+            return
+        ts, t0 = self.pending.popleft()
+        if payload.startswith(b'{"type":"ack"'):
+            st.accepted += 1
+            st.ok.append((self.aid, ts))
+            st.lat_ms.append((now - t0) * 1e3)
+        elif payload.startswith(b'{"type":"skipped"'):
+            st.skipped += 1
+        else:
+            try:
+                msg = json.loads(payload)
+                code = int(msg.get("status", 0))
+                detail = msg.get("detail")
+            except (ValueError, TypeError, AttributeError):
+                code, detail = 0, None
+            reason = str(detail.get("reason") or "?") if isinstance(detail, dict) else "?"
+            st.lat_ms.append((now - t0) * 1e3)
+            _tally(st, self.aid, ts, code if code != 200 else 0, reason)  # an error reply
+        if self.mode != "rated" and self.ws.is_open and time.time() < self.t_end:
+            self.send_next()
+
+    def finish(self) -> None:
+        """Count what was never answered; close the socket."""
+        if self.pending:
+            self.st.errors += len(self.pending)
+            self.st.reasons["client:no_ack"] += len(self.pending)
+            self.pending.clear()
+        if self.ws is not None:
+            self.ws.close()
+
+
+async def _ws_rated(
+    agents: list[_WsAgent], rate: float, t_start: float, t_end: float, max_inflight: int
 ) -> None:
-    from websockets.exceptions import ConnectionClosed
+    """Every agent's ticks from one loop (a heap of next ticks): tick ``k`` of an agent at
+    ``t_start + phase + k / rate``; one more than a period late is missed (never bunched),
+    as is one with ``max_inflight`` observations unacked. Ticks due within the next
+    millisecond go out together (each stamped with its own send time)."""
+    import heapq
 
-    ws = a.pop("_conn")
-    aid = a["id"]
-    rests = a["rests"]
-    pending: deque[tuple[float, float]] = deque()  # (ts, perf_counter at send)
-    acked = asyncio.Event()
-    period = 1.0 / rate if rate > 0 else 0.0
-    phase = random.random() * period
+    period = 1.0 / rate
+    heap = [(t_start + random.random() * period, j) for j in range(len(agents))]
+    heapq.heapify(heap)
+    while heap:
+        due, j = heap[0]
+        if due >= t_end:
+            return
+        now = time.time()
+        if due > now + 1e-3:
+            await asyncio.sleep(due - now)
+            continue
+        late = now - due
+        if late > period:
+            skip = int(late / period)
+            agents[j].st.missed += skip
+            due += skip * period
+            if due >= t_end:
+                heapq.heappop(heap)
+                continue
+        heapq.heapreplace(heap, (due + period, j))
+        ag = agents[j]
+        if not ag.ws.is_open:
+            continue
+        if len(ag.pending) >= max_inflight:
+            ag.st.missed += 1
+        else:
+            ag.send_next()
 
-    async def reader() -> None:
-        try:
-            async for text in ws:
-                now = time.perf_counter()
-                if not pending:
-                    continue
-                ts, t0 = pending.popleft()
-                if text.startswith('{"type":"ack"'):
-                    st.accepted += 1
-                    st.ok.append((aid, ts))
-                    st.lat_ms.append((now - t0) * 1e3)
-                elif text.startswith('{"type":"skipped"'):
-                    st.skipped += 1
-                else:
-                    try:
-                        msg = json.loads(text)
-                        code = int(msg.get("status", 0))
-                        detail = msg.get("detail")
-                    except (ValueError, TypeError):
-                        code, detail = 0, None
-                    reason = str(detail.get("reason") or "?") if isinstance(detail, dict) else "?"
-                    st.lat_ms.append((now - t0) * 1e3)
-                    _tally(st, aid, ts, code if code != 200 else 0, reason)  # an error reply
-                acked.set()
-        except ConnectionClosed:
-            pass
 
-    reading = asyncio.create_task(reader())
-    k, i = 0, 0
-    try:
-        while not reading.done():
-            if mode == "rated":
-                k, wait = _schedule_wait(k, t_start, phase, period, t_end, st)
-                if wait is None:
-                    break
-                if wait > 0:
-                    await asyncio.sleep(wait)
-                k += 1
-                if len(pending) >= max_inflight:
-                    st.missed += 1
-                    continue
-            else:
-                if time.time() >= t_end:
-                    break
-                if pending:
-                    acked.clear()
-                    with contextlib.suppress(TimeoutError):
-                        async with asyncio.timeout(max(0.0, t_end - time.time())):
-                            await acked.wait()
-                    continue
-            ts = round(time.time(), 6)
-            text = f'{{"id":{i},"ts":{ts:.6f},' + rests[i % len(rests)]
-            i += 1
-            pending.append((ts, time.perf_counter()))
-            st.sent += 1
-            await ws.send(text)
-        deadline = time.time() + drain_s
-        while pending and not reading.done() and time.time() < deadline:
-            await asyncio.sleep(0.02)
-    except ConnectionClosed:
-        pass
-    finally:
-        if pending:
-            st.errors += len(pending)
-            st.reasons["client:no_ack"] += len(pending)
-            pending.clear()
-        reading.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await reading
-        with contextlib.suppress(Exception):
-            await ws.close()
+async def _ws_phase(
+    agents: list[_WsAgent], spec: dict[str, Any], t_start: float, t_end: float
+) -> None:
+    if spec["mode"] == "rated":
+        await _ws_rated(agents, spec["rate"], t_start, t_end, spec["max_inflight"])
+    else:
+        for ag in agents:
+            ag.send_next()
+        await asyncio.sleep(max(0.0, t_end - time.time()))
+    deadline = time.time() + spec["drain_s"]
+    while time.time() < deadline and any(ag.pending and ag.ws.is_open for ag in agents):
+        await asyncio.sleep(0.02)
+    for ag in agents:
+        ag.finish()
 
 
 async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any) -> dict:
-    from websockets.asyncio.client import connect
-
     transport, mode = spec["transport"], spec["mode"]
     agents = spec["agents"]
     sem = asyncio.Semaphore(32)
     setup_errors: Counter[str] = Counter()
+    st = _AgentStats()
+    ws_agents: list[_WsAgent] = []
 
     async def open_one(a: dict[str, Any]) -> None:
         async with sem:
@@ -340,10 +367,9 @@ async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any
                 if transport.startswith("http"):
                     a["_conn"] = await asyncio.open_connection("127.0.0.1", a["port"])
                 else:
-                    url = f"ws://127.0.0.1:{a['port']}/ws/v1/agents/{a['id']}?token={a['token']}"
-                    a["_conn"] = await connect(
-                        url, compression=None, max_size=None, ping_interval=None, open_timeout=30
-                    )
+                    ag = _WsAgent(a, mode, math.inf, st)
+                    await ag.open()
+                    ws_agents.append(ag)
             except Exception as exc:  # counted; the agent is left out of the phase
                 setup_errors[f"{type(exc).__name__}: {str(exc)[:60]}"] += 1
 
@@ -355,28 +381,20 @@ async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any
     t_end = t_start + spec["duration"]
     await asyncio.sleep(max(0.0, t_start - time.time()))
     cpu0 = time.process_time()
-    st = _AgentStats()
-    tasks = []
-    for a in agents:
-        if "_conn" not in a:
-            continue
-        if transport.startswith("http"):
-            batch = spec["batch"] if transport == "http-batch" else 1
-            tasks.append(_http_agent(a, mode, spec["rate"], t_start, t_end, st, batch))
-        else:
-            tasks.append(
-                _ws_agent(
-                    a,
-                    mode,
-                    spec["rate"],
-                    t_start,
-                    t_end,
-                    st,
-                    spec["max_inflight"],
-                    spec["drain_s"],
-                )
-            )
-    await asyncio.gather(*tasks)
+    if transport.startswith("http"):
+        batch = spec["batch"] if transport == "http-batch" else 1
+        tasks = [
+            _http_agent(a, mode, spec["rate"], t_start, t_end, st, batch)
+            for a in agents
+            if "_conn" in a
+        ]
+        n_agents = len(tasks)
+        await asyncio.gather(*tasks)
+    else:
+        for ag in ws_agents:
+            ag.t_end = t_end
+        n_agents = len(ws_agents)
+        await _ws_phase(ws_agents, spec, t_start, t_end)
     cpu = time.process_time() - cpu0
     return {
         "sent": st.sent,
@@ -390,7 +408,7 @@ async def _client_async(spec: dict[str, Any], ready: Any, go: Any, start_at: Any
         "lat_ms": st.lat_ms,
         "ok": st.ok,
         "cpu_s": cpu,
-        "agents": len(tasks),
+        "agents": n_agents,
     }
 
 
@@ -1076,7 +1094,8 @@ def notes(results: list[PhaseResult]) -> str:
             f"e2e max {float(r.e2e_ms.max()) if r.e2e_ms.size else math.nan:.0f} ms; "
             f"CPU s: replicas {r.server_cpu_s:.1f}, postgres {r.services_cpu_s['postgres']:.1f}, "
             f"redis {r.services_cpu_s['redis-server']:.1f}, clients+listener "
-            f"{r.client_cpu_s:.1f} over {r.wall_s:.1f} s"
+            f"{r.client_cpu_s:.1f} (listener {r.listener.get('cpu_s', 0.0):.1f}) "
+            f"over {r.wall_s:.1f} s"
             + (f"; {'; '.join(extra)}" if extra else "")
         )
     return "\n".join(lines) + "\n"

@@ -1,0 +1,67 @@
+"""bench/load.py's WebSocket agents: on schedule, replies matched in order, misses counted."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import AsyncIterator
+
+import orjson
+import pytest
+from websockets.asyncio.server import ServerConnection, serve
+
+from bench.load import _AgentStats, _ws_phase, _WsAgent
+
+
+async def _acker(ws: ServerConnection) -> None:
+    """Acks each observation, but never those of agent 2 (its path says so)."""
+    silent = "/ws/v1/agents/2" in ws.request.path if ws.request else False
+    async for text in ws:
+        msg = orjson.loads(text)
+        if not silent:
+            await ws.send(orjson.dumps({"type": "ack", "id": msg["id"], "seq": 1}).decode())
+
+
+@pytest.fixture
+async def port() -> AsyncIterator[int]:
+    async with serve(_acker, "127.0.0.1", 0) as server:
+        yield server.sockets[0].getsockname()[1]
+
+
+async def _agents(port: int, ids: list[int], mode: str, st: _AgentStats) -> list[_WsAgent]:
+    agents = []
+    for aid in ids:
+        a = {"id": aid, "port": port, "token": "t", "rests": ['"lamps":[]}']}
+        ag = _WsAgent(a, mode, 0.0, st)
+        await ag.open()
+        agents.append(ag)
+    return agents
+
+
+async def test_rated_agents_send_on_schedule_and_count_what_goes_unanswered(port: int) -> None:
+    st = _AgentStats()
+    agents = await _agents(port, [1, 2, 3], "rated", st)
+    t_start = time.time() + 0.05
+    t_end = t_start + 1.0
+    for ag in agents:
+        ag.t_end = t_end
+    spec = {"mode": "rated", "rate": 20.0, "max_inflight": 2, "drain_s": 0.5}
+    await _ws_phase(agents, spec, t_start, t_end)
+    # 20 ticks each; agent 2 sends 2, then every tick of its is missed (2 unacked)
+    assert st.sent == 20 + 2 + 20
+    assert st.accepted == 40
+    assert st.missed == 18
+    assert st.errors == 2 and st.reasons["client:no_ack"] == 2
+    assert sorted({aid for aid, _ in st.ok}) == [1, 3]
+    assert len(st.lat_ms) == 40 and max(st.lat_ms) < 500
+
+
+async def test_back_to_back_agents_send_when_the_answer_came(port: int) -> None:
+    st = _AgentStats()
+    agents = await _agents(port, [1, 3], "max", st)
+    t_end = time.time() + 0.3
+    for ag in agents:
+        ag.t_end = t_end
+    await _ws_phase(agents, {"mode": "max", "drain_s": 0.5}, time.time(), t_end)
+    assert st.sent > 20 and st.accepted == st.sent and st.errors == 0
+    ts = [t for aid, t in st.ok if aid == 1]
+    assert ts == sorted(ts) and len(set(ts)) == len(ts)  # in order, distinct to the listener
