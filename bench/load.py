@@ -302,33 +302,32 @@ class _WsAgent:
 async def _ws_rated(
     agents: list[_WsAgent], rate: float, t_start: float, t_end: float, max_inflight: int
 ) -> None:
-    """Every agent's ticks from one loop (a heap of next ticks): tick ``k`` of an agent at
-    ``t_start + phase + k / rate``; one more than a period late is missed (never bunched),
-    as is one with ``max_inflight`` observations unacked. Ticks due within the next
+    """Every agent's ticks from one loop, a heap of next ticks (the HTTP agents' schedule,
+    :func:`_schedule_wait`: a tick more than a period late is missed, never bunched), and a
+    tick with ``max_inflight`` observations unacked is missed too. Ticks due within the next
     millisecond go out together (each stamped with its own send time)."""
     import heapq
 
     period = 1.0 / rate
-    heap = [(t_start + random.random() * period, j) for j in range(len(agents))]
+    phases = [random.random() * period for _ in agents]
+    ticks = [0] * len(agents)
+    heap = [(t_start + phase, j) for j, phase in enumerate(phases)]
     heapq.heapify(heap)
     while heap:
         due, j = heap[0]
         if due >= t_end:
-            return
+            return  # the earliest tick left is past the end: so are all the others
         now = time.time()
         if due > now + 1e-3:
             await asyncio.sleep(due - now)
             continue
-        late = now - due
-        if late > period:
-            skip = int(late / period)
-            agents[j].st.missed += skip
-            due += skip * period
-            if due >= t_end:
-                heapq.heappop(heap)
-                continue
-        heapq.heapreplace(heap, (due + period, j))
         ag = agents[j]
+        k, wait = _schedule_wait(ticks[j], t_start, phases[j], period, t_end, ag.st)
+        if wait is None:
+            heapq.heappop(heap)
+            continue
+        ticks[j] = k + 1
+        heapq.heapreplace(heap, (t_start + phases[j] + ticks[j] * period, j))
         if not ag.ws.is_open:
             continue
         if len(ag.pending) >= max_inflight:
