@@ -25,8 +25,9 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
   each sending its next observation as soon as the previous answer/ack came back: capacity.
 - *knee* (``--knee K``, after a rated phase of the largest agent count that misses p99 <= 100
-  ms): K more rated phases bisecting the per-agent rate in (0, ``--rate``): the highest rate
-  that fleet sustains with every fix accepted and ingest->dashboard p99 <= 100 ms.
+  ms): K bisection steps of the per-agent rate in (0, ``--rate``): the highest rate that fleet
+  sustains with every fix accepted and ingest->dashboard p99 <= 100 ms in each of
+  ``--knee-repeats`` (default 2) phases at that rate.
 
 Before each phase every agent of it sends one observation (unmeasured) to its replica: the
 figures are those of a fleet that has been running, not of 1,000 first fixes (no pose to start
@@ -1138,19 +1139,24 @@ def goals(results: list[PhaseResult]) -> str:
 
 
 def _knee_lines(results: list[PhaseResult]) -> list[str]:
-    """One line per --knee search: the highest rate probed that met the latency goal."""
+    """One line per --knee search: the highest rate probed at which every run met the goal."""
     groups: dict[tuple[int, str, int], list[PhaseResult]] = {}
     for r in results:
         if r.knee_probe:
             groups.setdefault((r.replicas, r.transport, r.agents), []).append(r)
     lines = []
     for (n_rep, transport, n), probes in groups.items():
-        ok = [r for r in probes if r.meets_latency_goal()]
-        tried = ", ".join(f"{r.rate_hz:g}" for r in sorted(probes, key=lambda r: r.rate_hz))
+        by_rate: dict[float, list[PhaseResult]] = {}
+        for r in probes:
+            by_rate.setdefault(r.rate_hz, []).append(r)
+        ok = [rate for rate, runs in by_rate.items() if all(r.meets_latency_goal() for r in runs)]
+        tried = ", ".join(f"{rate:g}" for rate in sorted(by_rate))
         if ok:
-            best = max(ok, key=lambda r: r.rate_hz)
-            found = (f"up to **{best.rate_hz:g} Hz** ({n * best.rate_hz:,.0f} fixes/s, p99 "
-                     f"{pct(best.e2e_ms, 99, '{:.0f}')} ms)")  # fmt: skip
+            best = max(ok)
+            p99s = "/".join(pct(r.e2e_ms, 99, "{:.0f}") for r in by_rate[best])
+            runs = len(by_rate[best])
+            found = (f"up to **{best:g} Hz** ({n * best:,.0f} fixes/s, p99 {p99s} ms in "
+                     f"{runs} run{'s' if runs > 1 else ''})")  # fmt: skip
         else:
             found = "at none of the rates tried"
         plural = "s" if n_rep > 1 else ""
@@ -1164,18 +1170,27 @@ def _knee_search(
     tag: str, args: argparse.Namespace, results: list[PhaseResult],
 ) -> None:  # fmt: skip
     """Bisect the per-agent rate in (0, --rate) for ``args.knee`` steps: the highest rate at
-    which ``agents`` still meet the latency goal (where the limit is, for the note)."""
+    which ``agents`` still meet the latency goal (where the limit is, for the note). Each
+    rate runs up to ``args.knee_repeats`` times and meets the goal only if every run does: on
+    this machine near the limit the p99 of identical runs ranged from 97 to 451 ms, so one run
+    that met it could be luck."""
     lo, hi = 0.0, args.rate
+    repeats = max(1, args.knee_repeats)
     for _ in range(args.knee):
         rate = round((lo + hi) / 2.0, 3)
-        _wait_idle(reps)
-        r = phase.run(f"{tag}@{rate:g}Hz", reps, agents, transport, "rated", rate, args.duration)
-        r.knee_probe = True
-        results.append(r)
-        met = r.meets_latency_goal()
-        verdict = "meets" if met else "misses"
-        print(f"[{tag}@{rate:g}Hz] accepted {r.accepted_per_s:.0f}/s, e2e p99 "
-              f"{pct(r.e2e_ms, 99)} ms: {verdict} the goal", flush=True)  # fmt: skip
+        met = True
+        for i in range(repeats):
+            name = f"{tag}@{rate:g}Hz" + (f"#{i + 1}" if repeats > 1 else "")
+            _wait_idle(reps)
+            r = phase.run(name, reps, agents, transport, "rated", rate, args.duration)
+            r.knee_probe = True
+            results.append(r)
+            met = r.meets_latency_goal()
+            verdict = "meets" if met else "misses"
+            print(f"[{name}] accepted {r.accepted_per_s:.0f}/s, e2e p99 "
+                  f"{pct(r.e2e_ms, 99)} ms: {verdict} the goal", flush=True)  # fmt: skip
+            if not met:
+                break  # one miss decides the rate
         lo, hi = (rate, hi) if met else (lo, rate)
 
 
@@ -1318,7 +1333,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=int,
         default=0,
         help="where the largest agent count misses p99 <= 100 ms: bisect its rate for this many "
-        "rated phases (e.g. 4) to find the highest that meets it",
+        "steps (e.g. 4) to find the highest that meets it",
+    )
+    ap.add_argument(
+        "--knee-repeats",
+        type=int,
+        default=2,
+        help="--knee: phases per probed rate; the rate meets the goal only if every one does "
+        "(p99 of identical runs here varies several-fold near the limit)",
     )
     ap.add_argument("--drain", type=float, default=3.0, help="s to wait for answers at the end")
     ap.add_argument("--clients", type=int, default=0, help="client processes (0: auto)")

@@ -65,3 +65,26 @@ async def test_back_to_back_agents_send_when_the_answer_came(port: int) -> None:
     assert st.sent > 20 and st.accepted == st.sent and st.errors == 0
     ts = [t for aid, t in st.ok if aid == 1]
     assert ts == sorted(ts) and len(set(ts)) == len(ts)  # in order, distinct to the listener
+
+
+class _Probe:
+    """The fields of a PhaseResult that the knee summary reads."""
+
+    def __init__(self, rate_hz: float, p99_ms: float) -> None:
+        import numpy as np
+
+        self.knee_probe, self.replicas, self.transport, self.agents = True, 2, "ws", 1000
+        self.rate_hz, self.e2e_ms = rate_hz, np.full(100, p99_ms)
+
+    def meets_latency_goal(self) -> bool:
+        return float(self.e2e_ms.max()) <= 100.0
+
+
+def test_a_knee_rate_counts_only_if_every_run_at_it_met_the_goal() -> None:
+    from bench.load import _knee_lines
+
+    probes = [_Probe(5.0, 900), _Probe(2.5, 60), _Probe(2.5, 140), _Probe(1.25, 50),
+              _Probe(1.25, 80), _Probe(1.875, 300)]  # fmt: skip
+    (line,) = _knee_lines(probes)  # type: ignore[arg-type]
+    assert "up to **1.25 Hz** (1,250 fixes/s, p99 50/80 ms in 2 runs)" in line
+    assert "probed 1.25, 1.875, 2.5, 5 Hz" in line
