@@ -20,8 +20,8 @@ replicas as real processes (``python -m app.cli serve --no-migrate``), registers
   the shedding to the server); acks matched in order. The sockets are bench/_wsraw.py's (an
   asyncio protocol, frames written straight to the transport) and one loop per client process
   sends every agent's ticks: with the ``websockets`` client and a task per agent the load
-  generator took ~0.2 ms of CPU per fix, a quarter of this 2-core machine at saturation; now
-  ~0.1 ms with the listener.
+  generator and listener took 0.24 ms of CPU per fix, a quarter of this 2-core machine at
+  saturation; now 0.14 (0.17 at 1.25 Hz an agent, where fewer ticks share a wake-up).
 - *max* (after the largest agent count of each (replicas, transport)): ``--max-agents`` agents,
   each sending its next observation as soon as the previous answer/ack came back: capacity.
 - *knee* (``--knee K``, after a rated phase of the largest agent count that misses p99 <= 100
