@@ -747,6 +747,7 @@ _STAGES: list[Rule] = [
     ("token auth (cache, DB look-ups)", ("app/api/deps.py",), ("resolve_token",)),
     ("coordinator (statuses, proximity)", ("app/services/coordination.py",), ()),
     ("WS ingest handler (json.loads/dumps, dispatch)", ("app/api/routes/ingest.py",), ()),
+    ("WS ingest handler (json.loads/dumps, dispatch)", ("bench/_floor_app.py",), ("ingest",)),
     ("request body read + json.loads", ("starlette/requests.py",), ("json", "body")),
     ("response JSON encode", ("starlette/responses.py",), ("render",)),
     ("pipeline glue (flows.py: messages, records)", ("app/flows.py",), ()),
@@ -1201,10 +1202,13 @@ def profile_md(results: list[PhaseResult]) -> str:
             continue
         p = r.profile
         total = p["samples"]
-        ms_fix = r.per_1k(r.server_cpu_s)  # CPU ms per fix (all replicas; here one)
+        # CPU ms per fix and replica: the replicas' CPU over their number (one, in load.py's
+        # profiled phases; bench/floor.py profiles replica 0 of several)
+        ms_fix = r.per_1k(r.server_cpu_s) / r.replicas
         out.append(
             f"### py-spy: {r.name} (replica 0 of {r.replicas}, {total} samples at 100 Hz, "
-            f"{ms_fix:.2f} CPU ms per fix)\n\n| stage | share | CPU ms / fix |\n|---|---|---|"
+            f"{ms_fix:.2f} CPU ms per fix and replica)\n\n| stage | share | CPU ms / fix |\n"
+            "|---|---|---|"
         )
         for name, n in p["categories"]:
             out.append(f"| {name} | {n / total * 100:.1f} % | {ms_fix * n / total:.3f} |")
@@ -1216,7 +1220,13 @@ def profile_md(results: list[PhaseResult]) -> str:
     return "\n".join(out) + ("\n" if out else "")
 
 
-def draw_png(results: list[PhaseResult], path: Path) -> None:
+DRAW_TITLE = (
+    "VLP Hub load (bench/load.py): latency CDFs, ms (log); blue POST/ack, "
+    "orange ingest->dashboard; red line 100 ms"
+)
+
+
+def draw_png(results: list[PhaseResult], path: Path, title: str = DRAW_TITLE) -> None:
     """One small panel per phase: CDFs of POST/ack latency and of ingest->dashboard."""
     import cv2
     import numpy as np
@@ -1234,8 +1244,7 @@ def draw_png(results: list[PhaseResult], path: Path) -> None:
     font = cv2.FONT_HERSHEY_SIMPLEX
     cv2.putText(
         img,
-        "VLP Hub load (bench/load.py): latency CDFs, ms (log); blue POST/ack, "
-        "orange ingest->dashboard; red line 100 ms",
+        title,
         (10, 32),
         font,
         0.55,
