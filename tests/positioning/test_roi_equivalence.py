@@ -1,16 +1,27 @@
-"""The sampling detector's outputs, bit for bit, and its vectorised helpers against plain ones.
+"""The sampling detector's outputs against the detector's before its restructuring for speed
+(issue 3), and its vectorised helpers against plain ones.
 
 ``EXPECTED`` holds a digest of ``repr(detect_regions(...))`` (every field of every region:
 bbox, centre and ellipse floats exactly, flags, levels) for synthetic frames rendered at fixed
-seeds, as computed by the detector before its restructuring for speed (issue 3). A change of a
-single bit fails; so does a change of the renderer (then the digests are to be regenerated,
-with the old detector, from ``_cases``).
+seeds, as computed by the old detector. ``data/roi_frozen_regions.json`` holds those regions
+themselves; that its repr gives ``EXPECTED`` is checked on every machine. The detector is
+then held to them: integers, flags and strings exactly, floats to 1e-9 relative. Not bit for
+bit: the ellipse fit's small matrix products go through OpenBLAS, whose kernel is chosen for
+the CPU, and on an AVX-512 machine that picks another kernel than SkylakeX the same images
+give floats that differ in the 13th digit (3e-12 relative at most; with
+``OPENBLAS_CORETYPE=SkylakeX`` the digests match bit for bit, as they do on the machine
+where they were frozen). A change of the renderer changes the images: then the fixture is
+to be regenerated, with the old detector, from ``_cases``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -147,9 +158,42 @@ def cases() -> dict[str, Callable[[], list[roi.LampRegion]]]:
     return _cases(_images())
 
 
-def test_outputs_bit_for_bit(cases: dict[str, Callable[[], list[roi.LampRegion]]]) -> None:
-    got = {name: _digest(run()) for name, run in cases.items()}
-    assert got == EXPECTED
+FROZEN = Path(__file__).parent / "data" / "roi_frozen_regions.json"
+
+
+def _frozen() -> dict[str, list[roi.LampRegion]]:
+    def region(d: dict[str, Any]) -> roi.LampRegion:
+        ellipse = tuple(d["ellipse"]) if d["ellipse"] is not None else None
+        return roi.LampRegion(**{**d, "bbox": tuple(d["bbox"]), "center": tuple(d["center"]),
+                                 "ellipse": ellipse})  # fmt: skip
+
+    raw = json.loads(FROZEN.read_text())
+    return {name: [region(d) for d in regions] for name, regions in raw.items()}
+
+
+def test_the_frozen_regions_are_the_old_detectors_bit_for_bit() -> None:
+    assert {name: _digest(regions) for name, regions in _frozen().items()} == EXPECTED
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return type(a) is type(b) and a == b
+
+
+def test_outputs_match_the_old_detector(
+    cases: dict[str, Callable[[], list[roi.LampRegion]]],
+) -> None:
+    frozen = _frozen()
+    assert set(cases) == set(frozen)
+    for name, run in cases.items():
+        got, want = run(), frozen[name]
+        assert len(got) == len(want), name
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            bad = [f for f in w.__dict__ if not _same(g.__dict__[f], w.__dict__[f])]
+            assert not bad, f"{name} region {i}: {bad}: {g} != {w}"
 
 
 # ---- helpers against plain implementations -----------------------------------------------
