@@ -32,11 +32,7 @@ import asyncio
 import math
 import os
 import platform
-import shutil
-import signal
 import sys
-import tempfile
-import time
 import uuid
 from datetime import UTC, datetime
 from pathlib import Path
@@ -59,7 +55,9 @@ from bench.load import (  # noqa: E402
     _stop_all,
     _wait_idle,
     draw_png,
+    in_workdir,
     profile_md,
+    stop_and_report,
 )
 
 LEVELS = ("ack", "bus", "real")
@@ -203,12 +201,8 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[tuple[s
                               0.0, args.max_duration)  # fmt: skip
                 rows.append((level, r))
                 print(f"[{level}] back-to-back: {r.accepted_per_s:,.0f}/s", flush=True)
-            tails = {rp.pid: rp.tail(2000) for rp in reps}
-            _stop_all(reps)
+            stop_and_report(reps, level, log)
             reps = []
-            for pid, tail in tails.items():
-                if "Traceback" in tail or "ERROR" in tail:
-                    log.append(f"replica {pid} ({level}) log tail:\n```\n{tail}\n```")
     finally:
         phase.kill()
         _stop_all(reps)
@@ -252,19 +246,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    started = time.monotonic()
-
-    def on_term(signum: int, _frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    signal.signal(signal.SIGTERM, on_term)
-    workdir = Path(tempfile.mkdtemp(prefix="vlp-floor-"))
-    log: list[str] = []
-    try:
-        rows = run(args, workdir, log)
-    finally:
-        shutil.rmtree(workdir, ignore_errors=True)
-    elapsed = time.monotonic() - started
+    rows, log, elapsed = in_workdir("vlp-floor-", lambda wd, lg: run(args, wd, lg))
     md, nt, pr = table(rows), notes(rows), profile_md([r for _, r in rows])
     print()
     print(md)

@@ -65,10 +65,11 @@ import tempfile
 import time
 import uuid
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -87,6 +88,7 @@ ADMIN = "bench-load-admin-token-0123456789abcdef"
 API = "/api/v1"
 BODIES_PER_AGENT = 8
 PG_DEFAULT = "postgresql://postgres@127.0.0.1:5432/test"
+T = TypeVar("T")
 REDIS_DEFAULT = "redis://127.0.0.1:6379/0"
 
 # ============================================================================ client processes
@@ -873,6 +875,35 @@ def _stop_all(reps: list[ServerProcess]) -> None:
         r.stop()
 
 
+def stop_and_report(reps: list[ServerProcess], tag: str, log: list[str]) -> None:
+    """Stop the replicas; the log tail of any that logged a traceback or an error goes into
+    ``log``."""
+    tails = {rp.pid: rp.tail(3000) for rp in reps}
+    _stop_all(reps)
+    for pid, tail in tails.items():
+        if "Traceback" in tail or "ERROR" in tail:
+            log.append(f"replica {pid} ({tag}) log tail:\n```\n{tail}\n```")
+
+
+def in_workdir(prefix: str, body: Callable[[Path, list[str]], T]) -> tuple[T, list[str], float]:
+    """``body(workdir, log)`` in a fresh temporary folder (removed afterwards, also on SIGTERM,
+    which is raised as KeyboardInterrupt so that every ``finally`` stops its processes); its
+    result, the log lines and the seconds it took."""
+
+    def on_term(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, on_term)
+    started = time.monotonic()
+    workdir = Path(tempfile.mkdtemp(prefix=prefix))
+    log: list[str] = []
+    try:
+        result = body(workdir, log)
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    return result, log, time.monotonic() - started
+
+
 class Phase:
     """One load phase: listener + client processes against running replicas."""
 
@@ -1454,12 +1485,8 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[PhaseRe
                             f"{r.per_1k(r.server_cpu_s):.2f} CPU s per 1k fixes",
                             flush=True,
                         )
-                    tails = {rp.pid: rp.tail(3000) for rp in reps}
-                    _stop_all(reps)
+                    stop_and_report(reps, tag, log)
                     reps = []
-                    for pid, tail in tails.items():
-                        if "Traceback" in tail or "ERROR" in tail:
-                            log.append(f"replica {pid} ({tag}) log tail:\n```\n{tail}\n```")
     finally:
         phase.kill()
         _stop_all(reps)
@@ -1469,20 +1496,8 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[PhaseRe
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    started = time.monotonic()
-
-    def on_term(signum: int, _frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    signal.signal(signal.SIGTERM, on_term)
-    workdir = Path(tempfile.mkdtemp(prefix="vlp-load-"))
-    log: list[str] = []
     load_at_start = loadavg()
-    try:
-        results = run(args, workdir, log)
-    finally:
-        shutil.rmtree(workdir, ignore_errors=True)
-    elapsed = time.monotonic() - started
+    results, log, elapsed = in_workdir("vlp-load-", lambda wd, lg: run(args, wd, lg))
     md, nt, gl, pr = table(results), notes(results), goals(results), profile_md(results)
     print()
     print(md)
