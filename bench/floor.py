@@ -44,8 +44,6 @@ if str(REPO) not in sys.path:
 
 from bench._common import ServerProcess, pct  # noqa: E402
 from bench.load import (  # noqa: E402
-    PG_DEFAULT,
-    REDIS_DEFAULT,
     AgentCred,
     Fleet,
     Infra,
@@ -54,10 +52,12 @@ from bench.load import (  # noqa: E402
     _start_replicas,
     _stop_all,
     _wait_idle,
+    add_phase_args,
     draw_png,
     in_workdir,
     profile_md,
     stop_and_report,
+    wait_all_ready,
 )
 
 LEVELS = ("ack", "bus", "real")
@@ -67,22 +67,17 @@ GOAL_P99_MS = 100.0
 def _floor_replicas(
     level: str, n: int, redis_url: str, prefix: str, workdir: Path
 ) -> list[ServerProcess]:
-    reps = [
-        ServerProcess(
-            {},
-            workdir / f"{level}-r{i}.log",
-            module="bench._floor_app",
-            extra_args=["--level", level, "--redis", redis_url, "--prefix", prefix],
-        )
-        for i in range(n)
-    ]
-    try:
-        for r in reps:
-            r.wait_ready(60)
-    except BaseException:
-        _stop_all(reps)
-        raise
-    return reps
+    return wait_all_ready(
+        [
+            ServerProcess(
+                {},
+                workdir / f"{level}-r{i}.log",
+                module="bench._floor_app",
+                extra_args=["--level", level, "--redis", redis_url, "--prefix", prefix],
+            )
+            for i in range(n)
+        ]
+    )
 
 
 def _delete_prefix(redis_url: str, prefix: str) -> None:
@@ -223,16 +218,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--max-duration", type=float, default=6.0, help="back-to-back phase, s (0: skip)"
     )
-    ap.add_argument("--max-inflight", type=int, default=2, help="as bench/load.py's")
-    ap.add_argument("--drain", type=float, default=3.0, help="s to wait for acks at the end")
-    ap.add_argument("--clients", type=int, default=0, help="client processes (0: auto)")
     ap.add_argument("--profile", action="store_true",
                     help="py-spy on replica 0 in the rated phases (.venv/bin/pip install py-spy)")
-    ap.add_argument("--quick", action="store_true", help="tiny smoke configuration (< 60 s)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--postgres", default=os.environ.get("VLP_TEST_POSTGRES_URL", PG_DEFAULT))
-    ap.add_argument("--redis", default=os.environ.get("VLP_TEST_REDIS_URL", REDIS_DEFAULT))
-    ap.add_argument("--out", type=Path, default=REPO / "var" / "bench")
+    add_phase_args(ap)
     args = ap.parse_args(argv)
     args.levels = [x.strip() for x in args.levels.split(",") if x.strip()]
     bad = [x for x in args.levels if x not in LEVELS]

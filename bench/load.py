@@ -841,13 +841,19 @@ def summarize_profile(raw: str, top: int = 12) -> dict[str, Any]:
 
 
 def _start_replicas(infra: Infra, n: int, workdir: Path, tag: str) -> list[ServerProcess]:
-    reps = [
-        ServerProcess(infra.env(), workdir / f"{tag}-r{i}.log", extra_args=["--no-migrate"])
-        for i in range(n)
-    ]
+    return wait_all_ready(
+        [
+            ServerProcess(infra.env(), workdir / f"{tag}-r{i}.log", extra_args=["--no-migrate"])
+            for i in range(n)
+        ]
+    )
+
+
+def wait_all_ready(reps: list[ServerProcess], timeout_s: float = 90.0) -> list[ServerProcess]:
+    """``reps`` once every one is healthy; all stopped if one is not."""
     try:
         for r in reps:
-            r.wait_ready(90)
+            r.wait_ready(timeout_s)
     except BaseException:
         _stop_all(reps)
         raise
@@ -1349,6 +1355,24 @@ def _csv(kind: Any) -> Any:
     return parse
 
 
+def add_phase_args(ap: argparse.ArgumentParser) -> None:
+    """The options :class:`Phase` and the run set-up read (bench/floor.py shares them)."""
+    ap.add_argument(
+        "--max-inflight",
+        type=int,
+        default=2,
+        help="WS: unacked per socket; a tick with more outstanding is missed (flow control, "
+        "as docs/api.md recommends); e.g. 50 for agents that send on a fixed clock",
+    )
+    ap.add_argument("--drain", type=float, default=3.0, help="s to wait for answers at the end")
+    ap.add_argument("--clients", type=int, default=0, help="client processes (0: auto)")
+    ap.add_argument("--quick", action="store_true", help="tiny smoke configuration (< 60 s)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--postgres", default=os.environ.get("VLP_TEST_POSTGRES_URL", PG_DEFAULT))
+    ap.add_argument("--redis", default=os.environ.get("VLP_TEST_REDIS_URL", REDIS_DEFAULT))
+    ap.add_argument("--out", type=Path, default=REPO / "var" / "bench")
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents", type=_csv(int), default=None, help="e.g. 50,200,1000")
@@ -1361,13 +1385,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--rate", type=float, default=10.0, help="per agent, Hz")
     ap.add_argument("--max-duration", type=float, default=None, help="max phase, s (0: skip)")
     ap.add_argument("--max-agents", type=int, default=None, help="agents in the max phase")
-    ap.add_argument(
-        "--max-inflight",
-        type=int,
-        default=2,
-        help="WS: unacked per socket; a tick with more outstanding is missed (flow control, "
-        "as docs/api.md recommends); e.g. 50 for agents that send on a fixed clock",
-    )
     ap.add_argument(
         "--knee",
         type=int,
@@ -1382,14 +1399,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="--knee: phases per probed rate; the rate meets the goal only if every one does "
         "(p99 of identical runs here varies several-fold near the limit)",
     )
-    ap.add_argument("--drain", type=float, default=3.0, help="s to wait for answers at the end")
-    ap.add_argument("--clients", type=int, default=0, help="client processes (0: auto)")
     ap.add_argument("--no-profile", action="store_true", help="skip py-spy")
-    ap.add_argument("--quick", action="store_true", help="tiny smoke configuration (< 60 s)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--postgres", default=os.environ.get("VLP_TEST_POSTGRES_URL", PG_DEFAULT))
-    ap.add_argument("--redis", default=os.environ.get("VLP_TEST_REDIS_URL", REDIS_DEFAULT))
-    ap.add_argument("--out", type=Path, default=REPO / "var" / "bench")
+    add_phase_args(ap)
     args = ap.parse_args(argv)
     quick = {
         "agents": [20],
