@@ -105,8 +105,8 @@ def loadavg() -> tuple[float, float, float]:
 
 
 class ServerProcess:
-    """``python -m app.cli serve`` on ``127.0.0.1:port`` in its own process group (or another
-    server module taking ``--host``/``--port``, e.g. ``bench._floor_app``)."""
+    """``python -m app.cli serve`` on ``127.0.0.1:port`` in its own process group (or, with
+    ``command``, another server taking ``--host``/``--port``, e.g. ``("bench._floor_app",)``)."""
 
     def __init__(
         self,
@@ -115,7 +115,7 @@ class ServerProcess:
         *,
         port: int | None = None,
         extra_args: Sequence[str] = (),
-        module: str = "app.cli",
+        command: Sequence[str] = ("app.cli", "serve"),
     ) -> None:
         self.port = port or free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
@@ -125,8 +125,7 @@ class ServerProcess:
         cmd = [
             sys.executable,
             "-m",
-            module,
-            *(["serve"] if module == "app.cli" else []),
+            *command,
             "--host",
             "127.0.0.1",
             "--port",

@@ -33,7 +33,6 @@ import math
 import os
 import platform
 import sys
-import uuid
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -61,7 +60,6 @@ from bench.load import (  # noqa: E402
 )
 
 LEVELS = ("ack", "bus", "real")
-GOAL_P99_MS = 100.0
 
 
 def _floor_replicas(
@@ -72,7 +70,7 @@ def _floor_replicas(
             ServerProcess(
                 {},
                 workdir / f"{level}-r{i}.log",
-                module="bench._floor_app",
+                command=("bench._floor_app",),
                 extra_args=["--level", level, "--redis", redis_url, "--prefix", prefix],
             )
             for i in range(n)
@@ -80,32 +78,22 @@ def _floor_replicas(
     )
 
 
-def _delete_prefix(redis_url: str, prefix: str) -> None:
-    import redis
-
-    client = redis.Redis.from_url(redis_url)
-    try:
-        keys = list(client.scan_iter(f"{prefix}:*"))
-        if keys:
-            client.delete(*keys)
-    finally:
-        client.close()
+def _goal_latency(r: PhaseResult, level: str) -> Any:
+    """The latencies the goal is judged on: ingest->dashboard, or (``ack``: nothing reaches a
+    dashboard) the ack."""
+    return r.lat_ms if level == "ack" else r.e2e_ms
 
 
 def goal_latency_ms(r: PhaseResult, level: str) -> float:
-    """The latency the goal is judged on: ingest->dashboard, or (``ack``: nothing reaches a
-    dashboard) the ack."""
+    """p99 of :func:`_goal_latency` (inf without samples)."""
     import numpy as np
 
-    data = r.lat_ms if level == "ack" else r.e2e_ms
+    data = _goal_latency(r, level)
     return float(np.percentile(data, 99)) if data.size else math.inf
 
 
 def meets_goal(r: PhaseResult, level: str) -> bool:
-    if not math.isfinite(r.rate_hz) or r.errors:
-        return False
-    offered = r.agents * r.rate_hz
-    return r.accepted_per_s >= 0.99 * offered and goal_latency_ms(r, level) <= GOAL_P99_MS
+    return r.meets_latency_goal(_goal_latency(r, level))
 
 
 def cpu_ms_per_msg(r: PhaseResult) -> dict[str, float]:
@@ -158,7 +146,7 @@ def notes(rows: list[tuple[str, PhaseResult]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _agents_for(level: str, fleet: Fleet, infra: Infra | None, base_url: str, n: int) -> Any:
+def _agents_for(level: str, fleet: Fleet, base_url: str, n: int) -> Any:
     """The real level registers agents; the floors take the same bodies under made-up ids."""
     if level == "real":
         if len(fleet.agents) < n:
@@ -170,20 +158,22 @@ def _agents_for(level: str, fleet: Fleet, infra: Infra | None, base_url: str, n:
 def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[tuple[str, PhaseResult]]:
     rows: list[tuple[str, PhaseResult]] = []
     phase = Phase(args, workdir, log)
-    infra: Infra | None = None
-    prefix = f"vlp-floor-{uuid.uuid4().hex[:8]}"
+    # One schema (created for the real level only) and one Redis prefix: the floors' streams
+    # live under it too, so that the cleanup removes everything the run made.
+    infra = Infra(args.postgres, args.redis)
     fleet = Fleet(args.seed)
     reps: list[ServerProcess] = []
     try:
         for level in args.levels:
             if level == "real":
-                infra = Infra(args.postgres, args.redis)
-                infra.create()
+                if not infra.created:
+                    infra.create()
                 reps = _start_replicas(infra, args.replicas, workdir, "real")
             else:
-                reps = _floor_replicas(level, args.replicas, args.redis, prefix, workdir)
+                reps = _floor_replicas(level, args.replicas, args.redis,
+                                       f"{infra.prefix}:floor", workdir)  # fmt: skip
             need = max(args.agents, args.max_agents)
-            agents = _agents_for(level, fleet, infra, reps[0].base_url, need)
+            agents = _agents_for(level, fleet, reps[0].base_url, need)
             print(f"[{level}] {args.replicas} replica(s) up; {len(agents)} agents", flush=True)
             r = phase.run(f"{level}-rated", reps, agents[: args.agents], "ws", "rated",
                           args.rate, args.duration, profile=args.profile)  # fmt: skip
@@ -201,9 +191,7 @@ def run(args: argparse.Namespace, workdir: Path, log: list[str]) -> list[tuple[s
     finally:
         phase.kill()
         _stop_all(reps)
-        if infra is not None:
-            log.extend(infra.cleanup())
-        _delete_prefix(args.redis, prefix)
+        log.extend(infra.cleanup())
     return rows
 
 

@@ -88,8 +88,8 @@ ADMIN = "bench-load-admin-token-0123456789abcdef"
 API = "/api/v1"
 BODIES_PER_AGENT = 8
 PG_DEFAULT = "postgresql://postgres@127.0.0.1:5432/test"
-T = TypeVar("T")
 REDIS_DEFAULT = "redis://127.0.0.1:6379/0"
+T = TypeVar("T")
 
 # ============================================================================ client processes
 
@@ -651,13 +651,15 @@ class PhaseResult:
     profile: dict[str, Any] | None = None
     knee_probe: bool = False  # a phase of the --knee search
 
-    def meets_latency_goal(self) -> bool:
-        """Every offered fix accepted (99 %), none lost, ingest->dashboard p99 <= 100 ms."""
+    def meets_latency_goal(self, latency_ms: Any = None) -> bool:
+        """Every offered fix accepted (99 %), none lost, p99 <= 100 ms of ``latency_ms``
+        (default: ingest->dashboard)."""
         import numpy as np
 
         if not math.isfinite(self.rate_hz) or self.errors:
             return False
-        p99 = float(np.percentile(self.e2e_ms, 99)) if self.e2e_ms.size else math.inf
+        samples = self.e2e_ms if latency_ms is None else latency_ms
+        p99 = float(np.percentile(samples, 99)) if samples.size else math.inf
         return self.accepted_per_s >= 0.99 * self.agents * self.rate_hz and p99 <= 100.0
 
     @property
