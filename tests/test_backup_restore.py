@@ -129,6 +129,18 @@ def _populate(url: str) -> dict[str, Any]:
         )
         assert r.status_code == 201, r.text
         r = client.post(
+            f"{API}/zones",
+            headers=ADMIN_HEADERS,
+            json={
+                "name": "bay",
+                "floor": "0",
+                "center": [4, 2],
+                "radius_m": 1.5,
+                "safety_distance_m": 2,
+            },
+        )
+        assert r.status_code == 201, r.text
+        r = client.post(
             f"{API}/tasks",
             headers=ADMIN_HEADERS,
             json={"robot": agents[0][0], "target_agent": agents[1][0]},

@@ -220,7 +220,8 @@ class SurveySampleRow(Base):
 
 
 class Zone(Base):
-    """A floor polygon with its own robot-person safety distance."""
+    """A floor area with its own robot-person safety distance: a polygon, or (``radius_m``
+    set) the circle of that radius around ``polygon``'s one point."""
 
     __tablename__ = "zones"
 
@@ -229,6 +230,7 @@ class Zone(Base):
     floor: Mapped[str] = mapped_column(String(64))
     polygon: Mapped[list[list[float]]] = mapped_column(JSON)
     safety_distance_m: Mapped[float] = mapped_column(Float)
+    radius_m: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 

@@ -1,9 +1,11 @@
-"""Fences (the coordinator's safety zones, ``Zone`` rows, with their omlox rules from
-``omlox_fence_rules``) and the omlox fence events of a stream of fused poses: ``region_entry``
-when a trackable's position comes inside a fence of its floor (and below its ``extrusion``),
-``region_exit`` once it has been farther than ``exit_tolerance`` outside for ``exit_delay``,
-within ``exit_tolerance`` but outside for ``tolerance_timeout``, or when no position came for
-``timeout``."""
+"""Fences (the coordinator's safety zones, ``Zone`` rows: polygons or circles, with their omlox
+rules from ``omlox_fence_rules``; and the areas of active rendezvous tasks, a circle of the
+task's arrival tolerance around its target that moves with the target) and the omlox fence
+events of a stream of fused poses: ``region_entry`` when a trackable's position comes inside a
+fence of its floor (and below its ``extrusion``), ``region_exit`` once it has been farther than
+``exit_tolerance`` outside for ``exit_delay``, within ``exit_tolerance`` but outside for
+``tolerance_timeout``, or when no position came for ``timeout``.
+"""
 
 from __future__ import annotations
 
@@ -52,6 +54,10 @@ class Rules:
 
 @dataclass(frozen=True)
 class FenceShape:
+    """A fence: ``polygon`` (K, 2), or with ``radius`` the circle around ``polygon``'s one
+    point. A task's area (``task_id``) moves with its target (``exclude``: the target itself is
+    not judged against it) and its events are not stored (``zone_id`` 0)."""
+
     id: str
     name: str
     floor: str
@@ -59,6 +65,22 @@ class FenceShape:
     body: dict[str, Any]  # the omlox Fence
     zone_id: int = 0  # the VLP zone (``zones.id``)
     rules: Rules = Rules()
+    radius: float | None = None
+    task_id: int = 0
+    exclude: int | None = None
+
+    def contains(self, point: tuple[float, float]) -> bool:
+        if self.radius is None:
+            return inside(point, self.polygon)
+        cx, cy = self.polygon[0][0], self.polygon[0][1]
+        return math.hypot(point[0] - cx, point[1] - cy) <= self.radius
+
+    def distance_outside(self, point: tuple[float, float]) -> float:
+        """0 inside, else the distance to the fence's border (m)."""
+        if self.radius is None:
+            return distance_outside(point, self.polygon)
+        cx, cy = self.polygon[0][0], self.polygon[0][1]
+        return max(0.0, math.hypot(point[0] - cx, point[1] - cy) - self.radius)
 
 
 #: omlox's rule fields on a Fence, and the ``omlox_fence_rules`` column of each.
@@ -72,14 +94,27 @@ RULE_FIELDS = {
 }
 
 
+def fence_uuid(row: Any, rules: Any = None) -> str:
+    """A zone's fence id: the one its creator gave, else derived from the zone's."""
+    chosen = getattr(rules, "fence_id", None)
+    return chosen or model.fence_id(row.id)
+
+
 def fence_of(row: Any, rules: Any = None) -> dict[str, Any]:
-    """The omlox ``Fence`` of a ``Zone`` row (with its ``omlox_fence_rules`` row, if any)."""
+    """The omlox ``Fence`` of a ``Zone`` row (with its ``omlox_fence_rules`` row, if any): a
+    ``Polygon`` region, or a ``Point`` and its ``radius`` for a circular zone."""
     ring = [[float(p[0]), float(p[1])] for p in row.polygon]
-    if ring and ring[0] != ring[-1]:
-        ring.append(ring[0])
+    radius = getattr(row, "radius_m", None)
+    region: dict[str, Any]
+    if radius is not None:
+        region = {"type": "Point", "coordinates": ring[0]}
+    else:
+        if ring and ring[0] != ring[-1]:
+            ring.append(ring[0])
+        region = {"type": "Polygon", "coordinates": [ring]}
     out: dict[str, Any] = {
-        "id": model.fence_id(row.id),
-        "region": {"type": "Polygon", "coordinates": [ring]},
+        "id": fence_uuid(row, rules),
+        "region": region,
         "name": row.name,
         "crs": "local",
         "zone_id": model.zone_id(row.floor),
@@ -89,6 +124,8 @@ def fence_of(row: Any, rules: Any = None) -> dict[str, Any]:
             "safety_distance_m": row.safety_distance_m,
         },
     }
+    if radius is not None:
+        out["radius"] = radius
     number = model.floor_number(row.floor)
     if number is not None:
         out["floor"] = number
@@ -114,13 +151,60 @@ def rules_of(rules: Any) -> Rules:
 
 def shape_of(row: Any, rules: Any = None) -> FenceShape:
     return FenceShape(
-        model.fence_id(row.id),
+        fence_uuid(row, rules),
         row.name,
         row.floor,
         [list(p) for p in row.polygon],
         fence_of(row, rules),
         row.id,
         rules_of(rules),
+        getattr(row, "radius_m", None),
+    )
+
+
+@dataclass(frozen=True)
+class TaskArea:
+    """An active rendezvous task as the omlox hub sees it: robot, target and the arrival
+    tolerance (the area's radius)."""
+
+    task_id: int
+    robot_id: int
+    target_id: int
+    radius_m: float
+
+
+def task_area(task: TaskArea, floor: str, x: float, y: float) -> FenceShape:
+    """The fence of a task's area with its target at (x, y) on ``floor``: ``region_entry`` when
+    a trackable (the robot sent, or anyone else) comes within the arrival tolerance of the
+    target."""
+    fid = model.task_fence_id(task.task_id)
+    name = f"task {task.task_id}"
+    body: dict[str, Any] = {
+        "id": fid,
+        "region": {"type": "Point", "coordinates": [x, y]},
+        "radius": task.radius_m,
+        "name": name,
+        "crs": "local",
+        "zone_id": model.zone_id(floor),
+        "properties": {
+            "vlp_task_id": task.task_id,
+            "vlp_floor": floor,
+            "vlp_robot": model.trackable_id(task.robot_id),
+            "vlp_target": model.trackable_id(task.target_id),
+        },
+    }
+    number = model.floor_number(floor)
+    if number is not None:
+        body["floor"] = number
+    return FenceShape(
+        fid,
+        name,
+        floor,
+        [[x, y]],
+        body,
+        radius=task.radius_m,
+        task_id=task.task_id,
+        exclude=task.target_id,
     )
 
 
@@ -179,18 +263,20 @@ class FenceWatch:
         ts = float(pose["ts"])
         out = []
         for fence in fences:
+            if fence.exclude == agent_id:
+                continue
             key = (fence.id, agent_id)
             rules = self.rules(fence)
             on_floor = pose.get("floor") == fence.floor and (
                 not isinstance(z, int | float) or z <= rules.extrusion_m
             )
             if key not in self.entered:
-                if on_floor and inside(point, fence.polygon):
+                if on_floor and fence.contains(point):
                     self.entered[key] = ts
                     self._timeouts |= math.isfinite(rules.timeout_s)
                     out.append(self._event(fence, agent_id, "region_entry", ts))
                 continue
-            distance = distance_outside(point, fence.polygon) if on_floor else math.inf
+            distance = fence.distance_outside(point) if on_floor else math.inf
             if distance == 0.0:
                 self.leaving.pop(key, None)
                 self.near.pop(key, None)

@@ -2,7 +2,9 @@
 
 - the provider registry (bindings loaded from ``omlox_providers`` at start, kept current from
   the bus: ``omlox_provider`` announcements of every replica's ingest, agents removed);
-- the floors' georeferences (``omlox_zone_georef``) and the fences with their rules;
+- the floors' georeferences (``omlox_zone_georef``) and the fences with their rules: the
+  safety zones, and the areas of active rendezvous tasks (from the coordinator's ``task``
+  messages, each moved with its target's poses; their events are streamed, not stored);
 - the hub's fence watch: every fence's events judged once with the fence's own rules, stored
   (``omlox_fence_events``: the history, and "inside now" again after a restart);
 - the fan-out to the omlox WebSockets: one reader of the hub for all of them, each burst of
@@ -28,10 +30,17 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from app.db.models import Agent, Floor, Zone
+from app.db.models import Agent, Floor, Task, Zone
 from app.live.hub import StreamHub
 from app.omlox import geo, model
-from app.omlox.fences import FenceShape, FenceWatch, shape_of
+from app.omlox.fences import (
+    FenceShape,
+    FenceWatch,
+    TaskArea,
+    fence_event,
+    shape_of,
+    task_area,
+)
 from app.omlox.registry import (
     PROVIDER_MESSAGE,
     OmloxRegistry,
@@ -49,6 +58,8 @@ log = logging.getLogger(__name__)
 GEOREF_MESSAGE = "omlox_georef_changed"
 FENCES_MESSAGE = "omlox_fences_changed"
 WGS84 = "EPSG:4326"
+#: A fence event and the fence it is of.
+FenceEvent = tuple[dict[str, Any], FenceShape]
 #: Fence events written per flush at most, and the flush period (s).
 STORE_BATCH = 500
 STORE_PERIOD_S = 0.25
@@ -172,7 +183,13 @@ class OmloxLive:
         self.registry = OmloxRegistry()
         #: floor name -> its georeference
         self.georefs: dict[str, geo.Georef] = {}
-        self.fences: list[FenceShape] = []
+        self.zone_fences: list[FenceShape] = []
+        #: the active tasks (task id ->) and their areas, where the target's position is known
+        self.tasks: dict[int, TaskArea] = {}
+        self.task_fences: dict[int, FenceShape] = {}
+        self._fences: list[FenceShape] | None = None
+        #: tasks seen finish (a reload of tasks racing the coordinator's commit keeps them out)
+        self._finished: set[int] = set()
         #: the hub's fence watch (each fence's own rules)
         self.watch = FenceWatch()
         #: each agent's external provider in stream order (names the ``omlox_*`` poses)
@@ -185,6 +202,108 @@ class OmloxLive:
         self._to_store: list[tuple[dict[str, Any], FenceShape]] = []
         self._lookups: tuple[float, dict[str, int], dict[str, str]] | None = None
         self._reloads: set[asyncio.Task[None]] = set()
+
+    @property
+    def fences(self) -> list[FenceShape]:
+        """Every fence: the safety zones, then the task areas."""
+        if self._fences is None:
+            self._fences = [*self.zone_fences, *self.task_fences.values()]
+        return self._fences
+
+    @fences.setter
+    def fences(self, zone_fences: list[FenceShape]) -> None:
+        self.zone_fences = zone_fences
+        self._fences = None
+
+    # ------------------------------------------------------------------ task areas
+
+    def set_tasks(self, tasks: list[TaskArea]) -> None:
+        """The active tasks now (a task gone takes its area with it)."""
+        self.tasks = {t.task_id: t for t in tasks if t.task_id not in self._finished}
+        for task_id in [t for t in self.task_fences if t not in self.tasks]:
+            self.task_fences.pop(task_id)
+        latest = self._latest()
+        for task in self.tasks.values():
+            pose = latest.get(task.target_id)
+            if pose is not None and task.task_id not in self.task_fences:
+                self._move_area(task, pose)
+        self._fences = None
+
+    def _on_task(self, data: dict[str, Any], now: float) -> list[FenceEvent]:
+        """A coordinator ``task`` message: an active task's area (placed at its target's
+        latest position, else the goal it reports), or a finished one's gone, with its events:
+        the robot's entry where it arrived before its next pose reached the watch, and an exit
+        of everyone still inside (the area is no more)."""
+        task_id = int(data["task_id"])
+        if data.get("state") != "active":
+            if len(self._finished) > 10_000:
+                self._finished.clear()
+            self._finished.add(task_id)
+            task = self.tasks.pop(task_id, None)
+            fence = self.task_fences.pop(task_id, None)
+            if fence is None:
+                return []
+            self._fences = None
+            return self._area_closed(fence, task, now)
+        radius = data.get("arrive_tolerance_m")
+        task = self.tasks.get(task_id)
+        if task is None:
+            if not isinstance(radius, int | float):
+                return []  # a replica of an older release: the next reload of tasks brings it
+            task = TaskArea(task_id, int(data["robot_id"]), int(data["target_id"]), radius)
+            self.tasks[task_id] = task
+        pose = self._latest().get(task.target_id)
+        goal = data.get("goal") or {}
+        if pose is None and isinstance(goal.get("x"), int | float) and goal.get("floor"):
+            pose = {"x": goal["x"], "y": goal["y"], "floor": goal["floor"]}
+        if pose is not None and task_id not in self.task_fences:
+            self._move_area(task, pose)
+            self._fences = None
+        return []
+
+    def _area_closed(
+        self, fence: FenceShape, task: TaskArea | None, now: float
+    ) -> list[FenceEvent]:
+        out = []
+        watch = self.watch
+        robot = self._latest().get(task.robot_id) if task is not None else None
+        if (
+            task is not None
+            and robot is not None
+            and (fence.id, task.robot_id) not in watch.entered
+        ):
+            x, y = robot.get("x"), robot.get("y")
+            if (
+                robot.get("floor") == fence.floor
+                and isinstance(x, int | float)
+                and isinstance(y, int | float)
+                and fence.contains((float(x), float(y)))
+            ):
+                entry = float(robot.get("ts", now))
+                watch.entered[(fence.id, task.robot_id)] = entry
+                out.append((fence_event(fence, task.robot_id, "region_entry", entry), fence))
+        for key in [k for k in watch.entered if k[0] == fence.id]:
+            entry = watch.entered.pop(key)
+            watch.leaving.pop(key, None)
+            watch.near.pop(key, None)
+            out.append((fence_event(fence, key[1], "region_exit", entry, exit_s=now), fence))
+        return out
+
+    def _move_area(self, task: TaskArea, pose: dict[str, Any]) -> None:
+        x, y, floor = pose.get("x"), pose.get("y"), pose.get("floor")
+        if isinstance(x, int | float) and isinstance(y, int | float) and isinstance(floor, str):
+            self.task_fences[task.task_id] = task_area(task, floor, float(x), float(y))
+
+    def _follow_target(self, pose: dict[str, Any]) -> None:
+        """Move the areas of the tasks whose target this pose is."""
+        agent_id = pose["agent_id"]
+        moved = False
+        for task in self.tasks.values():
+            if task.target_id == agent_id:
+                self._move_area(task, pose)
+                moved = True
+        if moved:
+            self._fences = None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -235,6 +354,8 @@ class OmloxLive:
             if kind == "pose":
                 pose = data
                 burst.poses.append(pose)
+                if self.tasks:
+                    self._follow_target(pose)
                 burst.locations.append(
                     model.location(pose, self.stream_current.get(pose["agent_id"]))
                 )
@@ -253,8 +374,12 @@ class OmloxLive:
                 self.registry.forget_agent(agent_id)
                 self.stream_current.pop(agent_id, None)
                 self.watch.forget_agent(agent_id)
+            elif kind == "task" and isinstance(data, dict) and "task_id" in data:
+                burst.fence_events += self._on_task(data, now)
             elif kind in ("zones_changed", FENCES_MESSAGE):
                 self._reload("fences")
+            elif kind == "tasks_changed":
+                self._reload("tasks")
             elif kind == GEOREF_MESSAGE:
                 self._reload("georefs")
         if not messages or burst.poses:
@@ -263,7 +388,7 @@ class OmloxLive:
         if burst.fence_events:
             self.stats["fence_events"] += len(burst.fence_events)
             if self.state is not None:
-                self._to_store += burst.fence_events
+                self._to_store += [(e, f) for e, f in burst.fence_events if f.zone_id]
         self.stats["bursts"] += 1
         for conn in list(self.connections):
             conn.feed(burst)
@@ -271,6 +396,9 @@ class OmloxLive:
 
     def _fence(self, fence_id: str) -> FenceShape:
         return next(f for f in self.fences if f.id == fence_id)
+
+    def find_fence(self, fence_id: str) -> FenceShape | None:
+        return next((f for f in self.fences if f.id == fence_id), None)
 
     def _latest(self) -> dict[int, dict[str, Any]]:
         return self.state.latest if self.state is not None else {}
@@ -336,6 +464,7 @@ class OmloxLive:
                 "bindings": load_bindings(session),
                 "georefs": load_georefs(session),
                 "fences": load_fences(session),
+                "tasks": load_tasks(session),
                 "inside": load_inside(session),
             }
 
@@ -345,23 +474,27 @@ class OmloxLive:
             self.stream_current[provider.agent_id] = provider
         self.georefs = loaded["georefs"]
         self.fences = loaded["fences"]
+        self.set_tasks(loaded["tasks"])
         now = time.time()
+        by_zone = {f.zone_id: f.id for f in self.zone_fences}
         for zone_id, agent_id, entry in loaded["inside"]:
-            fid = model.fence_id(zone_id)
-            if any(f.id == fid for f in self.fences):
+            fid = by_zone.get(zone_id)
+            if fid is not None:
                 self.watch.entered[(fid, agent_id)] = entry
                 self.watch.seen.setdefault(agent_id, now)
                 self.watch._timeouts = True
 
     def _reload(self, what: str) -> None:
-        """Read ``fences`` or ``georefs`` again (another replica, or the API, changed them)."""
+        """Read ``fences``, ``tasks`` or ``georefs`` again (another replica, or the API, changed
+        them)."""
         if self.state is None:
             return
         state = self.state
+        loader = {"fences": load_fences, "tasks": load_tasks, "georefs": load_georefs}[what]
 
         def work() -> Any:
             with state.session_factory() as session:
-                return load_fences(session) if what == "fences" else load_georefs(session)
+                return loader(session)
 
         async def run() -> None:
             try:
@@ -371,6 +504,8 @@ class OmloxLive:
                 return
             if what == "fences":
                 self.fences = got
+            elif what == "tasks":
+                self.set_tasks(got)
             else:
                 self.georefs = got
 
@@ -430,6 +565,15 @@ def event_row(event: dict[str, Any], fence: FenceShape) -> dict[str, Any]:
 def load_fences(session: Session) -> list[FenceShape]:
     rules = {r.zone_id: r for r in session.scalars(select(OmloxFenceRules))}
     return [shape_of(z, rules.get(z.id)) for z in session.scalars(select(Zone).order_by(Zone.id))]
+
+
+def load_tasks(session: Session) -> list[TaskArea]:
+    rows = session.execute(
+        select(Task.id, Task.robot_id, Task.target_id, Task.arrive_tolerance_m)
+        .where(Task.status == "active")
+        .order_by(Task.id)
+    )
+    return [TaskArea(int(i), int(r), int(t), float(tol)) for i, r, t, tol in rows]
 
 
 def load_georefs(session: Session) -> dict[str, geo.Georef]:

@@ -60,6 +60,11 @@ def fence_id(zone_id: int) -> str:
     return str(uuid.uuid5(NAMESPACE, f"fence:{zone_id}"))
 
 
+def task_fence_id(task_id: int) -> str:
+    """The fence of a rendezvous task's area (around its target, moving with it)."""
+    return str(uuid.uuid5(NAMESPACE, f"task:{task_id}"))
+
+
 def camera_provider_id(agent_id: int) -> str:
     return f"{CAMERA_PREFIX}{agent_id}"
 

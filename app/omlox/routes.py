@@ -19,25 +19,29 @@ such locations out).
 from __future__ import annotations
 
 import math
+import uuid
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from anyio import to_thread
 from fastapi import APIRouter, Depends, Request, Response
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import select
 
 from app.api.deps import AdminDep, OptionalPrincipalDep, PrincipalDep, StateDep
 from app.db.models import Agent, Floor, Site, Zone
 from app.omlox import geo, model
 from app.omlox.errors import RESPONSES, OmloxError, OmloxRoute
-from app.omlox.fences import RULE_FIELDS, fence_of, inside
+from app.omlox.fences import RULE_FIELDS, FenceShape, shape_of
 from app.omlox.live import FENCES_MESSAGE, GEOREF_MESSAGE, WGS84, OmloxLive, load_fences
 from app.omlox.registry import PROVIDER_MESSAGE, provider_message, store_binding
 from app.omlox.tables import OmloxFenceEvent, OmloxFenceRules, OmloxZoneGeoref
 from app.pipeline.external import ExternalFix, process_external
+from app.positioning.coop.proximity import Zone as ZoneShape
 from app.schemas.common import Finite, Horizontal
+from app.schemas.coop import ZoneCreate
 from app.services.auth import Principal
 from app.state import AppState
 
@@ -652,15 +656,20 @@ async def put_location(
 
 # ---------------------------------------------------------------- fences
 
+#: How a task's area answers a write (its area follows the task).
+TASK_AREA = "a rendezvous task's area (managed with /api/v1/tasks)"
 
-def _inside_now(state: AppState, zone_row: Zone) -> list[int]:
+
+def _inside_now(state: AppState, shape: FenceShape) -> list[int]:
     out = []
     for agent_id, pose in list(state.latest.items()):
-        if pose.get("floor") != zone_row.floor or pose.get("status") == "offline":
+        if agent_id == shape.exclude:
+            continue
+        if pose.get("floor") != shape.floor or pose.get("status") == "offline":
             continue
         x, y = pose.get("x"), pose.get("y")
         if isinstance(x, float | int) and isinstance(y, float | int) and math.isfinite(x + y):
-            if inside((x, y), zone_row.polygon):
+            if shape.contains((x, y)):
                 out.append(agent_id)
     return out
 
@@ -673,10 +682,16 @@ def _fence_rows(state: AppState) -> list[tuple[Zone, OmloxFenceRules | None]]:
         return [(z, rules.get(z.id)) for z in rows]
 
 
-async def _find_fence(state: AppState, fence_id: str) -> tuple[Zone, OmloxFenceRules | None]:
-    for row, rules in await to_thread.run_sync(_fence_rows, state):
-        if fence_id in (model.fence_id(row.id), str(row.id)):
-            return row, rules
+async def _all_fences(state: AppState, live: OmloxLive) -> list[FenceShape]:
+    """The safety zones' fences (as stored now), then the task areas (live)."""
+    rows = await to_thread.run_sync(_fence_rows, state)
+    return [shape_of(z, r) for z, r in rows] + list(live.task_fences.values())
+
+
+async def _find_fence(state: AppState, live: OmloxLive, fence_id: str) -> FenceShape:
+    for shape in await _all_fences(state, live):
+        if fence_id == shape.id or (shape.zone_id and fence_id == str(shape.zone_id)):
+            return shape
     raise OmloxError(404, f"fence {fence_id!r} not found")
 
 
@@ -685,15 +700,21 @@ def _inside_by_events(live: OmloxLive, fence_id: str) -> set[int]:
     return {agent for fid, agent in list(live.watch.entered) if fid == fence_id}
 
 
+def _inside(state: AppState, live: OmloxLive, shape: FenceShape, spatial: bool) -> set[int]:
+    return set(_inside_now(state, shape)) if spatial else _inside_by_events(live, shape.id)
+
+
 @router.get("/fences")
 @router.get("/fences/summary")
-async def fences(state: StateDep, _: ViewerDep) -> list[dict[str, Any]]:
-    return [fence_of(z, r) for z, r in await to_thread.run_sync(_fence_rows, state)]
+async def fences(state: StateDep, live: LiveDep, _: ViewerDep) -> list[dict[str, Any]]:
+    """The safety zones (polygons or circles) and the areas of active rendezvous tasks (a
+    ``Point`` at the task's target, moving with it, ``radius`` its arrival tolerance)."""
+    return [f.body for f in await _all_fences(state, live)]
 
 
 @router.get("/fences/{fence_id}")
-async def fence(fence_id: str, state: StateDep, _: ViewerDep) -> dict[str, Any]:
-    return fence_of(*await _find_fence(state, fence_id))
+async def fence(fence_id: str, state: StateDep, live: LiveDep, _: ViewerDep) -> dict[str, Any]:
+    return (await _find_fence(state, live, fence_id)).body
 
 
 class FenceIn(BaseModel):
@@ -706,12 +727,35 @@ class FenceIn(BaseModel):
     name: str | None = None
     floor: Finite | None = None
     region: dict[str, Any] | None = None
+    radius: Finite | None = None
     timeout: Finite | None = Field(default=None, ge=-1, le=86_400_000)
     exit_tolerance: Finite | None = Field(default=None, ge=0, le=1000)
     tolerance_timeout: Finite | None = Field(default=None, ge=-1, le=86_400_000)
     exit_delay: Finite | None = Field(default=None, ge=0, le=86_400_000)
     extrusion: Finite | None = Field(default=None, ge=0, le=1000)
     foreign_id: str | None = Field(default=None, max_length=200)
+
+
+class RegionIn(BaseModel):
+    """A fence's region: a GeoJSON ``Point`` (with the fence's ``radius``) or ``Polygon``
+    (one ring: holes are not kept)."""
+
+    type: Literal["Point", "Polygon"]
+    coordinates: list[Any] = Field(min_length=1, max_length=1000)
+
+
+class FenceCreate(FenceIn):
+    """omlox ``Fence`` as created (``POST /fences``): a safety zone of the floor its
+    ``zone_id`` or ``floor`` names, with its rules; ``properties.safety_distance_m`` its
+    robot-person distance (else the server's default)."""
+
+    id: uuid.UUID | None = None  # type: ignore[assignment]
+    region: RegionIn  # type: ignore[assignment]
+    radius: Finite | None = Field(default=None, gt=0, le=1000)
+    name: str | None = Field(default=None, min_length=1, max_length=100)
+    crs: Crs | None = None
+    zone_id: str | None = Field(default=None, max_length=200)
+    properties: dict[str, Any] | None = None
 
 
 def _same_region(given: dict[str, Any], current: dict[str, Any]) -> bool:
@@ -738,6 +782,18 @@ def _write_rules(state: AppState, zone_id: int, values: dict[str, Any]) -> None:
         session.commit()
 
 
+async def _fences_changed(state: AppState, live: OmloxLive, what: str = FENCES_MESSAGE) -> None:
+    """This replica's fences read again at once; the others (and the coordinator, for
+    ``zones_changed``) by the bus."""
+
+    def reload() -> None:
+        with state.session_factory() as session:
+            live.fences = load_fences(session)
+
+    await to_thread.run_sync(reload)
+    await state.bus.publish(what, {})
+
+
 @router.put("/fences/{fence_id}", status_code=204)
 async def put_fence(
     fence_id: str, body: FenceIn, state: StateDep, live: LiveDep, _: AdminDep
@@ -745,23 +801,151 @@ async def put_fence(
     """Set a fence's omlox rules (``timeout``, ``exit_tolerance``, ``tolerance_timeout``,
     ``exit_delay``, ``extrusion``, ``foreign_id``; one absent: the definition's default). The
     hub's fence events follow them from the next position on."""
-    row, rules = await _find_fence(state, fence_id)
-    current = fence_of(row, rules)
-    for key in ("id", "name", "floor"):
+    shape = await _find_fence(state, live, fence_id)
+    if shape.task_id:
+        raise OmloxError(400, f"fence {fence_id!r} is {TASK_AREA}")
+    current = shape.body
+    for key in ("id", "name", "floor", "radius"):
         value = getattr(body, key)
         if value is not None and value != current.get(key):
             raise OmloxError(400, f"{key}: the safety zone's (managed with /api/v1/zones)")
     if body.region is not None and not _same_region(body.region, current["region"]):
         raise OmloxError(400, "region: the safety zone's (managed with /api/v1/zones)")
     values = {name: getattr(body, name) for name in RULE_FIELDS}
-    await to_thread.run_sync(_write_rules, state, row.id, values)
+    await to_thread.run_sync(_write_rules, state, shape.zone_id, values)
+    await _fences_changed(state, live)
+    return Response(status_code=204)
 
-    def reload() -> None:
-        with state.session_factory() as session:
-            live.fences = load_fences(session)
 
-    await to_thread.run_sync(reload)  # this replica at once; the others by the bus
-    await state.bus.publish(FENCES_MESSAGE, {"fence_id": current["id"]})
+async def _fence_floor(live: OmloxLive, body: FenceCreate) -> str:
+    _agents, floors = await live.lookups(refresh=True)
+    if body.zone_id is not None:
+        floor = floors.get(body.zone_id) or (
+            body.zone_id if body.zone_id in floors.values() else None
+        )
+        if floor is None:
+            raise OmloxError(400, f"zone_id {body.zone_id!r}: no such zone (floor)")
+        return floor
+    if body.floor is not None:
+        name = str(int(body.floor)) if float(body.floor).is_integer() else str(body.floor)
+        if name in floors.values():
+            return name
+        raise OmloxError(400, f"floor {body.floor}: no VLP floor named {name!r}")
+    raise OmloxError(400, "zone_id or floor: the floor the fence is on")
+
+
+def _vertices(body: FenceCreate) -> list[list[float]]:
+    """The region's points, [x, y] each (a Polygon's outer ring, unclosed)."""
+    try:
+        if body.region.type == "Point":
+            points = np.array([body.region.coordinates], dtype=float)
+        else:
+            rings = body.region.coordinates
+            if len(rings) != 1:
+                raise OmloxError(400, "region: a Polygon of one ring (holes are not kept)")
+            points = np.array(rings[0], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise OmloxError(400, "region: coordinates are numbers, [x, y] or [x, y, z]") from exc
+    if points.ndim != 2 or points.shape[1] not in (2, 3) or not np.all(np.isfinite(points)):
+        raise OmloxError(400, "region: coordinates are finite [x, y] or [x, y, z]")
+    if len(points) > 1 and np.allclose(points[0], points[-1]):
+        points = points[:-1]
+    return points[:, :2].tolist()
+
+
+def _create_fence(state: AppState, data: ZoneCreate, values: dict[str, Any], fid: str) -> Zone:
+    with state.session_factory() as session:
+        if session.scalar(select(OmloxFenceRules.zone_id).where(OmloxFenceRules.fence_id == fid)):
+            raise OmloxError(400, f"id {fid}: a fence has it")
+        if any(model.fence_id(z) == fid for z in session.scalars(select(Zone.id))):
+            raise OmloxError(400, f"id {fid}: a fence has it")
+        if session.scalar(select(Zone.id).where(Zone.name == data.name)) is not None:
+            raise OmloxError(400, f"name {data.name!r}: a fence (safety zone) has it")
+        zone = Zone(**data.columns())
+        session.add(zone)
+        session.flush()
+        rules = OmloxFenceRules(zone_id=zone.id, fence_id=fid)
+        for name, column in RULE_FIELDS.items():
+            setattr(rules, column, values.get(name))
+        session.add(rules)
+        session.commit()
+        session.refresh(zone)
+        session.expunge(zone)
+        return zone
+
+
+@router.post("/fences", status_code=201)
+async def create_fence(
+    body: FenceCreate, request: Request, state: StateDep, live: LiveDep, _: AdminDep
+) -> JSONResponse:
+    """Create a fence: a safety zone (``/api/v1/zones``) with its omlox rules. ``region``: a
+    ``Polygon`` or a ``Point`` with ``radius`` (m), in the floor's metres or, with ``crs``
+    ``EPSG:4326``, WGS84 on a georeferenced floor; ``id`` kept where given (a UUID)."""
+    floor = await _fence_floor(live, body)
+    points = _vertices(body)
+    if body.crs == WGS84:
+        georef = live.georefs.get(floor)
+        if georef is None:
+            raise OmloxError(400, f"crs {WGS84}: floor {floor!r} is not georeferenced")
+        points = georef.to_local(np.array(points)).tolist()
+    if body.region.type == "Point" and body.radius is None:
+        raise OmloxError(400, "radius: a Point region needs its radius (m, > 0)")
+    fid = str(body.id or uuid.uuid4())
+    props = body.properties or {}
+    distance = props.get("safety_distance_m", state.settings.safety_distance_m)
+    try:
+        data = ZoneCreate(
+            name=body.name or f"fence {fid[:8]}",
+            floor=floor,
+            polygon=points if body.region.type == "Polygon" else None,
+            center=points[0] if body.region.type == "Point" else None,
+            radius_m=body.radius if body.region.type == "Point" else None,
+            safety_distance_m=distance,
+        )
+        ZoneShape(data.name, data.polygon, data.safety_distance_m, radius_m=data.radius_m)  # type: ignore[arg-type]
+    except (ValidationError, ValueError) as exc:
+        raise OmloxError(400, f"fence: {_reason(exc)}") from exc
+    values = {name: getattr(body, name) for name in RULE_FIELDS}
+    zone = await to_thread.run_sync(_create_fence, state, data, values, fid)
+    await _fences_changed(state, live, "zones_changed")
+    out = next(f.body for f in live.zone_fences if f.zone_id == zone.id)
+    return JSONResponse(out, status_code=201, headers={"Location": f"{PREFIX}/fences/{fid}"})
+
+
+def _reason(exc: Exception) -> str:
+    if isinstance(exc, ValidationError):
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        return f"{where}: {first['msg']}" if where else str(first["msg"])
+    return str(exc)
+
+
+def _delete_zones(state: AppState, zone_ids: list[int]) -> None:
+    with state.session_factory() as session:
+        for zone_id in zone_ids:
+            row = session.get(Zone, zone_id)
+            if row is not None:
+                session.delete(row)
+        session.commit()
+
+
+@router.delete("/fences/{fence_id}", status_code=204)
+async def delete_fence(fence_id: str, state: StateDep, live: LiveDep, _: AdminDep) -> Response:
+    """Delete a fence: its safety zone, rules and event history (a task's area: 400)."""
+    shape = await _find_fence(state, live, fence_id)
+    if shape.task_id:
+        raise OmloxError(400, f"fence {fence_id!r} is {TASK_AREA}")
+    await to_thread.run_sync(_delete_zones, state, [shape.zone_id])
+    await _fences_changed(state, live, "zones_changed")
+    return Response(status_code=204)
+
+
+@router.delete("/fences", status_code=204)
+async def delete_fences(state: StateDep, live: LiveDep, _: AdminDep) -> Response:
+    """Delete every safety zone's fence (the task areas go with their tasks)."""
+    rows = await to_thread.run_sync(_fence_rows, state)
+    await to_thread.run_sync(_delete_zones, state, [z.id for z, _r in rows])
+    await _fences_changed(state, live, "zones_changed")
     return Response(status_code=204)
 
 
@@ -776,11 +960,8 @@ async def fence_trackables(
     """The trackables inside the fence: as its events say (an entry and no exit yet, with the
     fence's timeouts; kept across restarts), or with ``spatial_query`` those whose latest
     fused position is inside it."""
-    row, _rules = await _find_fence(state, fence_id)
-    if spatial_query:
-        ids = set(_inside_now(state, row))
-    else:
-        ids = _inside_by_events(live, model.fence_id(row.id))
+    shape = await _find_fence(state, live, fence_id)
+    ids = _inside(state, live, shape, spatial_query)
     return [_trackable(live, a) for a in await to_thread.run_sync(_agents, state) if a[0] in ids]
 
 
@@ -794,11 +975,8 @@ async def fence_motions(
     spatial_query: bool = False,
 ) -> list[dict[str, Any]]:
     """The motions of the trackables inside the fence (as ``/fences/{id}/trackables``)."""
-    row, _rules = await _find_fence(state, fence_id)
-    if spatial_query:
-        ids = set(_inside_now(state, row))
-    else:
-        ids = _inside_by_events(live, model.fence_id(row.id))
+    shape = await _find_fence(state, live, fence_id)
+    ids = _inside(state, live, shape, spatial_query)
     out = [_motion(state, live, a, crs) for a in sorted(ids)]
     return [m for m in out if m is not None]
 
@@ -817,16 +995,19 @@ def _events(state: AppState, zone_id: int, since: datetime | None, limit: int) -
 async def fence_events(
     fence_id: str,
     state: StateDep,
+    live: LiveDep,
     _: ViewerDep,
     since: datetime | None = None,
     limit: Annotated[int, Field(ge=1, le=1000)] = 100,
 ) -> list[dict[str, Any]]:
     """VLP Hub's extension (not in the definition): the stored ``FenceEvent`` history of a
     fence, oldest first; ``since``: those stored after that time; at most ``limit``."""
-    row, rules = await _find_fence(state, fence_id)
-    body = fence_of(row, rules)
-    out = []
-    for e in await to_thread.run_sync(_events, state, row.id, since, limit):
+    shape = await _find_fence(state, live, fence_id)
+    body = shape.body
+    out: list[dict[str, Any]] = []
+    if shape.task_id:
+        return out  # a task's area: its events are streamed, not stored
+    for e in await to_thread.run_sync(_events, state, shape.zone_id, since, limit):
         tid = model.trackable_id(e.agent_id)
         event: dict[str, Any] = {
             "id": e.event_id,
@@ -855,13 +1036,8 @@ async def trackable_fences(
 ) -> list[dict[str, Any]]:
     """The fences the trackable is inside (as ``/fences/{id}/trackables`` says it)."""
     agent = await _find_agent(state, trackable_id)
-    rows = await to_thread.run_sync(_fence_rows, state)
-    out = []
-    for z, r in rows:
-        if spatial_query:
-            hit = agent[0] in _inside_now(state, z)
-        else:
-            hit = agent[0] in _inside_by_events(live, model.fence_id(z.id))
-        if hit:
-            out.append(fence_of(z, r))
-    return out
+    return [
+        shape.body
+        for shape in await _all_fences(state, live)
+        if agent[0] in _inside(state, live, shape, spatial_query)
+    ]

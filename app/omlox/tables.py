@@ -5,7 +5,8 @@
   provider's later locations still find their trackable without naming it);
 - ``omlox_fence_rules``: the omlox rules of a fence (a coordinator safety zone, ``zones``):
   ``timeout`` and ``exit_delay`` and ``tolerance_timeout`` in ms, ``exit_tolerance`` and
-  ``extrusion`` in metres, each NULL for the definition's default;
+  ``extrusion`` in metres, each NULL for the definition's default; and the fence's id where
+  its creator chose it;
 - ``omlox_fence_events``: every ``region_entry`` / ``region_exit`` judged with those rules (the
   history, and the state "inside now" after a restart);
 - ``omlox_zone_georef``: a floor's ``ground_control_points`` (pairs of [longitude, latitude]
@@ -37,6 +38,7 @@ class OmloxProvider(Base):
 
 class OmloxFenceRules(Base):
     __tablename__ = "omlox_fence_rules"
+    __table_args__ = (Index("ix_omlox_fence_rules_fence_id", "fence_id", unique=True),)
 
     zone_id: Mapped[int] = mapped_column(
         ForeignKey("zones.id", ondelete="CASCADE"), primary_key=True
@@ -47,6 +49,9 @@ class OmloxFenceRules(Base):
     exit_delay_ms: Mapped[float | None] = mapped_column(Float, nullable=True)
     extrusion_m: Mapped[float | None] = mapped_column(Float, nullable=True)
     foreign_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    #: The fence's id when its creator gave one (``POST /fences``); else it is derived from
+    #: the zone's (revision 0009).
+    fence_id: Mapped[str | None] = mapped_column(String(36), nullable=True)
 
 
 class OmloxFenceEvent(Base):

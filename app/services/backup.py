@@ -516,7 +516,7 @@ def _write(session: Session, p: _Parsed, actor: str, *, replaced: bool) -> dict[
     _write_tokens(session, p.tokens)
     session.execute(delete(Zone))
     for z in p.zones:
-        session.add(Zone(**z.model_dump(exclude_none=True)))
+        session.add(Zone(**z.columns()))
     for t in p.tasks or []:
         session.add(Task(**t.model_dump(exclude_none=True)))
     session.flush()

@@ -164,6 +164,25 @@ def test_zones_crud_and_validation(live: TestClient) -> None:
     assert live.delete(f"/api/v1/zones/{r.json()['id']}", headers=H).status_code == 204
 
 
+def test_circular_zone(live: TestClient) -> None:
+    body = {"name": "bay", "floor": "0", "center": [2, 1], "radius_m": 1.5, "safety_distance_m": 2}
+    r = live.post("/api/v1/zones", json=body, headers=H)
+    assert r.status_code == 201, r.text
+    got = r.json()
+    assert got["center"] == [2, 1] and got["radius_m"] == 1.5
+    assert len(got["polygon"]) == 64  # the outline a map draws
+    assert live.get("/api/v1/zones", headers=H).json() == [got]
+    for bad, says in (
+        (body | {"name": "a", "radius_m": None}, "radius_m"),
+        (body | {"name": "b", "radius_m": 0}, "radius_m"),
+        (body | {"name": "c", "polygon": [[0, 0], [1, 0], [1, 1]]}, "not a polygon"),
+        ({k: v for k, v in body.items() if k != "center"} | {"name": "d"}, "center"),
+    ):
+        r = live.post("/api/v1/zones", json=bad, headers=H)
+        assert r.status_code == 422, (bad, r.text)
+        assert says in r.text, r.text
+
+
 def test_rendezvous_follows_the_person_and_finishes(live: TestClient) -> None:
     robot_id, robot = create_agent(live, "robot-b", height_m=0.2)
     phone_id, phone = _phone(live, "picker")

@@ -7,7 +7,13 @@ import time
 import numpy as np
 import pytest
 
-from app.positioning.coop.proximity import AgentSnapshot, ProximityMonitor, Zone, points_in_polygon
+from app.positioning.coop.proximity import (
+    AgentSnapshot,
+    ProximityMonitor,
+    Zone,
+    circle_outline,
+    points_in_polygon,
+)
 from app.positioning.coop.rendezvous import RendezvousTask
 
 S = AgentSnapshot.make
@@ -71,6 +77,20 @@ def test_zone_distance_applies_for_either_agent() -> None:
     mon2 = ProximityMonitor(1.0, 1.5, [zone])
     assert mon2.update([robot(5.0), person(7.5)], 0.0) == []
     assert len(mon2.update([robot(5.0), person(5.9)], 1.0)) == 1
+
+
+def test_circular_zone_uses_the_exact_circle() -> None:
+    zone = Zone("bay", np.array([[0.0, 0.0]]), safety_distance_m=3.0, radius_m=1.0)
+    pts = np.array([[0.0, 0.0], [1.0, 0.0], [0.70, 0.70], [0.71, 0.71], [0.0, -1.01]])
+    assert zone.contains(pts).tolist() == [True, True, True, False, False]
+    # The outline drawn for it has its vertices on the circle.
+    ring = circle_outline([2.0, -1.0], 0.5, 64)
+    assert ring.shape == (64, 2)
+    assert np.allclose(np.hypot(ring[:, 0] - 2.0, ring[:, 1] + 1.0), 0.5)
+    # A person inside the circle: its 3 m applies to a robot 2.5 m away.
+    mon = ProximityMonitor(1.0, 1.5, [zone])
+    (e,) = mon.update([robot(2.5), person(0.0)], 0.0)
+    assert e.zone == "bay" and e.threshold_m == 3.0
 
 
 def test_zone_on_another_floor_does_not_apply() -> None:
@@ -148,6 +168,10 @@ def test_zone_validation() -> None:
         Zone("bad", np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), 1.0, clear_distance_m=0.5)
     with pytest.raises(ValueError):
         ProximityMonitor(1.5, 1.0)
+    with pytest.raises(ValueError):
+        Zone("bad", np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), 1.0, radius_m=1.0)
+    with pytest.raises(ValueError):
+        Zone("bad", np.array([[0.0, 0.0]]), 1.0, radius_m=0.0)
 
 
 def test_rendezvous_moving_target_eta_and_done() -> None:

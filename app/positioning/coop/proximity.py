@@ -4,10 +4,10 @@ Pure: no I/O, no clocks; the caller passes snapshots and timestamps.
 
 Conventions: see :mod:`app.positioning`. World x east / y north, metres, on the floor plane
 (2-D); velocities in m/s; times are float unix seconds. Zones are polygons ``(K, 2)`` of floor
-coordinates (either winding, not self-intersecting). A *robot* is an agent whose ``kind`` is in
-``robot_kinds`` (default ``{"robot"}``), a *person* one whose kind is in ``person_kinds``
-(default ``{"phone"}``: a worker carrying a phone). Closing speed is positive when the two are
-getting closer (``-d(distance)/dt`` from their velocities).
+coordinates (either winding, not self-intersecting) or circles (a centre and a radius). A
+*robot* is an agent whose ``kind`` is in ``robot_kinds`` (default ``{"robot"}``), a *person* one
+whose kind is in ``person_kinds`` (default ``{"phone"}``: a worker carrying a phone). Closing
+speed is positive when the two are getting closer (``-d(distance)/dt`` from their velocities).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ __all__ = [
     "ProximityEvent",
     "ProximityMonitor",
     "Zone",
+    "circle_outline",
     "points_in_polygon",
 ]
 
@@ -80,9 +81,18 @@ def points_in_polygon(points: ArrayLike, polygon: ArrayLike) -> NDArray[np.bool_
     return np.asarray(np.count_nonzero(hits, axis=1) % 2 == 1)
 
 
+def circle_outline(center: ArrayLike, radius_m: float, vertices: int = 64) -> FloatArray:
+    """The polygon (``vertices``, 2) drawn for a circle (its vertices on the circle), for
+    clients that only draw polygons; the rules themselves use the exact circle."""
+    c = np.asarray(center, dtype=np.float64).reshape(2)
+    t = np.linspace(0.0, 2.0 * np.pi, vertices, endpoint=False)
+    return np.asarray(c + radius_m * np.stack([np.cos(t), np.sin(t)], axis=1))
+
+
 @dataclass(frozen=True)
 class Zone:
-    """A floor area with its own safety distance; ``polygon`` (K, 2), K >= 3.
+    """A floor area with its own safety distance: ``polygon`` (K, 2), K >= 3, or, with
+    ``radius_m``, the circle of that radius around ``polygon``'s one point (1, 2).
 
     ``clear_distance_m`` defaults to ``safety_distance_m`` plus the monitor's hysteresis band
     (``clear - safety`` of the monitor). ``floor`` None applies to every floor.
@@ -93,16 +103,32 @@ class Zone:
     safety_distance_m: float
     clear_distance_m: float | None = None
     floor: str | None = None
+    radius_m: float | None = None
 
     def __post_init__(self) -> None:
         poly = np.asarray(self.polygon, dtype=np.float64).reshape(-1, 2)
-        if len(poly) < 3 or not np.all(np.isfinite(poly)):
+        if not np.all(np.isfinite(poly)):
+            raise ValueError("zone coordinates must be finite")
+        if self.radius_m is not None:
+            if len(poly) != 1:
+                raise ValueError("a circular zone has one centre point")
+            if not (np.isfinite(self.radius_m) and self.radius_m > 0.0):
+                raise ValueError("zone radius must be > 0")
+        elif len(poly) < 3:
             raise ValueError("zone polygon needs >= 3 finite vertices")
         if self.safety_distance_m <= 0.0:
             raise ValueError("zone safety distance must be > 0")
         if self.clear_distance_m is not None and self.clear_distance_m <= self.safety_distance_m:
             raise ValueError("zone clear distance must exceed its safety distance")
         object.__setattr__(self, "polygon", poly)
+
+    def contains(self, points: ArrayLike) -> NDArray[np.bool_]:
+        """Which of ``points`` (N, 2) lie inside -> (N,) bool (a circle's rim counts as in)."""
+        if self.radius_m is None:
+            return points_in_polygon(points, self.polygon)
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        d2 = np.sum((pts - self.polygon[0]) ** 2, axis=1)
+        return np.asarray(d2 <= self.radius_m**2)
 
 
 @dataclass(frozen=True)
@@ -190,7 +216,7 @@ class ProximityMonitor:
         for k, z in enumerate(self.zones):
             if z.floor is not None and z.floor != floor:
                 continue
-            inside = points_in_polygon(pts, z.polygon)
+            inside = z.contains(pts)
             better = inside & (z.safety_distance_m > safe)
             safe[better] = z.safety_distance_m
             clear[better] = self._zone_clear(z)

@@ -16,12 +16,12 @@ from app.services.errors import Conflict, Invalid, NotFound
 
 def create_zone(session: Session, data: ZoneCreate) -> Zone:
     try:
-        ZoneShape(data.name, data.polygon, data.safety_distance_m)  # type: ignore[arg-type]
+        ZoneShape(data.name, data.polygon, data.safety_distance_m, radius_m=data.radius_m)  # type: ignore[arg-type]
     except ValueError as exc:
         raise Invalid(str(exc)) from exc
     if session.scalar(select(Zone.id).where(Zone.name == data.name)) is not None:
         raise Conflict(f"a zone named {data.name!r} exists")
-    zone = Zone(**data.model_dump())
+    zone = Zone(**data.columns())
     session.add(zone)
     session.commit()
     return zone

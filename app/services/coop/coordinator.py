@@ -132,7 +132,9 @@ class Coordinator:
         with self.session_factory() as session:
             if self._zones_dirty:
                 zones = [
-                    ZoneShape(z.name, z.polygon, z.safety_distance_m, floor=z.floor)
+                    ZoneShape(
+                        z.name, z.polygon, z.safety_distance_m, floor=z.floor, radius_m=z.radius_m
+                    )
                     for z in session.scalars(select(Zone))
                 ]
                 self.monitor.zones = zones
@@ -163,6 +165,7 @@ class Coordinator:
                 "task_id": task_id,
                 "robot_id": task.robot_id,
                 "target_id": task.target_id,
+                "arrive_tolerance_m": task.arrive_tolerance_m,
                 "goal": {
                     "x": float(status.goal[0]),
                     "y": float(status.goal[1]),

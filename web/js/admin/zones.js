@@ -57,7 +57,7 @@ export class ZonesSection extends AdminSection {
           el("td", { class: "num" }, String(zone.id)),
           el("th", { scope: "row" }, zone.name),
           el("td", {}, zone.floor),
-          el("td", { class: "num" }, String(zone.polygon.length)),
+          el("td", { class: "num" }, zone.radius_m ? `circle, r ${zone.radius_m} m` : String(zone.polygon.length)),
           el("td", { class: "num" }, String(zone.safety_distance_m)),
           el(
             "td",
