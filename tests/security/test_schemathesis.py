@@ -52,6 +52,7 @@ CROSS_FIELD: dict[str, str] = {
     "POST /api/v1/agents/{agent_id}/frames": "random bytes are not images",
     "POST /api/v1/agents/{agent_id}/events": "random bytes are rarely a valid event batch",
     "POST /api/v1/agents/{agent_id}/observations": "a valid observation may have no pose (422)",
+    "POST /api/v1/zones": "a polygon of >= 3 vertices, or a center with its radius_m",
     "POST /api/v1/tasks": "robot and target must be existing agents of the right kinds",
     "POST /api/v1/surveys": "the survey's agent must exist",
     "POST /api/v1/surveys/{survey_id}/apply": "anchors / accepted keys must be in the survey",
@@ -65,6 +66,8 @@ CROSS_FIELD: dict[str, str] = {
     "PUT /omlox/v2/zones/{zone_id}": "ground_control_points must be pairs that fit a "
     "georeference; the floor's own fields (name, type, floor) may not change",
     "PUT /omlox/v2/fences/{fence_id}": "region, name and floor must be the safety zone's",
+    "POST /omlox/v2/fences": "the floor must exist (zone_id or floor); a Point needs its "
+    "radius; the region a real polygon; name and id unused",
 }
 
 
