@@ -40,6 +40,10 @@ class Bus(Protocol):
 
     async def try_lead(self, name: str, ttl_s: float) -> bool: ...
 
+    async def put_mark(self, name: str, value: int, ttl_s: float) -> None: ...
+
+    async def get_mark(self, name: str) -> int | None: ...
+
 
 def _message(msg_type: str, seq: int, data: Any, fields: dict[str, Any]) -> dict[str, Any]:
     message: dict[str, Any] = {"type": msg_type, "seq": seq, **fields}
@@ -54,6 +58,7 @@ class LocalBus:
     def __init__(self, deliver: Deliver, current_seq: Callable[[], int]) -> None:
         self._deliver = deliver
         self._current_seq = current_seq
+        self._marks: dict[str, int] = {}
 
     async def start(self) -> None:
         return None
@@ -77,6 +82,12 @@ class LocalBus:
 
     async def try_lead(self, name: str, ttl_s: float) -> bool:
         return True
+
+    async def put_mark(self, name: str, value: int, ttl_s: float) -> None:
+        self._marks[name] = value
+
+    async def get_mark(self, name: str) -> int | None:
+        return self._marks.get(name)
 
 
 # KEYS[1] counter, KEYS[2] stream; ARGV[1] approximate maxlen, ARGV[2..] bodies (JSON without
@@ -230,6 +241,21 @@ class RedisBus:
         except Exception:
             return False
         return False
+
+    async def put_mark(self, name: str, value: int, ttl_s: float) -> None:
+        """Record a number for whichever replica needs it next (e.g. the last ``seq`` a lease
+        holder's job finished), kept ``ttl_s``; Redis away: not recorded."""
+        key = f"{self._counter.rsplit(':', 2)[0]}:mark:{name}"
+        with contextlib.suppress(Exception):
+            await self._redis.set(key, str(int(value)), px=int(ttl_s * 1000))
+
+    async def get_mark(self, name: str) -> int | None:
+        key = f"{self._counter.rsplit(':', 2)[0]}:mark:{name}"
+        try:
+            value = await self._redis.get(key)
+        except Exception:
+            return None
+        return int(value) if value is not None else None
 
     async def _read_forever(self) -> None:
         backoff = 0.1

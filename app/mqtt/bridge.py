@@ -11,9 +11,14 @@ Out (``P`` = ``VLP_MQTT_PREFIX``, default ``vlp``):
 - ``P/agents/{agent_id}/answers``: the answer to each observation that came in over MQTT, QoS 1.
 
 Replicas: each reads the whole live stream, so one publishes (it holds the bus's
-``mqtt-bridge`` lease, renewed every second; another takes over within ``LEASE_TTL_S`` if it
-goes, and what was published in between is not sent again); observations come in through a
-shared subscription (``$share/P-hub/...``: each to one replica).
+``mqtt-bridge`` lease, renewed every second, and records beside it the last ``seq`` it
+published); another takes over within ``LEASE_TTL_S`` if it goes. A standing-by replica holds
+the last ``REPLAY_WINDOW_S`` of QoS 1 messages (and each agent's latest pose) it would have
+published; taking over, it publishes those after the recorded ``seq`` first, in order: nothing
+is lost in the handover, and what is sent twice (at most the second before the recorded
+``seq``) carries the same ``seq`` and event ``id`` (MQTT QoS 1 is at-least-once anyway).
+Observations come in through a shared subscription (``$share/P-hub/...``: each to one
+replica).
 
 In: ``P/agents/{agent_id}/observations``, QoS 1: ``{"token": "<the agent's token>",
 "observation": {...}}`` (the body of ``POST /api/v1/agents/{id}/observations``). The token
@@ -42,7 +47,9 @@ import contextlib
 import logging
 import socket
 import ssl
+import time
 import uuid
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import parse_qs, unquote, urlsplit
@@ -63,6 +70,13 @@ log = logging.getLogger(__name__)
 #: The bus lease of the replica that publishes, and how long it holds without renewal (s).
 LEASE = "mqtt-bridge"
 LEASE_TTL_S = 3.0
+#: The bus mark of the last ``seq`` the lease holder published, and how long it is kept (s).
+MARK = "mqtt-bridge-seq"
+MARK_TTL_S = 3600.0
+#: What a standby keeps to publish if it takes over: the last seconds of the stream, at most
+#: ``REPLAY_MAX`` QoS 1 messages (beyond: the oldest dropped, counted).
+REPLAY_WINDOW_S = 3 * LEASE_TTL_S
+REPLAY_MAX = 20_000
 
 
 @dataclass(frozen=True)
@@ -152,9 +166,16 @@ class MqttBridge:
             "refused": 0,
             "auth_failures": 0,
             "standby_skipped": 0,
+            "replayed": 0,
+            "replay_dropped": 0,
         }
         #: Whether this replica publishes (one replica does, cluster-wide: the bus's lease).
         self.leading = False
+        #: The last seq published (the leader), or held for a takeover (a standby): QoS 1
+        #: messages as (monotonic time, seq, topic, payload, qos, retain), and poses by topic.
+        self.last_seq = 0
+        self._held: deque[tuple[float, int, str, bytes, int, bool]] = deque()
+        self._held_poses: dict[str, tuple[float, int, bytes]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._reader: HubReader | None = None
@@ -287,9 +308,31 @@ class MqttBridge:
         while True:
             await asyncio.sleep(LEASE_TTL_S / 3)
             leading = await self.state.bus.try_lead(LEASE, LEASE_TTL_S)
-            if leading != self.leading:
-                log.info("mqtt bridge %s", "publishing" if leading else "standing by")
-            self.leading = leading
+            if leading and self.leading:
+                await self.state.bus.put_mark(MARK, self.last_seq, MARK_TTL_S)
+            elif leading:
+                await self.take_over()
+            elif self.leading:
+                log.info("mqtt bridge standing by")
+                self.leading = False
+
+    async def take_over(self) -> None:
+        """Become the publisher: first what the last one did not publish (held here, after
+        its recorded seq), in stream order."""
+        mark = await self.state.bus.get_mark(MARK) or 0
+        if mark > self.state.hub.seq:
+            mark = 0  # the bus's numbering started again (Redis restarted): all that is held
+        self._forget_old(time.monotonic())
+        items = [(seq, t, p, q, r) for _, seq, t, p, q, r in self._held if seq > mark]
+        items += [(seq, t, p, 0, True) for t, (_, seq, p) in self._held_poses.items() if seq > mark]
+        items.sort(key=lambda item: item[0])
+        for _, topic, payload, qos, retain in items:
+            self._publish(topic, payload, qos, retain)
+        self.stats["replayed"] += len(items)
+        self._held.clear()
+        self._held_poses.clear()
+        log.info("mqtt bridge publishing (%d held messages after seq %d sent)", len(items), mark)
+        self.leading = True
 
     async def _run(self) -> None:
         assert self._reader is not None
@@ -297,10 +340,39 @@ class MqttBridge:
             messages = await self._reader.get()
             if not self.leading:
                 self.stats["standby_skipped"] += len(messages)
+                self._hold(messages)
                 continue
             for message in messages:
                 for topic, payload, qos, retain in self.outgoing(message):
                     self._publish(topic, payload, qos, retain)
+                seq = message.get("seq")
+                if isinstance(seq, int):
+                    self.last_seq = seq
+
+    def _hold(self, messages: list[dict[str, Any]]) -> None:
+        """A standby keeps what it would have published, for a takeover."""
+        now = time.monotonic()
+        for message in messages:
+            seq = message.get("seq")
+            if not isinstance(seq, int):
+                continue
+            for topic, payload, qos, retain in self.outgoing(message):
+                if qos == 0:
+                    self._held_poses[topic] = (now, seq, payload)
+                else:
+                    if len(self._held) >= REPLAY_MAX:
+                        self._held.popleft()
+                        self.stats["replay_dropped"] += 1
+                    self._held.append((now, seq, topic, payload, qos, retain))
+        self._forget_old(now)
+
+    def _forget_old(self, now: float) -> None:
+        while self._held and now - self._held[0][0] > REPLAY_WINDOW_S:
+            self._held.popleft()
+        if len(self._held_poses) > REPLAY_MAX:
+            old = [t for t, (at, _, _) in self._held_poses.items() if now - at > REPLAY_WINDOW_S]
+            for topic in old:
+                del self._held_poses[topic]
 
     def outgoing(self, message: dict[str, Any]) -> list[tuple[str, bytes, int, bool]]:
         """What one live message becomes on the broker: (topic, payload, qos, retain)."""

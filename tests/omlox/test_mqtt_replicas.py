@@ -88,3 +88,63 @@ def test_one_replica_publishes_observations_answered_once(
             assert sum(br.stats["standby_skipped"] for br in bridges) >= 10
     finally:
         listener.close()
+
+
+def test_a_standby_taking_over_publishes_what_the_leader_did_not(
+    settings: Settings, broker: Broker, redis_url: str
+) -> None:
+    """The publishing replica's bridge dies (no lease renewal, nothing published): the other
+    takes the lease and publishes first the event raised in between, once, and the agents'
+    latest poses."""
+    listener = Listener(broker.port)
+    shared = settings.model_copy(
+        update={
+            "mqtt_url": f"mqtt://127.0.0.1:{broker.port}",
+            "redis_url": redis_url,
+            "redis_prefix": f"vlptest:{uuid.uuid4().hex[:8]}",
+        }
+    )
+    try:
+        with make_client(shared) as a, make_client(shared) as b:
+            clients = {id(c.app.state.mqtt): c for c in (a, b)}  # type: ignore[attr-defined]
+            bridges = [c.app.state.mqtt for c in (a, b)]  # type: ignore[attr-defined]
+            wait(lambda: all(br.stats["connects"] for br in bridges))
+            leader = next(br for br in bridges if br.leading)
+            standby = next(br for br in bridges if not br.leading)
+            create_lamps(a, grid_lamps())
+            robot, _ = create_agent(a, "robot-1", "robot", height_m=0.2)
+            person, _ = create_agent(a, "alice", "phone")
+            t0 = time.time() - 5.0
+            far = [
+                uwb_location(robot, 1.0, 1.0, t0),
+                uwb_location(person, 6.0, 1.0, t0, provider_id="ble-9"),
+            ]
+            assert (
+                a.put("/omlox/v2/providers/locations", json=far, headers=ADMIN_HEADERS).status_code
+                == 204
+            )
+            wait(lambda: listener.on(lambda t: t == f"vlp/0/{person}/pose"))
+            time.sleep(1.5)  # the leader has recorded the seq it published since
+
+            async def crash() -> None:
+                for task in leader._tasks:  # the lease is not given up: it runs out
+                    task.cancel()
+
+            clients[id(leader)].portal.call(crash)  # type: ignore[union-attr]
+            near = [
+                uwb_location(robot, 5.7, 1.0, t0 + 1.0),
+                uwb_location(person, 6.0, 1.0, t0 + 1.0, provider_id="ble-9"),
+            ]
+            r = clients[id(standby)].put(
+                "/omlox/v2/providers/locations", json=near, headers=ADMIN_HEADERS
+            )
+            assert r.status_code == 204, r.text
+            events = wait(lambda: listener.on(lambda t: t == "vlp/events/proximity"), 20.0)
+            assert standby.leading and standby.stats["replayed"] >= 1
+            time.sleep(1.0)  # a second copy would have come by now
+            events = listener.on(lambda t: t == "vlp/events/proximity")
+            assert len(events) == 1, events
+            poses = listener.on(lambda t: t == f"vlp/0/{robot}/pose")
+            assert poses[-1]["x"] > 3.0  # the robot's latest pose, published on the takeover
+    finally:
+        listener.close()
