@@ -704,17 +704,68 @@ def _inside(state: AppState, live: OmloxLive, shape: FenceShape, spatial: bool) 
     return set(_inside_now(state, shape)) if spatial else _inside_by_events(live, shape.id)
 
 
+def _fence_wgs84(live: OmloxLive, body: dict[str, Any]) -> dict[str, Any] | None:
+    """A fence with its region in WGS84 (``radius`` stays metres), or None when its floor has
+    no georeference."""
+    georef = live.georefs.get((body.get("properties") or {}).get("vlp_floor"))
+    if georef is None:
+        return None
+    region = body["region"]
+    if region["type"] == "Point":
+        lonlat = georef.to_wgs84(np.array([region["coordinates"]], dtype=float))[0].tolist()
+        coords: Any = lonlat
+    else:
+        ring = georef.to_wgs84(np.array(region["coordinates"][0], dtype=float)).tolist()
+        coords = [ring]
+    return body | {"region": {"type": region["type"], "coordinates": coords}, "crs": WGS84}
+
+
+def _fences_in_crs(live: OmloxLive, bodies: list[dict[str, Any]], crs: str | None) -> list[Any]:
+    """Fences in ``crs``; in WGS84 those of floors without georeference are left out."""
+    if crs != WGS84:
+        return bodies
+    out = [_fence_wgs84(live, b) for b in bodies]
+    return [b for b in out if b is not None]
+
+
+def _fence_in_crs(live: OmloxLive, body: dict[str, Any], crs: str | None) -> dict[str, Any]:
+    if crs != WGS84:
+        return body
+    out = _fence_wgs84(live, body)
+    if out is None:
+        floor = (body.get("properties") or {}).get("vlp_floor")
+        raise OmloxError(400, f"crs {WGS84}: floor {floor!r} is not georeferenced")
+    return out
+
+
 @router.get("/fences")
 @router.get("/fences/summary")
-async def fences(state: StateDep, live: LiveDep, _: ViewerDep) -> list[dict[str, Any]]:
+async def fences(
+    state: StateDep, live: LiveDep, _: ViewerDep, crs: Crs | None = None
+) -> list[dict[str, Any]]:
     """The safety zones (polygons or circles) and the areas of active rendezvous tasks (a
-    ``Point`` at the task's target, moving with it, ``radius`` its arrival tolerance)."""
-    return [f.body for f in await _all_fences(state, live)]
+    ``Point`` at the task's target, moving with it, ``radius`` its arrival tolerance); with
+    ``crs`` ``EPSG:4326`` their regions in WGS84 (fences of floors without a georeference left
+    out)."""
+    return _fences_in_crs(live, [f.body for f in await _all_fences(state, live)], crs)
 
 
 @router.get("/fences/{fence_id}")
-async def fence(fence_id: str, state: StateDep, live: LiveDep, _: ViewerDep) -> dict[str, Any]:
-    return (await _find_fence(state, live, fence_id)).body
+async def fence(
+    fence_id: str,
+    state: StateDep,
+    live: LiveDep,
+    _: ViewerDep,
+    crs: Crs | None = None,
+    geojson: bool = False,
+) -> dict[str, Any]:
+    """A fence; ``crs`` as ``GET /fences`` (a floor without georeference: 400); ``geojson``:
+    as a GeoJSON Feature (the region its geometry, the rest its properties)."""
+    body = _fence_in_crs(live, (await _find_fence(state, live, fence_id)).body, crs)
+    if geojson:
+        rest = {k: v for k, v in body.items() if k != "region"}
+        return {"type": "Feature", "geometry": body["region"], "properties": rest}
+    return body
 
 
 class FenceIn(BaseModel):
@@ -1033,11 +1084,13 @@ async def trackable_fences(
     live: LiveDep,
     _: ViewerDep,
     spatial_query: bool = False,
+    crs: Crs | None = None,
 ) -> list[dict[str, Any]]:
     """The fences the trackable is inside (as ``/fences/{id}/trackables`` says it)."""
     agent = await _find_agent(state, trackable_id)
-    return [
+    bodies = [
         shape.body
         for shape in await _all_fences(state, live)
         if agent[0] in _inside(state, live, shape, spatial_query)
     ]
+    return _fences_in_crs(live, bodies, crs)

@@ -177,6 +177,30 @@ def test_fence_in_wgs84_on_a_georeferenced_floor(omlox_scene: dict[str, Any]) ->
     assert r.status_code == 201, r.text
     x, y = r.json()["region"]["coordinates"]
     assert abs(x) < 0.05 and abs(y) < 0.05  # the ground control point at the local origin
+    fid = r.json()["id"]
+    # Served back in WGS84, and as a GeoJSON Feature.
+    got = client.get(f"/omlox/v2/fences/{fid}?crs=EPSG:4326", headers=ADMIN_HEADERS).json()
+    validate("Fence", got)
+    assert got["crs"] == "EPSG:4326" and got["radius"] == 1.0
+    assert got["region"]["coordinates"] == pytest.approx([8.0, 48.0], abs=1e-6)
+    listed = client.get("/omlox/v2/fences?crs=EPSG:4326", headers=ADMIN_HEADERS).json()
+    assert [f["id"] for f in listed] == [fid]
+    feature = client.get(f"/omlox/v2/fences/{fid}?geojson=true", headers=ADMIN_HEADERS).json()
+    assert feature["type"] == "Feature" and feature["geometry"]["type"] == "Point"
+    assert feature["properties"]["id"] == fid
+
+
+def test_fence_in_wgs84_needs_a_georeferenced_floor(omlox_scene: dict[str, Any]) -> None:
+    client = omlox_scene["client"]
+    r = client.post(
+        "/omlox/v2/fences",
+        json={"region": POINT, "radius": 1.0, "floor": 0},
+        headers=ADMIN_HEADERS,
+    )
+    fid = r.json()["id"]
+    one = client.get(f"/omlox/v2/fences/{fid}?crs=EPSG:4326", headers=ADMIN_HEADERS)
+    assert one.status_code == 400 and "georeferenced" in one.json()["message"]
+    assert client.get("/omlox/v2/fences?crs=EPSG:4326", headers=ADMIN_HEADERS).json() == []
 
 
 def test_circle_fence_events(omlox_scene: dict[str, Any]) -> None:
