@@ -21,7 +21,7 @@ from app.positioning.decoding.classical import FDMADecoder, ITFDecoder
 from app.positioning.decoding.cnn import CnnDecoder
 from app.positioning.decoding.registry import RegistryDecoder
 from app.positioning.decoding.roi import LampRegion, centre_reliable, detect_regions
-from app.positioning.decoding.verified import verified_decoders
+from app.positioning.decoding.verified import VerifiedCnnDecoder, verified_decoders
 
 
 @dataclass(frozen=True)
@@ -115,9 +115,16 @@ def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
 def _first_firm(
     chain: Sequence[Decoder], img: ImageArray, reg: LampRegion, ctx: DecodeContext
 ) -> LampDecode | None:
-    """The first answer of ``chain`` that is not ambiguous, else its first ambiguous one."""
+    """The first answer of ``chain`` that is not ambiguous, else its first ambiguous one.
+
+    After an ambiguous answer (a partial view the registry cannot decide alone) the CNN
+    decoders are skipped: their matched-filter confirmation never made one firm (0 of 82
+    partial views over 40 randomised frames, ``bench/detector_domain.py``'s frames) and cost
+    4.7 ms each; FDMA still runs (an FDMA lamp's stripes may look like a partial ITF code)."""
     fallback: LampDecode | None = None
     for dec in chain:
+        if fallback is not None and isinstance(dec, VerifiedCnnDecoder):
+            continue
         res = dec.decode(img, reg, ctx)
         if res is None:
             continue
