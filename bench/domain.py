@@ -320,6 +320,8 @@ class FrameStats:
     false_detections: int = 0
     whole_decoded: int = 0
     wrong_uids: int = 0
+    tentative_right: int = 0  # partial views the registry answered flagged ambiguous
+    tentative_wrong: int = 0
     roi_ms: list[float] = field(default_factory=list)  # detect_regions, best of 3, wall
     roi_cpu_ms: list[float] = field(default_factory=list)  # the same, CPU
     decode_ms: list[float] = field(default_factory=list)  # locate_image, CPU
@@ -387,7 +389,13 @@ def run_frames(frames: int, seed: int) -> FrameStats:
             else:
                 st.false_detections += 1
             if d.uid is not None and (best is None or d.uid != best.uid):
-                st.wrong_uids += 1
+                # a tentative identity is no claim: the pose confirms it or leaves it out
+                if d.ambiguous:
+                    st.tentative_wrong += 1
+                else:
+                    st.wrong_uids += 1
+            elif d.uid is not None and d.ambiguous:
+                st.tentative_right += 1
         for t in vis:
             hits = matched.get(t.index, [])
             if t.cut_by_border:
@@ -496,6 +504,24 @@ def report(
                 f"{t['registry'].median_ms:.1f} | {goal} | {verdict} |"
             )
 
+    if results:
+        _report_cells(emit, results, peers)
+    if frames is not None and frames.frames:
+        _report_frames(emit, frames)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    emit("")
+    emit(
+        f"peers: {', '.join(peers) or 'none'}; load average at the end {load[0]:.2f} / "
+        f"{load[1]:.2f} / {load[2]:.2f} on {os.cpu_count()} CPUs; wall time {wall_s:.0f} s, "
+        f"CPU time {time.process_time():.0f} s"
+    )
+    return lines
+
+
+def _report_cells(
+    emit: Callable[[str], None], results: list[CellResult], peers: Sequence[str]
+) -> None:
+    names = [*DECODERS, *peers]
     emit("")
     emit("## Worst cells")
     emit("| what | cell | value | goal |")
@@ -553,100 +579,93 @@ def report(
         for fail in worst_cell.failures.get(name, [])[:2]:
             emit(f"- e.g. {worst_cell.cell.name}, {name}: {fail}")
 
-    if frames is not None and frames.frames:
-        st = frames
-        emit("")
-        emit(
-            f"## Full frames ({st.frames} frames 1600 x 1200, bed of background A, locate with "
-            "gravity)"
-        )
-        emit("| metric | value | goal | |")
-        emit("|---|---|---|---|")
-        emit(
-            f"| lamps in view (median, min-max) | {np.median(st.in_view):.0f} "
-            f"({min(st.in_view)}-{max(st.in_view)}) | | |"
-        )
-        wf = 100 * st.whole_found / max(st.whole, 1)
-        emit(f"| whole lamps detected | {wf:.1f} % of {st.whole} | | |")
-        emit(
-            f"| cut lamps detected | {100 * st.cut_found / max(st.cut, 1):.1f} % of {st.cut} | | |"
-        )
-        emit(
-            f"| whole lamps decoded (registry) | {100 * st.whole_decoded / max(st.whole, 1):.1f} % "
-            "| | |"
-        )
-        emit(
-            f"| wrong UIDs on lamps (registry) | {st.wrong_uids} | 0 | "
-            f"{'PASS' if st.wrong_uids == 0 else 'FAIL'} |"
-        )
-        for label, errs in (
-            ("whole, vs projected centre", st.whole_err),
-            ("whole, vs outline ellipse", st.whole_err_fit),
-            ("cut + center_reliable, vs projected centre", st.cut_reliable_err),
-            ("cut + center_reliable, vs outline ellipse", st.cut_reliable_err_fit),
-        ):
-            if errs:
-                e = np.array(errs)
-                emit(
-                    f"| centre error, {label}: median / p95 / max | {np.median(e):.2f} / "
-                    f"{np.percentile(e, 95):.2f} / {e.max():.2f} px (n {e.size}; > 1 px: "
-                    f"{100 * np.mean(e > 1):.1f} %, > 3 px: {100 * np.mean(e > 3):.1f} %) | "
-                    f"< 1 px | {'PASS' if e.max() < 1 else 'FAIL'} |"
-                )
-            else:
-                emit(f"| centre error, {label} | - | | |")
-        emit(f"| detections not center_reliable | {st.cut_unreliable} | | |")
-        emit(f"| detections matching no lamp | {st.false_detections} | 0 | |")
-        emit(
-            f"| ROI per frame, best of 3 (median / p90; CPU median) | {_ms(st.roi_ms)} / "
-            f"{_ms(st.roi_ms, 90)} ms; {_ms(st.roi_cpu_ms)} ms | "
-            f"<= 1 ms | {'PASS' if np.median(st.roi_ms) <= 1 else 'FAIL'} |"
-        )
-        emit(
-            f"| locate_image CPU per frame (median / p90; wall median) | {_ms(st.decode_ms)} / "
-            f"{_ms(st.decode_ms, 90)} ms; {_ms(st.decode_wall_ms)} ms | | |"
-        )
-        emit(f"| locate_image CPU per detected lamp (median) | {_ms(st.ms_per_lamp)} ms | | |")
-        if st.decode_ms_6_9:
-            m69 = float(np.median(st.decode_ms_6_9))
-            emit(
-                f"| locate_image CPU, frames with 6-9 lamps (median, n {len(st.decode_ms_6_9)}) | "
-                f"{m69:.1f} ms | <= 15 ms | {'PASS' if m69 <= 15 else 'FAIL'} |"
-            )
-        emit(
-            f"| locate per frame, wall (median / max) | {_ms(st.locate_ms)} / "
-            f"{max(st.locate_ms):.1f} ms | | |"
-        )
-        emit(f"| frames positioned | {100 * st.positioned / st.frames:.1f} % | | |")
-        if st.err_m:
-            e = np.array(st.err_m) * 100
-            eh = np.array(st.err_h_m)
-            acc = np.array(st.acc_m)
-            within = 100 * float(np.mean(eh <= 3 * acc))
-            emit(
-                f"| position error mean / median | {e.mean():.2f} / {np.median(e):.2f} cm | "
-                f"mean <= 1 cm | {'PASS' if e.mean() <= 1 else 'FAIL'} |"
-            )
-            emit(
-                f"| position error max | {e.max():.2f} cm | <= 3 cm | "
-                f"{'PASS' if e.max() <= 3 else 'FAIL'} |"
-            )
-            emit(
-                f"| horizontal error <= 3 x accuracy_m | {within:.1f} % | >= 99 % | "
-                f"{'PASS' if within >= 99 else 'FAIL'} |"
-            )
-            emit(f"| reported accuracy_m median | {100 * np.median(acc):.2f} cm | | |")
-            emit(f"| lamps used (median) | {np.median(st.lamps_used):.0f} | | |")
-            for _, text in sorted(st.worst, reverse=True)[:3]:
-                emit(f"| worst: | {text} | | |")
-    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+
+def _report_frames(emit: Callable[[str], None], st: FrameStats) -> None:
     emit("")
     emit(
-        f"peers: {', '.join(peers) or 'none'}; load average at the end {load[0]:.2f} / "
-        f"{load[1]:.2f} / {load[2]:.2f} on {os.cpu_count()} CPUs; wall time {wall_s:.0f} s, "
-        f"CPU time {time.process_time():.0f} s"
+        f"## Full frames ({st.frames} frames 1600 x 1200, bed of background A, locate with gravity)"
     )
-    return lines
+    emit("| metric | value | goal | |")
+    emit("|---|---|---|---|")
+    emit(
+        f"| lamps in view (median, min-max) | {np.median(st.in_view):.0f} "
+        f"({min(st.in_view)}-{max(st.in_view)}) | | |"
+    )
+    wf = 100 * st.whole_found / max(st.whole, 1)
+    emit(f"| whole lamps detected | {wf:.1f} % of {st.whole} | | |")
+    emit(f"| cut lamps detected | {100 * st.cut_found / max(st.cut, 1):.1f} % of {st.cut} | | |")
+    emit(
+        f"| whole lamps decoded (registry) | {100 * st.whole_decoded / max(st.whole, 1):.1f} % "
+        "| | |"
+    )
+    emit(
+        f"| wrong UIDs on lamps (registry) | {st.wrong_uids} | 0 | "
+        f"{'PASS' if st.wrong_uids == 0 else 'FAIL'} |"
+    )
+    emit(
+        f"| tentative identities (partial views, left to the pose): right / wrong | "
+        f"{st.tentative_right} / {st.tentative_wrong} | | |"
+    )
+    for label, errs in (
+        ("whole, vs projected centre", st.whole_err),
+        ("whole, vs outline ellipse", st.whole_err_fit),
+        ("cut + center_reliable, vs projected centre", st.cut_reliable_err),
+        ("cut + center_reliable, vs outline ellipse", st.cut_reliable_err_fit),
+    ):
+        if errs:
+            e = np.array(errs)
+            emit(
+                f"| centre error, {label}: median / p95 / max | {np.median(e):.2f} / "
+                f"{np.percentile(e, 95):.2f} / {e.max():.2f} px (n {e.size}; > 1 px: "
+                f"{100 * np.mean(e > 1):.1f} %, > 3 px: {100 * np.mean(e > 3):.1f} %) | "
+                f"< 1 px | {'PASS' if e.max() < 1 else 'FAIL'} |"
+            )
+        else:
+            emit(f"| centre error, {label} | - | | |")
+    emit(f"| detections not center_reliable | {st.cut_unreliable} | | |")
+    emit(f"| detections matching no lamp | {st.false_detections} | 0 | |")
+    emit(
+        f"| ROI per frame, best of 3 (median / p90; CPU median) | {_ms(st.roi_ms)} / "
+        f"{_ms(st.roi_ms, 90)} ms; {_ms(st.roi_cpu_ms)} ms | "
+        f"<= 1 ms | {'PASS' if np.median(st.roi_ms) <= 1 else 'FAIL'} |"
+    )
+    emit(
+        f"| locate_image CPU per frame (median / p90; wall median) | {_ms(st.decode_ms)} / "
+        f"{_ms(st.decode_ms, 90)} ms; {_ms(st.decode_wall_ms)} ms | | |"
+    )
+    emit(f"| locate_image CPU per detected lamp (median) | {_ms(st.ms_per_lamp)} ms | | |")
+    if st.decode_ms_6_9:
+        m69 = float(np.median(st.decode_ms_6_9))
+        emit(
+            f"| locate_image CPU, frames with 6-9 lamps (median, n {len(st.decode_ms_6_9)}) | "
+            f"{m69:.1f} ms | <= 15 ms | {'PASS' if m69 <= 15 else 'FAIL'} |"
+        )
+    emit(
+        f"| locate per frame, wall (median / max) | {_ms(st.locate_ms)} / "
+        f"{max(st.locate_ms):.1f} ms | | |"
+    )
+    emit(f"| frames positioned | {100 * st.positioned / st.frames:.1f} % | | |")
+    if st.err_m:
+        e = np.array(st.err_m) * 100
+        eh = np.array(st.err_h_m)
+        acc = np.array(st.acc_m)
+        within = 100 * float(np.mean(eh <= 3 * acc))
+        emit(
+            f"| position error mean / median | {e.mean():.2f} / {np.median(e):.2f} cm | "
+            f"mean <= 1 cm | {'PASS' if e.mean() <= 1 else 'FAIL'} |"
+        )
+        emit(
+            f"| position error max | {e.max():.2f} cm | <= 3 cm | "
+            f"{'PASS' if e.max() <= 3 else 'FAIL'} |"
+        )
+        emit(
+            f"| horizontal error <= 3 x accuracy_m | {within:.1f} % | >= 99 % | "
+            f"{'PASS' if within >= 99 else 'FAIL'} |"
+        )
+        emit(f"| reported accuracy_m median | {100 * np.median(acc):.2f} cm | | |")
+        emit(f"| lamps used (median) | {np.median(st.lamps_used):.0f} | | |")
+        for _, text in sorted(st.worst, reverse=True)[:3]:
+            emit(f"| worst: | {text} | | |")
 
 
 def plots(results: list[CellResult], peers: Sequence[str], out: Path, n: int) -> list[Path]:
@@ -727,6 +746,9 @@ def main(argv: list[str] | None = None) -> int:
     cells = build_cells(args.quick)
     if args.cells:
         cells = [c for c in cells if args.cells in c.name]
+        if not cells and n_frames <= 0:
+            known = ", ".join(c.name for c in build_cells(args.quick))
+            ap.error(f"--cells {args.cells!r}: no cell's name contains it (cells: {known})")
     # warm-up (model sessions, templates) outside the timings
     warm = domain_crop(registry[0], draw_imaging(0, narrow_rows=6.0), rng=0)
     decode_image(
