@@ -74,12 +74,11 @@ def test_classical_reads_lightly_blurred_crops_of_any_tone(tone: str) -> None:
 def test_window_matches_is_a_plain_search() -> None:
     lv = all_tau_levels().astype(np.uint8)
     rng = np.random.default_rng(12)
-    for _ in range(6):
-        uid, start, length = (
-            int(rng.integers(10000)),
-            int(rng.integers(55)),
-            int(rng.integers(5, 56)),
-        )
+    cases = [(int(rng.integers(10000)), int(rng.integers(55)), int(rng.integers(5, 56)))
+             for _ in range(6)]  # fmt: skip
+    # windows of one byte or less, exactly one, one and a bit, the whole frame; wrapping
+    cases += [(1234, 0, 1), (5081, 54, 7), (427, 50, 8), (9999, 48, 9), (1, 3, 55), (77, 30, 40)]
+    for uid, start, length in cases:
         want = np.roll(lv[uid], -start)[:length]
         hits: set[int] = set()
         for frames in (lv, lv[:, ::-1]):

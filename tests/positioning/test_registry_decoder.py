@@ -8,7 +8,9 @@ from app.positioning.decoding.base import DecodeContext, stripe_profile
 from app.positioning.decoding.registry import (
     RegistryDecoder,
     all_tau_levels,
+    all_templates,
     estimate_frame_period,
+    templates,
 )
 from app.positioning.decoding.roi import detect_regions
 from app.positioning.itf import encode_uid
@@ -19,11 +21,29 @@ REG = sorted({f"{int(x):04d}" for x in np.random.default_rng(7).choice(10000, 10
 
 def test_tau_table_matches_codec() -> None:
     table = all_tau_levels()
-    for uid in ("0000", "1234", "9999", "0427", "5081"):
+    assert table.shape == (10000, 55) and table.dtype == np.float64
+    for i in range(10000):  # every UID (the table is built without the codec)
         row: list[float] = []
-        for on, w in encode_uid(uid):
+        for on, w in encode_uid(f"{i:04d}"):
             row += [1.0 if on else 0.0] * w
-        assert np.array_equal(table[int(uid)], row)
+        assert np.array_equal(table[i], row), i
+
+
+def test_templates_exact_and_the_10000_table_rounded_once() -> None:
+    """The candidates' templates are float64, the rfft of the frame's levels; the table of all
+    10,000 (the outsiders') holds the same values rounded to complex64, read-only."""
+    idx = np.arange(3, 10000, 97)
+    exact = templates(idx, 4)
+    wave = np.repeat(all_tau_levels()[idx], 4, axis=1)
+    want = np.fft.rfft(wave, axis=1)
+    want[:, 0] = 0.0
+    assert exact.dtype == np.complex128 and np.array_equal(exact, want)
+    table = all_templates(4)
+    assert table.dtype == np.complex64 and table.shape == (10000, 111)
+    assert not table.flags.writeable
+    assert np.array_equal(table[idx], exact.astype(np.complex64))
+    assert float(np.abs(table[idx] - exact).max()) <= 1e-6 * float(np.abs(exact).max())
+    assert np.array_equal(RegistryDecoder()._templates(tuple(f"{i:04d}" for i in idx)), exact)
 
 
 def _crop(uid: str, seed: int, **kw: object):  # type: ignore[no-untyped-def]

@@ -65,6 +65,7 @@ from app.positioning.itf import DIGIT_PATTERNS, FRAME_ELEMENTS, FRAME_TAU, valid
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]
+Complex64Array = NDArray[np.complex64]
 Float32Array = NDArray[np.float32]
 
 #: Box kernel widths (tau): motion blur projected onto the profile axis (0 = no blur).
@@ -80,9 +81,11 @@ _KERNEL_LIMIT: dict[str, float] = {"box": BOX_WIDTHS_TAU[-1] * 1.05,
 
 
 @functools.lru_cache(maxsize=1)
-def all_tau_levels() -> NDArray[np.float64]:
-    """ON (1) / OFF (0) level of every tau of one frame for all 10,000 UIDs, (10000, 55),
-    in emission order (row ``i`` is UID ``f"{i:04d}"``)."""
+def _tau_bits() -> NDArray[np.uint8]:
+    """ON (1) / OFF (0) level of every tau of one frame for all 10,000 UIDs, (10000, 55)
+    uint8, cached (read-only, 0.55 MB): what the tables below are built from. Each tau's
+    element is counted one element end at a time (a (10000, 55, 28) comparison of all of
+    them at once would take 15 MB while it is built)."""
     pats = np.array([DIGIT_PATTERNS[d] for d in range(10)], dtype=np.int64)  # (10, 5)
     i = np.arange(10000)
     d = np.stack([i // 1000, i // 100 % 10, i // 10 % 10, i % 10], axis=1)
@@ -94,19 +97,54 @@ def all_tau_levels() -> NDArray[np.float64]:
         widths[:, base + 1 : base + 10 : 2] = pats[d[:, b]]
     widths[:, 24:] = (3, 1, 1, 10)
     ends = np.cumsum(widths, axis=1)  # (10000, 28), last = 55
+    elem = np.zeros((10000, FRAME_TAU), dtype=np.uint8)  # element index of each tau, mod 2
     t = np.arange(FRAME_TAU)
-    elem = (ends[:, None, :] <= t[None, :, None]).sum(axis=2)  # element index of each tau
-    return np.asarray(elem % 2 == 0, dtype=np.float64)  # even elements are bars
+    for e in range(FRAME_ELEMENTS - 1):  # tau t lies past element e's end: one element on
+        elem ^= (ends[:, e : e + 1] <= t).view(np.uint8)
+    out = np.asarray(elem ^ 1, dtype=np.uint8)  # even elements are bars
+    out.setflags(write=False)
+    return out
+
+
+def all_tau_levels() -> NDArray[np.float64]:
+    """ON (1) / OFF (0) level of every tau of one frame for all 10,000 UIDs, (10000, 55),
+    in emission order (row ``i`` is UID ``f"{i:04d}"``); a new float64 array from the cached
+    :func:`_tau_bits`."""
+    return _tau_bits().astype(np.float64)
+
+
+#: Rows per block when a 10,000-UID table is built: the temporaries stay small (a whole
+#: table's would double the memory it takes while it is built, and stay with the allocator).
+_BUILD_ROWS = 500
+
+
+def templates(idx: NDArray[np.intp], bins_per_tau: int) -> ComplexArray:
+    """rfft (len(idx), F) of the frames of the UIDs ``idx`` (indices) sampled at
+    ``bins_per_tau`` bins per tau, mean removed (DC 0), float64: what every candidate of a
+    registry is scored with."""
+    wave = np.repeat(_tau_bits()[idx].astype(np.float64), bins_per_tau, axis=1)
+    spec = np.fft.rfft(wave, axis=1)
+    spec[:, 0] = 0.0
+    return spec
 
 
 @functools.lru_cache(maxsize=4)
-def all_templates(bins_per_tau: int) -> ComplexArray:
-    """rfft (10000, F) of every UID's frame sampled at ``bins_per_tau`` bins per tau, mean
-    removed."""
-    wave = np.repeat(all_tau_levels(), bins_per_tau, axis=1)
-    spec = np.fft.rfft(wave, axis=1)
-    spec[:, 0] = 0.0
-    return np.asarray(spec, dtype=np.complex128)
+def all_templates(bins_per_tau: int) -> Complex64Array:
+    """:func:`templates` of all 10,000 UIDs (row ``i`` is UID ``f"{i:04d}"``) in complex64,
+    cached (read-only): the outsiders of the open-set check are scored from it, and its
+    phase-free bounds built from it. complex64 holds it in 8.9 MB rather than 17.8: every
+    entry is a sum of at most 220 unit phasors (``|G| <= 96``) rounded to 6e-8 of itself,
+    which moves an outsider's rho by 2e-8 at most (measured on blurred, whole and partial
+    folds), far inside every margin of the decision rule. The candidates of a registry (all
+    10,000 for blind decoding) are scored with exact float64 rows (:func:`_registry_tables`),
+    and so are the few rows :meth:`RegistryDecoder._probe_fit` and
+    :meth:`RegistryDecoder._refit_rho` take."""
+    n_u = _tau_bits().shape[0]
+    out = np.empty((n_u, FRAME_TAU * bins_per_tau // 2 + 1), dtype=np.complex64)
+    for a in range(0, n_u, _BUILD_ROWS):
+        out[a : a + _BUILD_ROWS] = templates(np.arange(a, min(a + _BUILD_ROWS, n_u)), bins_per_tau)
+    out.setflags(write=False)
+    return out
 
 
 @functools.lru_cache(maxsize=32)
@@ -169,17 +207,10 @@ def _registry_tables(
     """Per registry (the candidate tuple), cached: the templates' rfft (U, F), and their
     magnitudes times the one-sided spectrum weights ``|G| w`` and ``|G|^2 w`` (U, F)."""
     idx = np.fromiter((int(u) for u in uids), dtype=np.intp, count=len(uids))
-    g = np.ascontiguousarray(all_templates(bins_per_tau)[idx])
+    g = templates(idx, bins_per_tau)  # float64, not the complex64 table's rows
     w = spec_weights(g.shape[1], FRAME_TAU * bins_per_tau)
     ga = np.abs(g)
     return g, ga * w, ga * ga * w
-
-
-@functools.lru_cache(maxsize=2)
-def _all_magnitudes(bins_per_tau: int) -> tuple[FloatArray, FloatArray]:
-    """``|G| w`` and ``|G|^2 w`` (10000, F) of every UID's template (see
-    :func:`_registry_tables`), cached."""
-    return _registry_tables(tuple(f"{i:04d}" for i in range(10000)), bins_per_tau)[1:]
 
 
 _OPEN_LOW = 40  # frequencies of the open-set check's first bound
@@ -187,21 +218,39 @@ _OPEN_SELECT = 1000  # more UIDs left than this: the second bound covers all 10,
 
 
 @functools.lru_cache(maxsize=2)
-def _all_low(bins_per_tau: int, n_low: int) -> tuple[Float32Array, Float32Array, float]:
-    """The first ``n_low`` frequencies of :func:`_all_magnitudes` as float32, and the largest
-    template energy ``max sum |G|^2 w`` (all UIDs have 24 ON tau of 55: nearly equal)."""
-    aw, a2w = _all_magnitudes(bins_per_tau)
-    return (np.ascontiguousarray(aw[:, :n_low], dtype=np.float32),
-            np.ascontiguousarray(a2w[:, :n_low], dtype=np.float32),
-            float(a2w.sum(axis=1).max()))  # fmt: skip
+def _all_magnitudes32(bins_per_tau: int) -> tuple[Float32Array, Float32Array, float]:
+    """``|G| w`` and ``|G|^2 w`` (10000, F) of every UID's template (see
+    :func:`_registry_tables`; of the templates of :func:`all_templates`, which the outsiders
+    are scored with) in float32 (the open-set check's phase-free bounds), and the largest
+    template energy ``max sum |G|^2 w`` (all UIDs have 24 ON tau of 55: nearly equal),
+    cached (read-only). Built a block of rows at a time: the float64 magnitudes of all 10,000
+    UIDs are never held (the exact bounds take those of the few UIDs they need,
+    :meth:`RegistryDecoder._exact_bounds`)."""
+    allg = all_templates(bins_per_tau)
+    n_u, n_f = allg.shape
+    w = spec_weights(n_f, FRAME_TAU * bins_per_tau)
+    aw = np.empty((n_u, n_f), dtype=np.float32)
+    a2w = np.empty((n_u, n_f), dtype=np.float32)
+    energy = 0.0
+    for a in range(0, n_u, _BUILD_ROWS):
+        ga = np.abs(allg[a : a + _BUILD_ROWS].astype(np.complex128))
+        ga_w = ga * w
+        aw[a : a + _BUILD_ROWS] = ga_w
+        ga_w *= ga  # |G|^2 w (w is 0, 1 or 2: the product is exact in either order)
+        a2w[a : a + _BUILD_ROWS] = ga_w
+        energy = max(energy, float(ga_w.sum(axis=1).max()))
+    aw.setflags(write=False)
+    a2w.setflags(write=False)
+    return aw, a2w, energy
 
 
 @functools.lru_cache(maxsize=2)
-def _all_magnitudes32(bins_per_tau: int) -> tuple[Float32Array, Float32Array]:
-    """:func:`_all_magnitudes` in float32 (the open-set check's all-frequency bound), cached."""
-    aw, a2w = _all_magnitudes(bins_per_tau)
-    return (np.ascontiguousarray(aw, dtype=np.float32),
-            np.ascontiguousarray(a2w, dtype=np.float32))  # fmt: skip
+def _all_low(bins_per_tau: int, n_low: int) -> tuple[Float32Array, Float32Array, float]:
+    """The first ``n_low`` frequencies of :func:`_all_magnitudes32` (contiguous: the
+    open-set check's first bound, on every acceptance), and the largest template energy."""
+    aw, a2w, energy = _all_magnitudes32(bins_per_tau)
+    return (np.ascontiguousarray(aw[:, :n_low]), np.ascontiguousarray(a2w[:, :n_low]),
+            energy)  # fmt: skip
 
 
 @functools.lru_cache(maxsize=64)
@@ -372,44 +421,59 @@ class _Fold:
     n_lines: int = 0  # profile lines folded
 
 
+_FRAME_MASK = np.uint64((1 << FRAME_TAU) - 1)
+
+
 @functools.lru_cache(maxsize=1)
-def _window_bytes() -> NDArray[np.uint8]:
-    """(8, 10000, 2, 55) uint8: for every UID, reading direction (0 its frame in emission
-    order, 1 reversed) and start tau ``s``, the levels of tau ``s + 8 k .. s + 8 k + 7``
-    (cyclic) as the bits of byte ``k`` (bit j = tau ``s + 8 k + j``). Cached (read-only)."""
-    lv = all_tau_levels().astype(np.uint8)  # (10000, 55)
-    both = np.stack([lv, lv[:, ::-1]], axis=1)  # (10000, 2, 55)
-    rep = np.concatenate([both, both, both], axis=2)  # enough for s + 63 < 165
-    out = np.zeros((8, 10000, 2, FRAME_TAU), dtype=np.uint8)
-    for k in range(8):
-        for j in range(8):
-            t = 8 * k + j
-            out[k] |= rep[:, :, t : t + FRAME_TAU] << np.uint8(j)
+def _frame_words() -> NDArray[np.uint64]:
+    """(10000, 2) uint64: every UID's frame read in either direction (0 in emission order, 1
+    reversed) as 55 bits (bit t = the level of tau t), cached (read-only)."""
+    bits = _tau_bits().astype(np.uint64)
+    both = np.stack([bits, bits[:, ::-1]], axis=1)  # (10000, 2, 55)
+    out = np.bitwise_or.reduce(both << np.arange(FRAME_TAU, dtype=np.uint64), axis=2)
+    out.setflags(write=False)
+    return np.asarray(out, dtype=np.uint64)
+
+
+@functools.lru_cache(maxsize=1)
+def _window_first_bytes() -> NDArray[np.uint8]:
+    """(10000, 2, 55) uint8: for every UID, reading direction and start tau ``s``, the levels
+    of tau ``s .. s + 7`` (cyclic) as the bits of a byte (bit j = tau ``s + j``): the first
+    filter of :func:`window_matches`, cached (read-only; 1.1 MB)."""
+    words = _frame_words()
+    s = np.arange(FRAME_TAU, dtype=np.uint64)
+    out = np.asarray(_rotated(words[:, :, None], s) & np.uint64(255), dtype=np.uint8)
     out.setflags(write=False)
     return out
+
+
+def _rotated(words: NDArray[np.uint64], start: NDArray[np.uint64]) -> NDArray[np.uint64]:
+    """Frames (55-bit words) rotated to begin at tau ``start`` (0 <= start < 55): bit j of
+    the result is tau ``start + j`` (cyclic)."""
+    left = np.uint64(FRAME_TAU) - start  # 55 at start 0: those bits fall past the mask
+    return ((words >> start) | (words << left)) & _FRAME_MASK
 
 
 def window_matches(uid: int, start: int, length: int) -> NDArray[np.intp]:
     """UIDs (indices, each once; ``uid`` itself included) whose frame, read in either
     direction, holds the ``length`` tau of ``uid``'s frame from tau ``start`` (cyclic) somewhere
     as they are: the codes that a view of that much of the frame cannot tell apart (a bit per
-    tau, the ON / OFF level; 1 <= ``length`` <= 55)."""
-    tab = _window_bytes()
-    want = tab[:, uid, 0, start % FRAME_TAU]  # (8,) the window's bytes
-    n_bytes = -(-length // 8)
-    last = length - 8 * (n_bytes - 1)
-    mask = np.uint8((1 << last) - 1) if last < 8 else np.uint8(255)
-    first = tab[0] if n_bytes > 1 else tab[0] & mask
-    hit = np.flatnonzero(first == (want[0] if n_bytes > 1 else want[0] & mask))
-    for k in range(1, n_bytes):
-        vals = tab[k].reshape(-1)[hit]
-        w = want[k]
-        if k == n_bytes - 1:
-            vals = vals & mask
-            w = w & mask
-        hit = hit[vals == w]
-        if hit.size == 0:
-            break
+    tau, the ON / OFF level; 1 <= ``length`` <= 55). The windows whose first 8 tau match
+    (:func:`_window_first_bytes`) are then compared whole, as 55-bit words."""
+    words = _frame_words()
+    frame, begin = int(words[uid, 0]), start % FRAME_TAU
+    want = ((frame >> begin) | (frame << (FRAME_TAU - begin))) & ((1 << FRAME_TAU) - 1)
+    first = _window_first_bytes()
+    if length < 8:
+        low = np.uint8((1 << length) - 1)
+        hit = np.flatnonzero((first & low) == np.uint8(want & int(low)))
+    else:
+        hit = np.flatnonzero(first == np.uint8(want & 255))
+        if length > 8 and hit.size:
+            mask = np.uint64((1 << length) - 1)
+            row, at = np.divmod(hit, FRAME_TAU)  # row = uid * 2 + direction
+            got = _rotated(words.reshape(-1)[row], at.astype(np.uint64)) & mask
+            hit = hit[got == (np.uint64(want) & mask)]
     return np.unique(hit // (2 * FRAME_TAU))
 
 
@@ -556,7 +620,7 @@ class RegistryDecoder:
     def _templates(self, uids: tuple[str, ...]) -> ComplexArray:
         """rfft (U, F) of every candidate's frame sampled at ``bins_per_tau`` (mean removed)."""
         idx = np.fromiter((int(u) for u in uids), dtype=np.intp, count=len(uids))
-        return np.asarray(all_templates(self.bins_per_tau)[idx])
+        return templates(idx, self.bins_per_tau)
 
     # ---- profile -------------------------------------------------------------------------
 
@@ -871,15 +935,15 @@ class RegistryDecoder:
         """The best rho of the UIDs ``uids`` (indices) over the whole kernel family
         (:func:`_kernel_tables`), both directions, each then refined at its best kernel by
         the scales of pass 1's stage 3."""
-        allg = all_templates(self.bins_per_tau)
-        n_f = allg.shape[1]
+        g = templates(np.asarray(uids, dtype=np.intp), self.bins_per_tau)  # (U, F) float64
+        n_f = g.shape[1]
         expo = round(float(exposure_tau), 3)
         kspec, _, _, kinds, sizes = _kernel_tables(n_f, expo)
         n_k = kspec.shape[0]
-        u = np.repeat(np.asarray(uids, dtype=np.intp), 2 * n_k)
+        u = np.repeat(np.arange(len(uids)), 2 * n_k)  # rows of g
         j = np.tile(np.repeat(np.arange(n_k), 2), len(uids))
         d = np.tile(np.array([0, 1], dtype=np.intp), n_k * len(uids))
-        rho, _ = self._score(fold, allg[u] * kspec[j], d)
+        rho, _ = self._score(fold, g[u] * kspec[j], d)
         per = rho.reshape(len(uids), 2 * n_k)
         best = per.argmax(axis=1)
         out = float(per.max())
@@ -893,10 +957,10 @@ class RegistryDecoder:
             for sc in (0.9, 0.95, 1.05, 1.1):
                 size = round(float(sizes[jj]) * sc, 4)
                 specs.append(kernel_one(_KERNEL_KINDS[int(kinds[jj])], size, n_f, expo))
-                eu.append(uids[i])
+                eu.append(i)
                 ed.append(dd)
         if specs:
-            rho2, _ = self._score(fold, allg[np.asarray(eu)] * np.asarray(specs),
+            rho2, _ = self._score(fold, g[np.asarray(eu)] * np.asarray(specs),
                                   np.asarray(ed, dtype=np.intp))  # fmt: skip
             out = max(out, float(rho2.max()))
         return out
@@ -947,7 +1011,7 @@ class RegistryDecoder:
         cand_u = np.flatnonzero(num > den)
         partial: FloatArray | None = None  # the all-UID ordering of a partial fold
         if not fold.full or cand_u.size > _OPEN_SELECT:
-            aw32, a2w32 = _all_magnitudes32(self.bins_per_tau)
+            aw32, a2w32, _ = _all_magnitudes32(self.bins_per_tau)
             num = aw32 @ (ya * ka).astype(np.float32)
             den = np.sqrt(np.maximum(a2w32 @ (k * k).astype(np.float32), 1e-30)) * ynorm
             if not fold.full:  # not a bound for a partial fold: an ordering only
@@ -1004,8 +1068,11 @@ class RegistryDecoder:
         their bounds; the UIDs in the registry (``inside`` (10000,)) left out."""
         if cand_u.size == 0:
             return cand_u, np.zeros(0)
-        bw, b2w = _all_magnitudes(self.bins_per_tau)
-        bound = (bw[cand_u] @ yk) / np.maximum(np.sqrt(b2w[cand_u] @ k2) * ynorm, 1e-18)
+        # (the templates the outsiders are scored with: the bound holds for their rho)
+        ga = np.abs(all_templates(self.bins_per_tau)[cand_u].astype(np.complex128))
+        bw = ga * spec_weights(ga.shape[1], FRAME_TAU * self.bins_per_tau)  # |G| w
+        ga *= bw  # |G|^2 w
+        bound = (bw @ yk) / np.maximum(np.sqrt(ga @ k2) * ynorm, 1e-18)
         keep = (bound > thr) & ~inside[cand_u]
         order, bound = cand_u[keep], bound[keep]
         rank = np.argsort(-bound)
@@ -1300,12 +1367,12 @@ class RegistryDecoder:
         fold = self._fold(y, tau)
         if int(fold.n.min()) < 8 or float(fold.syy.min()) <= 1e-18:
             return -1.0
-        g = all_templates(self.bins_per_tau)
+        g = templates(np.array([u for u, _ in probe], dtype=np.intp), self.bins_per_tau)
         expo = round(float(exposure_tau), 3)
         specs: list[ComplexArray] = []
-        for u, (kind, size) in probe:
+        for row, (_, (kind, size)) in zip(g, probe, strict=True):
             for sc in (0.95, 1.0, 1.05):
-                m = g[u] * kernel_one(kind, round(float(size) * sc, 4), g.shape[1], expo)
+                m = row * kernel_one(kind, round(float(size) * sc, 4), g.shape[1], expo)
                 specs += [m, m]
         dirs = np.tile(np.array([0, 1], dtype=np.intp), len(specs) // 2)
         rho, _ = self._score(fold, np.asarray(specs), dirs)
