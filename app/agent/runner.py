@@ -574,7 +574,7 @@ class Agent:
             else round(self.registry.clock_offset_s, 3),
             "registry_lamps": len(self.registry.lamps),
             "registry_refreshes": dict(self.registry.refreshes),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            "peak_rss_mb": round(peak_rss_mb(), 1),
         }
         if self.survey_link is not None:
             summary["survey"] = {
@@ -584,6 +584,21 @@ class Agent:
             }
         log.info("summary %s", json.dumps(summary))
         self.final = summary
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory, MB: ``VmHWM`` (the high-water mark of its own
+    address space) where ``/proc`` has it. ``ru_maxrss`` is only the fallback: on Linux it
+    also counts the parent's resident memory at the fork, carried across ``exec``, so a
+    program started by a large one (a benchmark, a supervisor) would report its parent's."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def run_agent(cfg: AgentConfig) -> int:

@@ -206,3 +206,17 @@ def test_survey_start_needs_a_survey_and_three_or_four_numbers() -> None:
         build_config(None, base | {"survey": 3, "survey_start": [0.0, 0.0]})
     cfg = build_config(None, base | {"survey": 3, "survey_start": [1.0, 2.0, 90.0]})
     assert cfg.survey_start == [1.0, 2.0, 90.0]
+
+
+def test_peak_rss_is_the_agent_s_own_not_its_parent_s() -> None:
+    """Linux's ``ru_maxrss`` carries the parent's resident memory at the fork across ``exec``:
+    an agent started by a process holding 300 MB said 300 MB. ``peak_rss_mb`` reads the
+    process's own high-water mark."""
+    import subprocess
+    import sys
+
+    ballast = np.ones(300 * 2**20 // 8)  # 300 MB, every page touched
+    code = "from app.agent.runner import peak_rss_mb; print(peak_rss_mb())"
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert float(ballast[-1]) == 1.0
+    assert 10.0 < float(cp.stdout) < 200.0, cp.stdout
