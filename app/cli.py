@@ -11,13 +11,15 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import httpx
 import typer
 
 from app.agent.cli import agent as agent_command
-from app.core.config import get_settings
+
+if TYPE_CHECKING:
+    from app.core.config import Settings
 
 cli = typer.Typer(
     help="VLP Hub: indoor positioning from LED lamps.", no_args_is_help=True, add_completion=False
@@ -33,6 +35,14 @@ cli.add_typer(db_cli, name="db")
 cli.add_typer(simulate_cli, name="simulate")
 cli.add_typer(lamps_cli, name="lamps")
 cli.command("agent")(agent_command)
+
+
+def get_settings() -> Settings:
+    """The server's settings (``app.core.config``, pydantic-settings), imported when a command
+    needs them: ``vlp agent``, on a robot, never does (the import alone is ~10 MB resident)."""
+    from app.core.config import get_settings as settings
+
+    return settings()
 
 
 def _logging() -> None:

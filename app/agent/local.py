@@ -229,7 +229,15 @@ class LocalDecoder:
     def warm_up(self, registry: Registry) -> float:
         """Decode one rendered lamp of the registry (straight above the camera) so the first
         real frame does not pay for the decoders' one-time caches (about 90 ms on the bench's
-        1600 x 1200 frames); the tracks are left empty. Returns the ms it took."""
+        1600 x 1200 frames); the tracks are left empty. Returns the ms it took.
+
+        The lamp (a disc a tenth of the frame's larger side across, as it would be in a frame)
+        is rendered on a crop of the camera three discs wide, with the camera's focal length,
+        row time and exposure: what the caches depend on. A whole frame would cost the
+        renderer's full-frame float64 planes (15 MB each on 1600 x 1200), which stay with
+        the allocator as resident memory once freed."""
+        from dataclasses import replace
+
         from app.positioning.geometry import Pose
         from app.positioning.synth.render import RenderLamp, render_frame
 
@@ -238,10 +246,14 @@ class LocalDecoder:
             return 0.0
         t0 = time.perf_counter()
         cam = self.camera
-        dist = 10.0 * 0.175 * cam.fx / max(cam.width, cam.height)  # a disc 1/10 of the frame
+        disc_px = max(cam.width, cam.height) / 10.0
+        dist = 0.175 * cam.fx / disc_px
+        side = min(int(3 * disc_px), cam.width, cam.height)
+        crop = replace(cam, width=side, height=side, cx=(side - 1) / 2.0, cy=(side - 1) / 2.0,
+                       dist=(0.0, 0.0, 0.0, 0.0, 0.0))  # fmt: skip
         lamp = RenderLamp(entry.uid, (0.0, 0.0, dist), 0.175, entry.unit_us)
         try:
-            image = render_frame(cam, Pose.from_ypr(0.0, 0.0, 0.0), [lamp], rng=0).image
+            image = render_frame(crop, Pose.from_ypr(0.0, 0.0, 0.0), [lamp], rng=0).image
             for reg in detect_regions(image):
                 for dec in self._chain:  # every decoder, not only until one decodes
                     res = dec.decode(image, reg, self._ctx)

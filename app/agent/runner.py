@@ -23,7 +23,7 @@ import resource
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import httpx
@@ -32,7 +32,6 @@ import numpy as np
 from app.agent.config import AgentConfig, ConfigError, load_camera
 from app.agent.frames import Frame, NoFramesError, Source
 from app.agent.local import AuthRefused, LocalDecoder, Registry, Seen, crops_of
-from app.agent.metrics import AgentMetrics
 from app.agent.outputs import Output, covariance, open_output
 from app.agent.sensors import SensorBuffer, start_sensor_input
 from app.agent.sources import open_source
@@ -44,6 +43,9 @@ from app.agent.transport import (
     SurveyLink,
     SurveyRefused,
 )
+
+if TYPE_CHECKING:  # --metrics-port only: prometheus_client is imported when it is asked for
+    from app.agent.metrics import AgentMetrics
 
 log = logging.getLogger("vlp.agent")
 
@@ -290,6 +292,8 @@ class Agent:
             if cfg.sensors:
                 sensor_input = await start_sensor_input(cfg.sensors, self.sensors)
             if cfg.metrics_port is not None:
+                from app.agent.metrics import AgentMetrics
+
                 self.metrics = AgentMetrics(self)
                 try:
                     self.metrics_port = self.metrics.start(cfg.metrics_host, cfg.metrics_port)

@@ -79,6 +79,7 @@ def test_drive_jsonl(scene: dict[str, Any], live: Any, kind: str, tmp_path: Path
             f"jsonl:{out}",
             "--gravity",
             scene["gravity_arg"],
+            "-v",
         )
     )
     assert cp.returncode == 0, cp.stderr
@@ -86,6 +87,10 @@ def test_drive_jsonl(scene: dict[str, Any], live: Any, kind: str, tmp_path: Path
     _check_drive(records, scene["truth"])
     if kind == "folder":
         assert records[3]["source"] == "frame_0003.png"
+        # issue 20's goal for local decoding, measured as bench.agent does (an image folder;
+        # FFmpeg's decoder adds ~35 MB for a video), the agent's own peak, not its parent's
+        summary = json.loads(cp.stderr.split("summary ", 1)[1].splitlines()[0])
+        assert summary["peak_rss_mb"] <= 200, summary["peak_rss_mb"]
     else:
         assert {r["source"] for r in records} == {"drive.avi"}
 

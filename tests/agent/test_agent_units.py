@@ -220,3 +220,22 @@ def test_peak_rss_is_the_agent_s_own_not_its_parent_s() -> None:
     cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert float(ballast[-1]) == 1.0
     assert 10.0 < float(cp.stdout) < 200.0, cp.stdout
+
+
+def test_the_agent_imports_no_server_code() -> None:
+    """``vlp agent`` (``app.cli`` and the runner) loads none of the server's web, database or
+    settings stack, nor prometheus_client without ``--metrics-port``: resident memory."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys; import app.cli, app.agent.runner; "
+        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules} | set(sys.modules))))"
+    )
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = set(json.loads(cp.stdout))
+    heavy = {"fastapi", "starlette", "sqlalchemy", "scipy", "pydantic", "pydantic_settings",
+             "prometheus_client", "anyio", "app.core", "app.api", "app.db", "app.services",
+             "app.positioning.synth"}  # fmt: skip
+    assert not loaded & heavy, sorted(loaded & heavy)
