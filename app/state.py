@@ -19,7 +19,7 @@ from app.core.config import Settings
 from app.db.models import Agent, Lamp
 from app.live.bus import Bus
 from app.live.guard import SocketGuard
-from app.live.hub import StreamHub
+from app.live.hub import StreamHub, encode
 from app.positioning.camera import CameraModel
 from app.positioning.decoding.image import RegistryLamp
 from app.schemas.observation import ObservationIn, ObservationOut
@@ -209,13 +209,19 @@ class AppState:
             log.warning("could not publish %s", msg_type, exc_info=True)
 
     def apply_message(self, message: dict[str, Any]) -> None:
-        """Every replica applies every live message to its caches, then fans it out."""
+        """Every replica applies every live message to its caches, then fans it out (and
+        tells its own ingest sockets of a registry change)."""
+        kind = message["type"]
         if self.hub.seq and int(message["seq"]) != self.hub.seq + 1:
             # Messages were lost (the bus restarted): a token change may have been among them,
-            # so tokens are looked up again and open sockets re-checked now, not at the TTL.
+            # so tokens are looked up again and open sockets re-checked now, not at the TTL;
+            # a registry change too, so the lamps are reloaded and agents told to check theirs
+            # (an If-None-Match that finds the list unchanged costs them a 304).
             self.verifier.invalidate()
             self.guard.recheck_soon()
-        kind = message["type"]
+            if kind != "lamps_changed":
+                self.registry.invalidate_lamps()
+                self._lamps_changed(int(message["seq"]))
         if kind == "pose":
             self.latest[message["data"]["agent_id"]] = message["data"]
         elif kind == "agent_removed":
@@ -230,6 +236,7 @@ class AppState:
             self.registry.invalidate_agent(message["data"]["agent_id"])
         elif kind == "lamps_changed":
             self.registry.invalidate_lamps()
+            self._lamps_changed(int(message["seq"]))
         elif kind == "status":
             pose = self.latest.get(message["data"]["agent_id"])
             if pose is not None:
@@ -244,3 +251,9 @@ class AppState:
         elif kind == "tasks_changed":
             self.coordinator.tasks_changed()
         self.hub.deliver(message)
+
+    def _lamps_changed(self, seq: int) -> None:
+        """Push ``lamps_changed`` on every ingest socket of this replica: the agents decoding
+        on the robot refetch the registry now rather than at their next poll."""
+        text = encode({"type": "lamps_changed", "seq": seq})
+        self.guard.notify("ingest", "lamps_changed", text)

@@ -187,7 +187,8 @@ def agent(
         typer.Option(
             "--stream-token",
             help="A viewer token: follow the positions stream and refresh the registry on "
-            "lamps_changed ('' for a public dashboard) (toml: stream_token)",
+            "lamps_changed ('' for a public dashboard); only survey mode needs it, local "
+            "and auto get lamps_changed on their ingest socket (toml: stream_token)",
             envvar="VLP_STREAM_TOKEN",
         ),
     ] = None,

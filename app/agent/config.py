@@ -59,7 +59,8 @@ class AgentConfig:
     # Prometheus metrics of the agent (None: off)
     metrics_port: int | None = None
     metrics_host: str = "127.0.0.1"
-    # a viewer token for the positions stream: the registry refreshed on lamps_changed
+    # a viewer token for the positions stream: the registry refreshed on lamps_changed (survey
+    # mode; local and auto get lamps_changed pushed on their ingest socket)
     stream_token: str | None = None
 
     @property

@@ -158,6 +158,18 @@ class Agent:
                 rec["detail"] = ans.detail
         self.emit(rec)
 
+    def on_notice(self, msg: dict[str, Any]) -> None:
+        """A message the server pushed on the ingest socket: ``lamps_changed`` refreshes the
+        registry now (the next frames decode with it)."""
+        if msg.get("type") == "lamps_changed":
+            log.info("lamps_changed (ingest): refreshing the registry")
+            self._refresh_now.set()
+
+    def on_reconnect(self) -> None:
+        """The ingest link is back: a ``lamps_changed`` pushed while it was down was missed, so
+        the registry is checked now (a 304 if it did not change)."""
+        self._refresh_now.set()
+
     # ------------------------------------------------------------------ frames -> messages
 
     def process(self, frame: Frame) -> tuple[list[Seen], dict[str, Any], float]:
@@ -172,6 +184,9 @@ class Agent:
                 if not r.too_small
             ]
         else:
+            # the registry as last fetched (a no-op unless it changed): swapped here, between
+            # two frames in the decoding thread, never under a decode that is running
+            self.decoder.use_registry(self.registry)
             seen = self.decoder.decode(frame.image)
         sensors = dict(frame.sensors) if frame.sensors is not None else self.sensors.at(frame.ts)
         if "gravity_cam" not in sensors and self.cfg.gravity_cam is not None:
@@ -317,7 +332,12 @@ class Agent:
             elif cfg.decode != "server":
                 url = f"{cfg.ws_base}/ws/v1/agents/{cfg.agent_id}?token={quote(cfg.token)}"
                 self.ingest = IngestLink(
-                    url, self.on_answer, offline_buffer=cfg.offline_buffer, **common
+                    url,
+                    self.on_answer,
+                    offline_buffer=cfg.offline_buffer,
+                    on_notice=self.on_notice,
+                    on_reconnect=self.on_reconnect,
+                    **common,
                 )
                 tasks.append(asyncio.create_task(self.ingest.run(), name="ingest"))
             if cfg.decode != "local" and cfg.survey is None:
@@ -490,8 +510,7 @@ class Agent:
                     await self._refresh_now.wait()
             self._refresh_now.clear()
             try:
-                if await self.registry.refresh(client):
-                    self.decoder.use_registry(self.registry)
+                await self.registry.refresh(client)  # the decoder takes it up at the next frame
             except (httpx.HTTPError, ValueError):
                 pass
 

@@ -9,6 +9,11 @@ link broke is reported ``lost`` and never sent again (the server may have solved
 observation is sent twice. Reconnects back off exponentially with jitter up to
 ``backoff_max_s``. A refused token (HTTP 401/403 on the handshake, close code 1008) raises
 :class:`AuthRefused`: there is no point in retrying it.
+
+Notices: the server also pushes messages that answer nothing (``{"type": "lamps_changed"}``
+when the lamp registry changes); they carry no ``id``, go to ``on_notice`` and leave the
+unanswered count alone. ``on_reconnect`` is called each time the link comes back (a notice
+pushed while it was down was missed).
 """
 
 from __future__ import annotations
@@ -57,6 +62,9 @@ class Answer:
 
 AnswerFn = Callable[[Answer], None]
 
+#: The server's pushes on the ingest socket (``type``): never an answer to an observation.
+NOTICE_TYPES = frozenset({"lamps_changed"})
+
 
 @dataclass
 class LinkStats:
@@ -68,6 +76,7 @@ class LinkStats:
     dropped: int = 0
     lost: int = 0
     buffered_sent: int = 0
+    notices: int = 0
     reconnects: int = 0
     bytes_sent: int = 0
     state: str = "connecting"
@@ -125,8 +134,12 @@ class IngestLink(_Window):
         max_in_flight: int = 2,
         offline_buffer: int = 600,
         backoff_max_s: float = 2.0,
+        on_notice: Callable[[dict[str, Any]], None] | None = None,
+        on_reconnect: Callable[[], None] | None = None,
     ) -> None:
         super().__init__(on_answer, max_in_flight)
+        self.on_notice = on_notice
+        self.on_reconnect = on_reconnect
         self.url = url
         self.offline: deque[Outgoing] = deque()
         self.offline_max = offline_buffer
@@ -197,13 +210,16 @@ class IngestLink(_Window):
                 async with connect(
                     self.url, open_timeout=5, ping_interval=5, ping_timeout=10, max_size=2**22
                 ) as ws:
-                    if self.stats.state != "connecting":
+                    again = self.stats.state != "connecting"
+                    if again:
                         self.stats.reconnects += 1
                     self.ws = ws
                     self.stats.state = "up"
                     self.up_since = time.time()
                     self.up.set()
                     attempt = 0
+                    if again and self.on_reconnect is not None:
+                        self.on_reconnect()
                     await self._pump()
                     await self._read(ws)
             except InvalidStatus as exc:
@@ -253,10 +269,17 @@ class IngestLink(_Window):
                 msg = json.loads(raw)
             except ValueError:
                 continue
-            out = self.in_flight.pop(msg.get("id"), None) if isinstance(msg, dict) else None
-            if out is None:
+            if not isinstance(msg, dict):
                 continue
             kind = msg.get("type")
+            if kind in NOTICE_TYPES:  # pushed by the server: no observation's answer
+                self.stats.notices += 1
+                if self.on_notice is not None:
+                    self.on_notice(msg)
+                continue
+            out = self.in_flight.pop(msg.get("id"), None)
+            if out is None:
+                continue
             if kind == "ack":
                 self._answer(out, "ack", result=msg.get("result"))
             elif kind == "skipped":

@@ -13,6 +13,11 @@ of a pass in one session.
 Caps (per replica, counted here): sockets per token (the bootstrap admin token is exempt),
 anonymous live-stream sockets in all and per client address, ingest sockets per agent. A socket
 over a cap is refused before it subscribes to anything (close 1013, try again later).
+
+Notices: :meth:`SocketGuard.notify` hands a message to every open socket of a kind (each
+replica for its own sockets: the bus delivers the message that causes it to every replica),
+which its handler sends when it next can (``GuardedSocket.take_notices``; the latest of each
+key); the ingest sockets get ``lamps_changed`` so that agents refetch the registry at once.
 """
 
 from __future__ import annotations
@@ -68,6 +73,26 @@ class GuardedSocket:
     revoked: asyncio.Event = field(default_factory=asyncio.Event)
     reason: str = ""
     on_revoke: Callable[[], None] | None = None
+    #: Messages for the client that its handler has not sent yet, the latest of each key (a
+    #: second lamps_changed before the handler sent the first says nothing more), and what
+    #: wakes the handler.
+    notices: dict[str, str] = field(default_factory=dict)
+    on_notice: Callable[[], None] | None = None
+
+    def notify(self, key: str, text: str) -> None:
+        if self.revoked.is_set():
+            return
+        waiting = key in self.notices
+        self.notices[key] = text
+        if self.on_notice is not None and not waiting:
+            try:
+                self.on_notice()
+            except Exception:  # the socket's own wake-up; the notice waits for its next turn
+                log.exception("on_notice of a %s socket failed", self.kind)
+
+    def take_notices(self) -> list[str]:
+        out, self.notices = list(self.notices.values()), {}
+        return out
 
     def revoke(self, reason: str) -> None:
         if self.revoked.is_set():
@@ -154,6 +179,14 @@ class SocketGuard:
                 del self._counts[key]
         if not self._sockets and self._wake is not None:
             self._wake.set()  # the loop sees nothing left and ends
+
+    def notify(self, kind: Kind, key: str, text: str) -> int:
+        """Queue ``text`` (an encoded message; it replaces a ``key`` one not sent yet) for
+        every open socket of ``kind``; how many."""
+        targets = [s for s in self._sockets if s.kind == kind]
+        for sock in targets:
+            sock.notify(key, text)
+        return len(targets)
 
     # ------------------------------------------------------------------ re-checks
 

@@ -76,11 +76,13 @@ def render_drive(folder: Path, n: int, *, video: bool = False, seed: int = 0) ->
     return {"truth": truth, "gravity": gravity, "video": video_path, "frames": frames_dir}
 
 
-def setup_server(base: str) -> tuple[int, str]:
-    r = httpx.post(
-        f"{base}/api/v1/lamps/import", json=testbed_lamps(), headers=ADMIN_HEADERS, timeout=30
-    )
-    r.raise_for_status()
+def setup_server(base: str, *, lamps: bool = True) -> tuple[int, str]:
+    """The testbed's lamps (unless ``lamps`` is False) and the robot agent: its id, token."""
+    if lamps:
+        r = httpx.post(
+            f"{base}/api/v1/lamps/import", json=testbed_lamps(), headers=ADMIN_HEADERS, timeout=30
+        )
+        r.raise_for_status()
     r = httpx.post(
         f"{base}/api/v1/agents",
         headers=ADMIN_HEADERS,

@@ -13,6 +13,7 @@ from typing import Any
 import httpx
 import pytest
 
+from app.sim import scenarios
 from bench.faults.harness import ADMIN_HEADERS, kill9, server, server_env
 from bench.loadgen.servers import ServerProcess
 from tests.agent.rosbridge import Rosbridge
@@ -210,6 +211,9 @@ def test_server_restart_mid_run(scene: dict[str, Any], tmp_path: Path) -> None:
     summary = json.loads(stderr.split("summary ", 1)[1].splitlines()[0])
     ingest = summary["links"]["ingest"]
     assert ingest["reconnects"] >= 1
+    # the link came back: a lamps_changed pushed while it was down would have been missed, so
+    # the registry was checked at once (unchanged: a 304; the next poll is 30 s away)
+    assert summary["registry_refreshes"]["not_modified"] >= 1, summary["registry_refreshes"]
     assert ingest["sent"] == ingest["acked"] + ingest["lost"] + ingest["errors"] + ingest["skipped"]
     ok = [r for r in records if r["status"] == "ok"]
     assert len(ok) >= len(truth) - 6
@@ -217,6 +221,95 @@ def test_server_restart_mid_run(scene: dict[str, Any], tmp_path: Path) -> None:
     assert after, "fixes resume after the restart"
     errs = errors_m(ok, truth)
     assert sum(errs) / len(errs) < 0.03
+
+
+def test_a_lamp_added_and_moved_through_the_api_reaches_the_agent_over_ingest(
+    scene: dict[str, Any], tmp_path: Path
+) -> None:
+    """Local decoding, no stream token, the registry polled only every 600 s: a lamp added
+    through the REST API is pushed as lamps_changed on the agent's ingest socket, the agent
+    refetches the registry and its next fixes decode and use the new lamp; a lamp moved is
+    pushed and refetched the same way."""
+    with server(tmp_path) as srv:
+        bed = scenarios.testbed_lamps()
+        missing = next(lp for lp in bed if lp["uid"] == "0105")  # seen in every frame
+        rest = [lp for lp in bed if lp["uid"] != "0105"]
+        httpx.post(
+            f"{srv.base_url}/api/v1/lamps/import", json=rest, headers=ADMIN_HEADERS, timeout=30
+        ).raise_for_status()
+        agent_id, token = setup_server(srv.base_url, lamps=False)
+        # the 10 frames played 8 times at 10 Hz: 8 s
+        frames = sorted(scene["frames"].glob("*.png"))
+        loop_dir = tmp_path / "loop"
+        loop_dir.mkdir()
+        for k in range(8):
+            for i, f in enumerate(frames):
+                (loop_dir / f"f{k}{i:02d}.png").symlink_to(f)
+        out = tmp_path / "out.jsonl"
+        cmd = agent_cmd(
+            srv.base_url,
+            agent_id,
+            token,
+            scene["folder"],
+            str(loop_dir),
+            "--rate",
+            "10",
+            "--output",
+            f"jsonl:{out}",
+            "--gravity",
+            scene["gravity_arg"],
+            "--registry-refresh",
+            "600",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "-v",
+        )
+        proc = subprocess.Popen(
+            cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and not (out.exists() and len(read_jsonl(out)) >= 12):
+                time.sleep(0.05)
+            added = time.time()
+            r = httpx.post(f"{srv.base_url}/api/v1/lamps", json=missing, headers=ADMIN_HEADERS)
+            assert r.status_code == 201, r.text
+            time.sleep(2.0)
+            moved_at = time.time()
+            moved = {"x": missing["x"] + 0.01}
+            r = httpx.patch(f"{srv.base_url}/api/v1/lamps/0105", json=moved, headers=ADMIN_HEADERS)
+            assert r.status_code == 200, r.text
+            _, stderr = proc.communicate(timeout=90)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        seen = httpx.get(f"{srv.base_url}/api/v1/lamps/0105/sightings", headers=ADMIN_HEADERS)
+    assert proc.returncode == 0, stderr
+    assert stderr.count("lamps_changed (ingest): refreshing the registry") == 2, stderr
+    summary = json.loads(stderr.split("summary ", 1)[1].splitlines()[0])
+    assert summary["links"]["ingest"]["notices"] == 2
+    assert summary["registry_refreshes"] == {"changed": 3, "not_modified": 0, "failed": 0}
+    assert summary["registry_lamps"] == 9
+    records = sorted(read_jsonl(out), key=lambda r: r["frame"])
+    assert all(r["status"] == "ok" for r in records), [r["status"] for r in records]
+    # Each drive frame (its file name) before the lamp was added and after: one lamp more,
+    # decoded on the robot and used in the fix, from the frames right after the add on.
+    before: dict[str, int] = {}
+    for rec in records:
+        if rec["ts"] < added:
+            name = rec["source"][-6:]
+            before[name] = max(before.get(name, 0), rec["lamps_seen"])
+    assert len(before) == 10, before
+    between = [r for r in records if added < r["ts"] < moved_at]
+    more = [r for r in between if r["lamps_seen"] == before[r["source"][-6:]] + 1]
+    assert more and more[0]["ts"] < added + 1.0, "the next frames decode the new lamp"
+    assert len(more) >= 0.8 * len(between), (len(more), len(between))
+    assert all(r["lamps_used"] == r["lamps_seen"] for r in more)  # and their fixes use it
+    assert seen.json()["count"] == 1 and seen.json()["agents"][0]["agent_id"] == agent_id
+    # the agent's registry (its disk cache) holds the lamp where it was moved to
+    (cache,) = (tmp_path / "cache").glob("registry-*.json")
+    rows = {lp["uid"]: lp for lp in json.loads(cache.read_text())["lamps"]}
+    assert abs(rows["0105"]["x"] - moved["x"]) < 1e-9
 
 
 def test_revoked_token(scene: dict[str, Any], live: Any, tmp_path: Path) -> None:

@@ -239,3 +239,54 @@ def test_the_agent_imports_no_server_code() -> None:
              "prometheus_client", "anyio", "app.core", "app.api", "app.db", "app.services",
              "app.positioning.synth"}  # fmt: skip
     assert not loaded & heavy, sorted(loaded & heavy)
+
+
+class _FakeSocket:
+    """What ``IngestLink._read`` reads: text messages, then a normal close."""
+
+    close_code = 1000
+    close_reason = ""
+
+    def __init__(self, texts: list[str]) -> None:
+        self.texts = texts
+
+    async def __aiter__(self):  # type: ignore[no-untyped-def]
+        for text in self.texts:
+            yield text
+
+
+def test_a_pushed_lamps_changed_is_no_answer_and_reaches_on_notice() -> None:
+    """The server's ``lamps_changed`` on the ingest socket (no id) goes to ``on_notice``; the
+    unanswered frames stay unanswered until their own replies come (flow control)."""
+    import asyncio
+    import json
+
+    from app.agent.transport import Answer, IngestLink, Outgoing
+
+    answers: list[Answer] = []
+    notices: list[dict[str, object]] = []
+    link = IngestLink("ws://unused", answers.append, on_notice=notices.append)
+    for i in (1, 2):
+        link.in_flight[i] = Outgoing(i, None, {})
+    push = json.dumps({"type": "lamps_changed", "seq": 41})
+    ws = _FakeSocket([push])
+    asyncio.run(link._read(ws))  # type: ignore[arg-type]
+    assert notices == [{"type": "lamps_changed", "seq": 41}] and answers == []
+    assert sorted(link.in_flight) == [1, 2] and link.stats.notices == 1
+    ack = json.dumps({"type": "ack", "id": 2, "seq": 42, "result": {"pose": None}})
+    asyncio.run(link._read(_FakeSocket([ack, push])))  # type: ignore[arg-type]
+    assert [(a.kind, a.out.id) for a in answers] == [("ack", 2)]
+    assert sorted(link.in_flight) == [1] and len(notices) == 2
+
+
+def test_the_agent_refreshes_its_registry_on_a_notice_and_a_reconnect() -> None:
+    import asyncio
+
+    agent = SimpleNamespace(_refresh_now=asyncio.Event())
+    Agent.on_notice(agent, {"type": "something_else"})  # type: ignore[arg-type]
+    assert not agent._refresh_now.is_set()
+    Agent.on_notice(agent, {"type": "lamps_changed", "seq": 3})  # type: ignore[arg-type]
+    assert agent._refresh_now.is_set()
+    agent._refresh_now.clear()
+    Agent.on_reconnect(agent)  # type: ignore[arg-type]
+    assert agent._refresh_now.is_set()

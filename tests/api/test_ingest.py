@@ -13,7 +13,7 @@ from app.core.config import Settings
 from app.pipeline import observations
 from app.positioning.geometry import Pose
 from tests.api.test_observations import LAMPS, sightings
-from tests.conftest import ADMIN, create_agent, create_lamps, make_client
+from tests.conftest import ADMIN, ADMIN_HEADERS, create_agent, create_lamps, lamp, make_client
 
 
 def test_observations_over_websocket_are_acked_and_streamed(client: TestClient) -> None:
@@ -100,3 +100,49 @@ def test_a_burst_is_solved_in_full_when_the_server_keeps_up(client: TestClient) 
         ws.send_bytes(b"\xff\xfe")
         assert ws.receive_json()["status"] == 422
     assert [(r["type"], r["id"]) for r in replies] == [("ack", i) for i in range(8)]
+
+
+def test_a_registry_change_is_pushed_on_every_ingest_socket(client: TestClient) -> None:
+    """A lamp added, moved or deleted through the API, a lamps_changed the bus delivers from
+    another replica, or a gap in the bus's seq (one may have been lost): every open ingest
+    socket gets ``{"type": "lamps_changed", "seq"}``, which answers no observation (the
+    replies stay one per message, in order)."""
+    create_lamps(client, LAMPS)
+    a_id, a_headers = create_agent(client, "a")
+    b_id, b_headers = create_agent(client, "b")
+    a_token, b_token = a_headers["Authorization"].split()[1], b_headers["Authorization"].split()[1]
+    state = client.app.state.vlp  # type: ignore[attr-defined]
+    lamps = sightings(Pose.from_ypr(0.6, 0.6, 0.2))
+    with (
+        client.websocket_connect(f"/ws/v1/agents/{a_id}?token={a_token}") as a,
+        client.websocket_connect(f"/ws/v1/agents/{b_id}?token={b_token}") as b,
+    ):
+        a.send_json({"id": 1, "ts": time.time(), "lamps": lamps})
+        assert a.receive_json()["type"] == "ack"
+        seq0 = state.hub.seq
+        r = client.post("/api/v1/lamps", json=lamp("0999", 9.0, 9.0), headers=ADMIN_HEADERS)
+        assert r.status_code == 201, r.text
+        for ws in (a, b):
+            assert ws.receive_json() == {"type": "lamps_changed", "seq": seq0 + 1}
+        r = client.patch("/api/v1/lamps/0999", json={"x": 8.0}, headers=ADMIN_HEADERS)
+        assert r.status_code == 200, r.text
+        assert a.receive_json() == {"type": "lamps_changed", "seq": seq0 + 2}
+        assert b.receive_json()["type"] == "lamps_changed"
+        # the next observation is answered as usual, after the notices
+        a.send_json({"id": 2, "ts": time.time(), "lamps": lamps})
+        ack = a.receive_json()
+        assert ack["type"] == "ack" and ack["id"] == 2
+        # another replica's change, as the bus hands it to this one
+        loop = state.loop
+        message = {"type": "lamps_changed", "seq": state.hub.seq + 1}
+        loop.call_soon_threadsafe(state.apply_message, message)
+        assert a.receive_json() == message and b.receive_json() == message
+        # messages were lost (the bus restarted): agents are told to check their registry
+        jump = {"type": "zones_changed", "seq": state.hub.seq + 50}
+        loop.call_soon_threadsafe(state.apply_message, jump)
+        assert a.receive_json() == {"type": "lamps_changed", "seq": jump["seq"]}
+        assert b.receive_json() == {"type": "lamps_changed", "seq": jump["seq"]}
+        r = client.delete("/api/v1/lamps/0999", headers=ADMIN_HEADERS)
+        assert r.status_code == 204, r.text
+        assert a.receive_json()["type"] == "lamps_changed"
+        assert b.receive_json()["type"] == "lamps_changed"

@@ -171,3 +171,29 @@ def test_a_replica_started_later_numbers_like_the_others(
         while not seqs or seqs[-1] != out["seq"]:
             seqs.append(_recv(ws)["seq"])
         assert seqs == list(range(snap + 1, out["seq"] + 1))  # no gap after the snapshot
+
+
+def test_a_lamp_added_on_a_is_pushed_on_an_agents_ingest_socket_on_b(
+    postgres_url: str, redis_url: str, start_replica: Any, prefix: str
+) -> None:
+    """The registry changes on replica A; the agent's ingest socket is held by B: B, told by
+    the bus, pushes lamps_changed on it, between the replies to the agent's observations."""
+    a = start_replica(postgres_url, redis_url, prefix, migrate=True)
+    b = start_replica(postgres_url, redis_url, prefix)
+    agent_id, headers = _setup(a.base)
+    token = headers["Authorization"].split()[1]
+    with connect(f"{b.ws}/ws/v1/agents/{agent_id}?token={token}") as ws:
+        ws.send(json.dumps({"id": 1, "ts": time.time(), "lamps": _sightings(0.6)}))
+        ack = _recv(ws)
+        assert ack["type"] == "ack" and ack["id"] == 1
+        r = httpx.post(
+            f"{a.base}/api/v1/lamps",
+            json={"uid": "0999", "x": 9.0, "y": 9.0, "z": 2.04},
+            headers=ADMIN_HEADERS,
+        )
+        assert r.status_code == 201, r.text
+        msg = _recv(ws)
+        assert msg["type"] == "lamps_changed" and msg["seq"] > ack["seq"], msg
+        ws.send(json.dumps({"id": 2, "ts": time.time(), "lamps": _sightings(0.62)}))
+        ack = _recv(ws)
+        assert ack["type"] == "ack" and ack["id"] == 2 and ack["seq"] > msg["seq"]

@@ -164,3 +164,33 @@ async def test_the_periodic_recheck_needs_no_broadcast_and_a_database_error_clos
     guard.release(sock)
     await asyncio.sleep(0.1)
     assert guard._task is None or guard._task.done()  # the loop ends with the last socket
+
+
+async def test_notices_reach_the_open_sockets_of_one_kind_the_latest_once() -> None:
+    """``notify("ingest", key, text)``: every open ingest socket queues it, woken once; a
+    second one of the same key before the handler took the first replaces it (the latest
+    is told once); live-stream sockets, revoked and closed sockets get nothing."""
+    from app.live.guard import GuardedSocket, SocketCaps, SocketGuard
+
+    async def resolve(tokens: list[str]) -> dict[str, Principal | None]:
+        return {}
+
+    guard = SocketGuard(resolve, SocketCaps(), period_s=60)
+    robot = Principal(role="agent", agent_id=1, token_id=1)
+    a = guard.admit("ingest", robot, None, "h")
+    b = guard.admit("ingest", Principal(role="agent", agent_id=2, token_id=2), None, "h")
+    live = guard.admit("positions", _viewer(3), None, "h")
+    gone = guard.admit("ingest", robot, None, "h")
+    assert isinstance(a, GuardedSocket) and isinstance(b, GuardedSocket)
+    assert isinstance(live, GuardedSocket) and isinstance(gone, GuardedSocket)
+    guard.release(gone)
+    woken: list[str] = []
+    a.on_notice = lambda: woken.append("a")
+    b.revoke("token revoked")
+    assert guard.notify("ingest", "lamps_changed", '{"type":"lamps_changed","seq":7}') == 2
+    assert guard.notify("ingest", "lamps_changed", '{"type":"lamps_changed","seq":8}') == 2
+    assert a.take_notices() == ['{"type":"lamps_changed","seq":8}'] and woken == ["a"]
+    assert a.take_notices() == [] and not b.notices and not live.notices and not gone.notices
+    guard.notify("ingest", "lamps_changed", '{"type":"lamps_changed","seq":9}')
+    assert woken == ["a", "a"] and a.take_notices() == ['{"type":"lamps_changed","seq":9}']
+    await guard.stop()

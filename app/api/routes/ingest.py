@@ -29,7 +29,9 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
     Replies, in order: ``{"type": "ack", "id", "seq", "result": ObservationOut}``,
     ``{"type": "error", "id", "status": 4xx, "detail"}``, or, when the server is behind,
     ``{"type": "skipped", "id", "reason": "superseded", "waited_ms"}`` for a message that
-    waited ``VLP_INGEST_STALE_MS`` behind a newer one from the same agent (not solved)."""
+    waited ``VLP_INGEST_STALE_MS`` behind a newer one from the same agent (not solved).
+    Between replies the server may push ``{"type": "lamps_changed", "seq"}`` (no ``id``, not
+    an answer to any message): the lamp registry changed, fetch it again."""
     state: AppState = websocket.app.state.vlp
     token = bearer_token(websocket.scope)
     principal = scope_principal(websocket.scope)
@@ -49,8 +51,10 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
         await websocket.close(code=status.WS_1013_TRY_AGAIN_LATER, reason=guarded)
         return
     inbox: asyncio.Queue[tuple[float, str] | None] = asyncio.Queue(state.settings.ingest_backlog)
-    # A revocation wakes the loop below (or, with the inbox full, it sees the flag next turn).
+    # A revocation or a notice wakes the loop below (or, with the inbox full, it sees the flag
+    # or the notice next turn).
     guarded.on_revoke = lambda: _wake(inbox)
+    guarded.on_notice = lambda: _wake(inbox, _NOTICE)
     try:
         await websocket.accept()
         reader = asyncio.create_task(_read_ahead(websocket, inbox), name=f"ingest-{agent_id}")
@@ -63,9 +67,13 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
                     with contextlib.suppress(Exception):  # bounded: the peer may read nothing
                         await asyncio.wait_for(close, 1.0)
                     return
-                items = [item for item in batch if item is not None]
-                for reply in await _answer(state, agent_id, items, _superseded(items, stale_s)):
-                    await websocket.send_text(reply)
+                for notice in guarded.take_notices():  # lamps_changed: not a reply
+                    await websocket.send_text(notice)
+                items = [item for item in batch if item is not None and item is not _NOTICE]
+                if items:
+                    skip = _superseded(items, stale_s)
+                    for reply in await _answer(state, agent_id, items, skip):
+                        await websocket.send_text(reply)
                 if batch[-1] is None:
                     return
         except (WebSocketDisconnect, RuntimeError):
@@ -78,9 +86,16 @@ async def agent_ingest(websocket: WebSocket, agent_id: int) -> None:
         state.guard.release(guarded)
 
 
-def _wake(inbox: asyncio.Queue[tuple[float, str] | None]) -> None:
+#: Put in an inbox (by identity) to wake its loop for a notice; never a message.
+_NOTICE: tuple[float, str] = (-1.0, "")
+
+
+def _wake(
+    inbox: asyncio.Queue[tuple[float, str] | None], marker: tuple[float, str] | None = None
+) -> None:
+    """Wake the loop: ``None`` ends it (a revocation), ``_NOTICE`` has it send the notices."""
     with contextlib.suppress(asyncio.QueueFull):
-        inbox.put_nowait(None)
+        inbox.put_nowait(marker)
 
 
 async def _read_ahead(websocket: WebSocket, inbox: asyncio.Queue[tuple[float, str] | None]) -> None:
