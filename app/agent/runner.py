@@ -23,7 +23,7 @@ import resource
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import httpx
@@ -32,7 +32,6 @@ import numpy as np
 from app.agent.config import AgentConfig, ConfigError, load_camera
 from app.agent.frames import Frame, NoFramesError, Source
 from app.agent.local import AuthRefused, LocalDecoder, Registry, Seen, crops_of
-from app.agent.metrics import AgentMetrics
 from app.agent.outputs import Output, covariance, open_output
 from app.agent.sensors import SensorBuffer, start_sensor_input
 from app.agent.sources import open_source
@@ -44,6 +43,9 @@ from app.agent.transport import (
     SurveyLink,
     SurveyRefused,
 )
+
+if TYPE_CHECKING:  # --metrics-port only: prometheus_client is imported when it is asked for
+    from app.agent.metrics import AgentMetrics
 
 log = logging.getLogger("vlp.agent")
 
@@ -156,6 +158,18 @@ class Agent:
                 rec["detail"] = ans.detail
         self.emit(rec)
 
+    def on_notice(self, msg: dict[str, Any]) -> None:
+        """A message the server pushed on the ingest socket: ``lamps_changed`` refreshes the
+        registry now (the next frames decode with it)."""
+        if msg.get("type") == "lamps_changed":
+            log.info("lamps_changed (ingest): refreshing the registry")
+            self._refresh_now.set()
+
+    def on_reconnect(self) -> None:
+        """The ingest link is back: a ``lamps_changed`` pushed while it was down was missed, so
+        the registry is checked now (a 304 if it did not change)."""
+        self._refresh_now.set()
+
     # ------------------------------------------------------------------ frames -> messages
 
     def process(self, frame: Frame) -> tuple[list[Seen], dict[str, Any], float]:
@@ -170,6 +184,9 @@ class Agent:
                 if not r.too_small
             ]
         else:
+            # the registry as last fetched (a no-op unless it changed): swapped here, between
+            # two frames in the decoding thread, never under a decode that is running
+            self.decoder.use_registry(self.registry)
             seen = self.decoder.decode(frame.image)
         sensors = dict(frame.sensors) if frame.sensors is not None else self.sensors.at(frame.ts)
         if "gravity_cam" not in sensors and self.cfg.gravity_cam is not None:
@@ -290,6 +307,8 @@ class Agent:
             if cfg.sensors:
                 sensor_input = await start_sensor_input(cfg.sensors, self.sensors)
             if cfg.metrics_port is not None:
+                from app.agent.metrics import AgentMetrics
+
                 self.metrics = AgentMetrics(self)
                 try:
                     self.metrics_port = self.metrics.start(cfg.metrics_host, cfg.metrics_port)
@@ -313,7 +332,12 @@ class Agent:
             elif cfg.decode != "server":
                 url = f"{cfg.ws_base}/ws/v1/agents/{cfg.agent_id}?token={quote(cfg.token)}"
                 self.ingest = IngestLink(
-                    url, self.on_answer, offline_buffer=cfg.offline_buffer, **common
+                    url,
+                    self.on_answer,
+                    offline_buffer=cfg.offline_buffer,
+                    on_notice=self.on_notice,
+                    on_reconnect=self.on_reconnect,
+                    **common,
                 )
                 tasks.append(asyncio.create_task(self.ingest.run(), name="ingest"))
             if cfg.decode != "local" and cfg.survey is None:
@@ -486,8 +510,7 @@ class Agent:
                     await self._refresh_now.wait()
             self._refresh_now.clear()
             try:
-                if await self.registry.refresh(client):
-                    self.decoder.use_registry(self.registry)
+                await self.registry.refresh(client)  # the decoder takes it up at the next frame
             except (httpx.HTTPError, ValueError):
                 pass
 
@@ -574,7 +597,7 @@ class Agent:
             else round(self.registry.clock_offset_s, 3),
             "registry_lamps": len(self.registry.lamps),
             "registry_refreshes": dict(self.registry.refreshes),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            "peak_rss_mb": round(peak_rss_mb(), 1),
         }
         if self.survey_link is not None:
             summary["survey"] = {
@@ -584,6 +607,21 @@ class Agent:
             }
         log.info("summary %s", json.dumps(summary))
         self.final = summary
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory, MB: ``VmHWM`` (the high-water mark of its own
+    address space) where ``/proc`` has it. ``ru_maxrss`` is only the fallback: on Linux it
+    also counts the parent's resident memory at the fork, carried across ``exec``, so a
+    program started by a large one (a benchmark, a supervisor) would report its parent's."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def run_agent(cfg: AgentConfig) -> int:

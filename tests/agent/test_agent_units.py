@@ -206,3 +206,87 @@ def test_survey_start_needs_a_survey_and_three_or_four_numbers() -> None:
         build_config(None, base | {"survey": 3, "survey_start": [0.0, 0.0]})
     cfg = build_config(None, base | {"survey": 3, "survey_start": [1.0, 2.0, 90.0]})
     assert cfg.survey_start == [1.0, 2.0, 90.0]
+
+
+def test_peak_rss_is_the_agent_s_own_not_its_parent_s() -> None:
+    """Linux's ``ru_maxrss`` carries the parent's resident memory at the fork across ``exec``:
+    an agent started by a process holding 300 MB said 300 MB. ``peak_rss_mb`` reads the
+    process's own high-water mark."""
+    import subprocess
+    import sys
+
+    ballast = np.ones(300 * 2**20 // 8)  # 300 MB, every page touched
+    code = "from app.agent.runner import peak_rss_mb; print(peak_rss_mb())"
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert float(ballast[-1]) == 1.0
+    assert 10.0 < float(cp.stdout) < 200.0, cp.stdout
+
+
+def test_the_agent_imports_no_server_code() -> None:
+    """``vlp agent`` (``app.cli`` and the runner) loads none of the server's web, database or
+    settings stack, nor prometheus_client without ``--metrics-port``: resident memory."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys; import app.cli, app.agent.runner; "
+        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules} | set(sys.modules))))"
+    )
+    cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = set(json.loads(cp.stdout))
+    heavy = {"fastapi", "starlette", "sqlalchemy", "scipy", "pydantic", "pydantic_settings",
+             "prometheus_client", "anyio", "app.core", "app.api", "app.db", "app.services",
+             "app.positioning.synth"}  # fmt: skip
+    assert not loaded & heavy, sorted(loaded & heavy)
+
+
+class _FakeSocket:
+    """What ``IngestLink._read`` reads: text messages, then a normal close."""
+
+    close_code = 1000
+    close_reason = ""
+
+    def __init__(self, texts: list[str]) -> None:
+        self.texts = texts
+
+    async def __aiter__(self):  # type: ignore[no-untyped-def]
+        for text in self.texts:
+            yield text
+
+
+def test_a_pushed_lamps_changed_is_no_answer_and_reaches_on_notice() -> None:
+    """The server's ``lamps_changed`` on the ingest socket (no id) goes to ``on_notice``; the
+    unanswered frames stay unanswered until their own replies come (flow control)."""
+    import asyncio
+    import json
+
+    from app.agent.transport import Answer, IngestLink, Outgoing
+
+    answers: list[Answer] = []
+    notices: list[dict[str, object]] = []
+    link = IngestLink("ws://unused", answers.append, on_notice=notices.append)
+    for i in (1, 2):
+        link.in_flight[i] = Outgoing(i, None, {})
+    push = json.dumps({"type": "lamps_changed", "seq": 41})
+    ws = _FakeSocket([push])
+    asyncio.run(link._read(ws))  # type: ignore[arg-type]
+    assert notices == [{"type": "lamps_changed", "seq": 41}] and answers == []
+    assert sorted(link.in_flight) == [1, 2] and link.stats.notices == 1
+    ack = json.dumps({"type": "ack", "id": 2, "seq": 42, "result": {"pose": None}})
+    asyncio.run(link._read(_FakeSocket([ack, push])))  # type: ignore[arg-type]
+    assert [(a.kind, a.out.id) for a in answers] == [("ack", 2)]
+    assert sorted(link.in_flight) == [1] and len(notices) == 2
+
+
+def test_the_agent_refreshes_its_registry_on_a_notice_and_a_reconnect() -> None:
+    import asyncio
+
+    agent = SimpleNamespace(_refresh_now=asyncio.Event())
+    Agent.on_notice(agent, {"type": "something_else"})  # type: ignore[arg-type]
+    assert not agent._refresh_now.is_set()
+    Agent.on_notice(agent, {"type": "lamps_changed", "seq": 3})  # type: ignore[arg-type]
+    assert agent._refresh_now.is_set()
+    agent._refresh_now.clear()
+    Agent.on_reconnect(agent)  # type: ignore[arg-type]
+    assert agent._refresh_now.is_set()
