@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.positioning.decoding.base import DecodeContext, ImageArray, LampDecode
-from app.positioning.decoding.image import _first_firm
+from app.positioning.decoding.image import first_firm
 from app.positioning.decoding.roi import LampRegion
 from app.positioning.decoding.verified import VerifiedCnnDecoder
 
@@ -38,14 +38,14 @@ def test_cnn_skipped_after_an_ambiguous_answer_fdma_not() -> None:
     proposer = Stub(LampDecode("itf", "9999", None, 0.9, "cnn"))
     cnn = VerifiedCnnDecoder(proposer=proposer, verifier=Stub(None))  # type: ignore[arg-type]
     fdma = Stub(FIRM)
-    assert _first_firm([Stub(AMBIGUOUS), cnn, fdma], IMG, REGION, CTX) == FIRM
+    assert first_firm([Stub(AMBIGUOUS), cnn, fdma], IMG, REGION, CTX) == FIRM
     assert proposer.calls == [] and fdma.calls == [1]
-    assert _first_firm([Stub(AMBIGUOUS), cnn, Stub(None)], IMG, REGION, CTX) == AMBIGUOUS
+    assert first_firm([Stub(AMBIGUOUS), cnn, Stub(None)], IMG, REGION, CTX) == AMBIGUOUS
     assert proposer.calls == []
 
 
 def test_first_firm_answer_wins() -> None:
     later = Stub(FIRM)
     first = LampDecode("itf", "1234", None, 0.9, "itf")
-    assert _first_firm([Stub(None), Stub(first), later], IMG, REGION, CTX) == first
+    assert first_firm([Stub(None), Stub(first), later], IMG, REGION, CTX) == first
     assert later.calls == []

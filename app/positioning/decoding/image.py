@@ -112,7 +112,7 @@ def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
     return chain
 
 
-def _first_firm(
+def first_firm(
     chain: Sequence[Decoder], img: ImageArray, reg: LampRegion, ctx: DecodeContext
 ) -> LampDecode | None:
     """The first answer of ``chain`` that is not ambiguous, else its first ambiguous one.
@@ -192,7 +192,7 @@ def decode_image(
         res: LampDecode | None = None
         method = "too-small" if reg.too_small else "undecoded"
         if not reg.too_small:
-            res = _first_firm(chain, img, reg, ctx)
+            res = first_firm(chain, img, reg, ctx)
         if res is None and row_time_us is None and not reg.too_small:
             # Every decoder failed: no ITF code was read (ITF needs no row time), and FDMA
             # frequencies could not be measured (they need one). Say both, ITF first: a sharp
