@@ -174,6 +174,29 @@ def _kernel_spectra(
     return np.asarray(specs, dtype=np.float64), labels
 
 
+#: Step (cycles) of the disc kernel's tabulated spectrum: linear interpolation in it is
+#: within 2e-6 of the sum it tabulates (|S''| <= (2 pi)^2, error <= h^2 |S''| / 8).
+_DISC_STEP = 5e-4
+
+
+@functools.lru_cache(maxsize=8)
+def _disc_table(x_cap: float) -> FloatArray:
+    """``S(x) = sum_y w(y) cos(2 pi x y)`` on ``[0, x_cap]`` every ``_DISC_STEP``: the
+    spectrum of a disc of radius 1 seen across the stripes (a semicircle weight ``w``, 401
+    points) at ``x`` = frequency x radius. A refined kernel's size is a continuous value,
+    different for every profile, so the spectra of :func:`kernel_one` are looked up here
+    rather than summed anew (15 ms a frame of 6-9 lamps)."""
+    y = np.linspace(-1.0, 1.0, 401)
+    weight = np.sqrt(np.clip(1.0 - y * y, 0.0, None))
+    weight /= weight.sum()
+    x = np.arange(0.0, x_cap + _DISC_STEP, _DISC_STEP)
+    out = np.empty_like(x)
+    for a in range(0, x.size, 4096):  # (4096, 401) temporaries
+        out[a : a + 4096] = np.cos(2.0 * np.pi * x[a : a + 4096, None] * y[None, :]) @ weight
+    out.setflags(write=False)
+    return out
+
+
 @functools.lru_cache(maxsize=512)
 def kernel_one(kind: str, size: float, n_freqs: int, exposure_tau: float) -> FloatArray:
     """Spectrum (F,) of one kernel (``"box"`` width or ``"disc"`` radius, tau)."""
@@ -181,10 +204,10 @@ def kernel_one(kind: str, size: float, n_freqs: int, exposure_tau: float) -> Flo
     expo = np.sinc(freqs * exposure_tau)
     if kind == "box":
         return np.asarray(np.sinc(freqs * size) * expo, dtype=np.float64)
-    y = np.linspace(-1.0, 1.0, 401)
-    weight = np.sqrt(np.clip(1.0 - y * y, 0.0, None))
-    weight /= weight.sum()
-    spec = (weight[None, :] * np.cos(2.0 * np.pi * freqs[:, None] * size * y[None, :])).sum(1)
+    x = freqs * abs(size)
+    cap = 2.0 ** np.ceil(np.log2(max(float(x[-1]), 1.0)))  # a few tables serve all sizes
+    table = _disc_table(float(cap))
+    spec = np.interp(x, np.arange(table.size) * _DISC_STEP, table)
     return np.asarray(spec * expo, dtype=np.float64)
 
 
