@@ -22,10 +22,11 @@ import httpx
 import numpy as np
 
 from app.positioning.camera import CameraModel
-from app.positioning.decoding.base import DecodeContext, Decoder
+from app.positioning.decoding.base import DecodeContext, Decoder, LampDecode
 from app.positioning.decoding.classical import FDMADecoder, ITFDecoder
 from app.positioning.decoding.registry import RegistryDecoder
-from app.positioning.decoding.roi import LampRegion, centre_reliable, detect_regions
+from app.positioning.decoding.roi import LampRegion, detect_regions
+from app.positioning.decoding.tracking import MAX_RETRY_SKIP, LampTracker, TrackedLamp
 
 log = logging.getLogger("vlp.agent")
 
@@ -152,36 +153,14 @@ class Seen:
     ambiguous: bool = False  # read from a partial view: the server confirms it or leaves it out
 
 
-@dataclass
-class _Track:
-    """A lamp followed from frame to frame: ``uid`` None for one that did not decode (retried
-    after ``skip`` more frames); ``vel`` its image motion over the last frame, px."""
-
-    uid: str | None
-    center: tuple[float, float]
-    size: float
-    age: int
-    vel: tuple[float, float] | None = None
-    fails: int = 0
-    skip: int = 0
-    ambiguous: bool = False
-
-
-MAX_RETRY_SKIP = 3  # frames a lamp that keeps failing waits between tries, at most
-
-
 class LocalDecoder:
-    """ROI + registry-constrained decoding with frame-to-frame lamp tracking.
-
-    Tracking: each lamp's next centre is predicted from its own motion over the last frame (a
-    new one's from the median motion of the others), so a robot driving at 0.5 m/s still keeps
-    its lamps; a region within half its size of a prediction keeps that lamp's UID and is decoded
-    again only every ``reverify_frames`` frames. A lamp that fails to decode waits 1, 2, then
-    at most 3 frames between tries (its profile seldom changes enough from one frame to the next
-    to decode then). With ``decode_unreliable`` False (local and survey modes, which send only
-    lamps whose centre can be positioned from), a lamp cut by the image border is not decoded
-    at all, only followed. ``predict`` False and ``max_retry_skip`` 0 give the plain tracker
-    (the last centre, every failure retried at once), as ``bench.agent`` compares."""
+    """ROI + registry-constrained decoding with frame-to-frame lamp tracking
+    (:class:`app.positioning.decoding.tracking.LampTracker`: a lamp decoded once keeps its
+    UID while it is followed, decoded again every ``reverify_frames`` frames). With
+    ``decode_unreliable`` False (local and survey modes, which send only lamps whose centre
+    can be positioned from), a lamp cut by the image border is not decoded at all, only
+    followed. ``predict`` False and ``max_retry_skip`` 0 give the plain tracker, as
+    ``bench.agent`` compares."""
 
     def __init__(
         self,
@@ -193,16 +172,16 @@ class LocalDecoder:
         max_retry_skip: int = MAX_RETRY_SKIP,
     ) -> None:
         self.camera = camera
-        self.reverify_frames = reverify_frames
-        self.decode_unreliable = decode_unreliable
-        self.predict = predict
-        self.max_retry_skip = max_retry_skip
-        self._tracks: list[_Track] = []
+        self.tracker = LampTracker(
+            reverify_frames=reverify_frames,
+            decode_unreliable=decode_unreliable,
+            predict=predict,
+            max_retry_skip=max_retry_skip,
+        )
         self._ctx = DecodeContext(row_time_us=camera.row_time_us, exposure_us=camera.exposure_us)
         self._chain: list[Decoder] = [ITFDecoder()]
         self._registry_version = -1
         self.last_ms = 0.0
-        self.decodes = 0  # decoder chain runs, for the benchmark
 
     def use_registry(self, registry: Registry) -> None:
         if registry.version == self._registry_version:
@@ -224,7 +203,7 @@ class LocalDecoder:
         if freqs:
             chain.append(FDMADecoder())
         self._chain = chain
-        self._tracks = []  # a lamp may have been renamed: decode everything again
+        self.tracker.reset()  # a lamp may have been renamed: decode everything again
 
     def warm_up(self, registry: Registry) -> float:
         """Decode one rendered lamp of the registry (straight above the camera) so the first
@@ -260,115 +239,47 @@ class LocalDecoder:
                     log.debug("decoder warm-up: %s %s", dec.name, res and res.uid)
         except Exception as exc:  # noqa: BLE001 - a warm-up must never stop the agent
             log.debug("decoder warm-up failed: %s", exc)
-        self._tracks = []
+        self.tracker.reset()
         return (time.perf_counter() - t0) * 1e3
 
     def detect(self, image: np.ndarray) -> list[LampRegion]:
         return detect_regions(image)
+
+    @property
+    def decodes(self) -> int:
+        """Decoder chain runs so far (for the benchmark)."""
+        return self.tracker.decodes
 
     def decode(self, image: np.ndarray, regions: list[LampRegion] | None = None) -> list[Seen]:
         t0 = time.perf_counter()
         if regions is None:
             regions = detect_regions(image)
         h, w = image.shape[:2]
-        out: list[Seen] = []
-        tracks: list[_Track] = []
-        taken: set[int] = set()
-        predicted = self._predicted()
-        for reg in regions:
-            reliable = centre_reliable(reg, w, h)
-            if reg.too_small:
-                out.append(Seen(None, reg.center, reg.bbox, "too-small", reliable))
-                continue
-            size = float(max(reg.bbox[2], reg.bbox[3]))
-            match = self._match(reg.center, size, taken, predicted)
-            if match is not None:
-                taken.add(id(match))
-                vel = (reg.center[0] - match.center[0], reg.center[1] - match.center[1])
-            else:
-                vel = None
-            if match is not None and match.uid is not None and match.age < self.reverify_frames:
-                amb = match.ambiguous
-                tracks.append(
-                    _Track(match.uid, reg.center, size, match.age + 1, vel, ambiguous=amb)
-                )
-                out.append(
-                    Seen(match.uid, reg.center, reg.bbox, "tracked", reliable, ambiguous=amb)
-                )
-                continue
-            if not reliable and not self.decode_unreliable:
-                uid = match.uid if match is not None else None
-                age = match.age + 1 if match is not None else 0
-                amb = match.ambiguous if match is not None else False
-                tracks.append(_Track(uid, reg.center, size, age, vel, ambiguous=amb))
-                out.append(Seen(uid, reg.center, reg.bbox, "at-border", reliable, ambiguous=amb))
-                continue
-            if match is not None and match.uid is None and match.skip > 0:
-                tracks.append(
-                    _Track(None, reg.center, size, 0, vel, fails=match.fails, skip=match.skip - 1)
-                )
-                out.append(Seen(None, reg.center, reg.bbox, "undecoded", reliable))
-                continue
-            res = None
-            self.decodes += 1
-            for dec in self._chain:
-                res = dec.decode(image, reg, self._ctx)
-                if res is not None:
-                    break
-            uid = None if res is None else (res.uid or None)
-            if uid is not None and self._ctx.uids is not None and uid not in self._ctx.uids:
-                uid = None
-            amb = bool(res is not None and res.ambiguous)
-            if uid is not None:
-                tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb))
-            elif match is not None and match.uid is not None:
-                # re-verification failed: keep the lamp one more frame
-                uid, amb = match.uid, match.ambiguous
-                tracks.append(_Track(match.uid, reg.center, size, 0, vel, ambiguous=amb))
-            else:
-                fails = (match.fails if match is not None else 0) + 1
-                skip = min(fails, self.max_retry_skip)
-                tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip))
-            # FDMA: identified by the server by its frequency (a crop; a survey's detection)
-            freq = None if res is None or uid is not None else res.measured_frequency_hz
-            freq = freq or (None if res is None or uid is not None else res.frequency_hz)
-            method = res.decoder if res else "undecoded"
-            out.append(
-                Seen(uid, reg.center, reg.bbox, method, reliable, freq, uid is not None and amb)
-            )
-        self._tracks = tracks
+        lamps = self.tracker.step(
+            regions, w, h, lambda reg: self._first(image, reg), self._ctx.uids
+        )
+        out = [self._seen(lamp) for lamp in lamps]
         self.last_ms = (time.perf_counter() - t0) * 1e3
         return out
 
-    def _predicted(self) -> list[tuple[float, float]]:
-        """Each track's expected centre in the next frame."""
-        if not self.predict:
-            return [t.center for t in self._tracks]
-        vels = [t.vel for t in self._tracks if t.vel is not None]
-        common = (
-            (float(np.median([v[0] for v in vels])), float(np.median([v[1] for v in vels])))
-            if vels
-            else (0.0, 0.0)
-        )
-        out = []
-        for t in self._tracks:
-            du, dv = t.vel if t.vel is not None else common
-            out.append((t.center[0] + du, t.center[1] + dv))
-        return out
+    def _first(self, image: np.ndarray, reg: LampRegion) -> LampDecode | None:
+        for dec in self._chain:
+            res = dec.decode(image, reg, self._ctx)
+            if res is not None:
+                return res
+        return None
 
-    def _match(
-        self,
-        center: tuple[float, float],
-        size: float,
-        taken: set[int],
-        predicted: list[tuple[float, float]],
-    ) -> _Track | None:
-        best, best_d = None, 0.5 * size
-        for tr, (pu, pv) in zip(self._tracks, predicted, strict=True):
-            d = float(np.hypot(pu - center[0], pv - center[1]))
-            if d < best_d and id(tr) not in taken and abs(tr.size - size) < 0.5 * size:
-                best, best_d = tr, d
-        return best
+    @staticmethod
+    def _seen(lamp: TrackedLamp) -> Seen:
+        res = lamp.decode if lamp.method not in ("tracked", "at-border") else None
+        # FDMA: identified by the server by its frequency (a crop; a survey's detection)
+        freq = None
+        if res is not None and lamp.uid is None:
+            freq = res.measured_frequency_hz or res.frequency_hz
+        reg = lamp.region
+        return Seen(
+            lamp.uid, reg.center, reg.bbox, lamp.method, lamp.reliable, freq, lamp.ambiguous
+        )
 
 
 def crops_of(

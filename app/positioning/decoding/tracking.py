@@ -1,0 +1,208 @@
+"""Lamps followed from frame to frame of one camera, so that a lamp decoded once is not
+decoded again in every frame.
+
+Decoding is the costly part of a frame (ROI about 1 ms, the decoders 2-20 ms a lamp), and a
+lamp's identity does not change between frames. Each lamp's next centre is predicted from its
+own motion over the last frame (a new one's from the median motion of the others), so a robot
+driving at 0.5 m/s keeps its lamps; a region within half its size of a prediction (and of a
+size within half of it) keeps that lamp's identity and is decoded again only every
+``reverify_frames`` frames. A lamp that fails to decode waits 1, 2, then at most
+``max_retry_skip`` frames between tries (its profile seldom changes enough from one frame to
+the next to decode then). With ``decode_unreliable`` False, a lamp whose centre is not
+reliable (cut by the border) is not decoded at all, only followed. ``predict`` False and
+``max_retry_skip`` 0 give the plain tracker (the last centre, every failure retried at once).
+
+Pure: the caller passes the regions and a ``decode`` function for one region; frames are
+taken in order (the caller keeps one tracker per camera and resets it when frames stop
+following each other: a gap in time, another registry).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.positioning.decoding.base import LampDecode
+from app.positioning.decoding.roi import LampRegion, centre_reliable
+
+#: Frames a lamp that keeps failing waits between tries, at most.
+MAX_RETRY_SKIP = 3
+
+
+@dataclass(frozen=True)
+class TrackedLamp:
+    """One region of a frame: ``uid`` (None: not identified), ``method`` (the decoder's name,
+    ``tracked`` for an identity kept from an earlier frame, ``at-border`` for a lamp only
+    followed, ``undecoded``, ``too-small``); ``decode`` the decoder's answer where one ran in
+    this frame, else the one that gave the identity."""
+
+    region: LampRegion
+    uid: str | None
+    method: str
+    reliable: bool
+    ambiguous: bool = False
+    decode: LampDecode | None = None
+
+
+@dataclass
+class _Track:
+    uid: str | None
+    center: tuple[float, float]
+    size: float
+    age: int
+    vel: tuple[float, float] | None = None
+    fails: int = 0
+    skip: int = 0
+    ambiguous: bool = False
+    decode: LampDecode | None = None
+
+
+class LampTracker:
+    """See the module. ``decodes``: decoder runs so far (for benchmarks)."""
+
+    def __init__(
+        self,
+        *,
+        reverify_frames: int = 10,
+        decode_unreliable: bool = True,
+        predict: bool = True,
+        max_retry_skip: int = MAX_RETRY_SKIP,
+    ) -> None:
+        self.reverify_frames = reverify_frames
+        self.decode_unreliable = decode_unreliable
+        self.predict = predict
+        self.max_retry_skip = max_retry_skip
+        self.decodes = 0
+        self._tracks: list[_Track] = []
+
+    def reset(self) -> None:
+        """Forget every lamp: the next frame is decoded afresh."""
+        self._tracks = []
+
+    def step(
+        self,
+        regions: Sequence[LampRegion],
+        width: int,
+        height: int,
+        decode: Callable[[LampRegion], LampDecode | None],
+        uids: frozenset[str] | None = None,
+    ) -> list[TrackedLamp]:
+        """One frame (``width`` x ``height``): every region, identified from the tracks or by
+        ``decode``; a decoded UID outside ``uids`` (where given) is not taken."""
+        out: list[TrackedLamp] = []
+        tracks: list[_Track] = []
+        taken: set[int] = set()
+        predicted = self._predicted()
+        for reg in regions:
+            reliable = centre_reliable(reg, width, height)
+            if reg.too_small:
+                out.append(TrackedLamp(reg, None, "too-small", reliable))
+                continue
+            size = float(max(reg.bbox[2], reg.bbox[3]))
+            match = self._match(reg.center, size, taken, predicted)
+            vel = None
+            if match is not None:
+                taken.add(id(match))
+                vel = (reg.center[0] - match.center[0], reg.center[1] - match.center[1])
+            kept = self._kept(match, reg, size, vel, reliable, tracks)
+            if kept is not None:
+                out.append(kept)
+                continue
+            out.append(self._decoded(match, reg, size, vel, reliable, decode, uids, tracks))
+        self._tracks = tracks
+        return out
+
+    def _kept(
+        self,
+        match: _Track | None,
+        reg: LampRegion,
+        size: float,
+        vel: tuple[float, float] | None,
+        reliable: bool,
+        tracks: list[_Track],
+    ) -> TrackedLamp | None:
+        """The region answered without decoding it (its track's identity, a lamp at the
+        border only followed, a failing one waiting), else None."""
+        if match is not None and match.uid is not None and match.age < self.reverify_frames:
+            tracks.append(
+                _Track(match.uid, reg.center, size, match.age + 1, vel,
+                       ambiguous=match.ambiguous, decode=match.decode)
+            )  # fmt: skip
+            return TrackedLamp(reg, match.uid, "tracked", reliable, match.ambiguous, match.decode)
+        if not reliable and not self.decode_unreliable:
+            uid = match.uid if match is not None else None
+            age = match.age + 1 if match is not None else 0
+            amb = match.ambiguous if match is not None else False
+            last = match.decode if match is not None else None
+            tracks.append(_Track(uid, reg.center, size, age, vel, ambiguous=amb, decode=last))
+            return TrackedLamp(reg, uid, "at-border", reliable, amb, last)
+        if match is not None and match.uid is None and match.skip > 0:
+            tracks.append(
+                _Track(None, reg.center, size, 0, vel, fails=match.fails, skip=match.skip - 1)
+            )
+            return TrackedLamp(reg, None, "undecoded", reliable)
+        return None
+
+    def _decoded(
+        self,
+        match: _Track | None,
+        reg: LampRegion,
+        size: float,
+        vel: tuple[float, float] | None,
+        reliable: bool,
+        decode: Callable[[LampRegion], LampDecode | None],
+        uids: frozenset[str] | None,
+        tracks: list[_Track],
+    ) -> TrackedLamp:
+        self.decodes += 1
+        res = decode(reg)
+        uid = None if res is None else (res.uid or None)
+        if uid is not None and uids is not None and uid not in uids:
+            uid = None
+        amb = bool(res is not None and res.ambiguous)
+        answer = res
+        if uid is not None:
+            tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=res))
+        elif match is not None and match.uid is not None:
+            # re-verification failed: keep the lamp one more frame
+            uid, amb = match.uid, match.ambiguous
+            tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=match.decode))
+            answer = res if res is not None else match.decode
+        else:
+            fails = (match.fails if match is not None else 0) + 1
+            skip = min(fails, self.max_retry_skip)
+            tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip))
+        method = res.decoder if res is not None else "undecoded"
+        return TrackedLamp(reg, uid, method, reliable, uid is not None and amb, answer)
+
+    def _predicted(self) -> list[tuple[float, float]]:
+        """Each track's expected centre in the next frame."""
+        if not self.predict:
+            return [t.center for t in self._tracks]
+        vels = [t.vel for t in self._tracks if t.vel is not None]
+        common = (
+            (float(np.median([v[0] for v in vels])), float(np.median([v[1] for v in vels])))
+            if vels
+            else (0.0, 0.0)
+        )
+        out = []
+        for t in self._tracks:
+            du, dv = t.vel if t.vel is not None else common
+            out.append((t.center[0] + du, t.center[1] + dv))
+        return out
+
+    def _match(
+        self,
+        center: tuple[float, float],
+        size: float,
+        taken: set[int],
+        predicted: list[tuple[float, float]],
+    ) -> _Track | None:
+        best, best_d = None, 0.5 * size
+        for tr, (pu, pv) in zip(self._tracks, predicted, strict=True):
+            d = float(np.hypot(pu - center[0], pv - center[1]))
+            if d < best_d and id(tr) not in taken and abs(tr.size - size) < 0.5 * size:
+                best, best_d = tr, d
+        return best
