@@ -28,6 +28,7 @@ from app.services.batcher import MicroBatcher
 from app.services.cameras import camera_from_spec
 from app.services.coop.coordinator import Coordinator
 from app.services.errors import ServiceError
+from app.services.frame_trackers import FrameTrackers
 from app.services.history import HistoryWriter
 from app.services.sightings import LampSightings
 from app.services.tracking import TrackBook
@@ -174,6 +175,11 @@ class AppState:
     event_locks: dict[int, asyncio.Lock] = field(default_factory=dict)
     #: Which agents saw which lamps lately (the solver's matched lamps), for delete warnings.
     sightings: LampSightings = field(default_factory=LampSightings)
+    #: Each agent's lamps followed from one whole frame to its next (``/frames``).
+    frame_trackers: FrameTrackers = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.frame_trackers = FrameTrackers(self.settings.frame_track_gap_s)
 
     async def resolve_tokens(self, tokens: list[str]) -> dict[str, Principal | None]:
         """Each token's principal now (None: invalid): cache hits on the event loop, the
@@ -230,6 +236,7 @@ class AppState:
             self.event_trackers.pop(agent_id, None)
             self.tracks.drop(agent_id)
             self.registry.invalidate_agent(agent_id)
+            self.frame_trackers.forget(agent_id)
             self.verifier.invalidate()
             self.guard.recheck_soon()
         elif kind == "agent_changed":

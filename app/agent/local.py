@@ -271,7 +271,7 @@ class LocalDecoder:
 
     @staticmethod
     def _seen(lamp: TrackedLamp) -> Seen:
-        res = lamp.decode if lamp.method not in ("tracked", "at-border") else None
+        res = lamp.decode
         # FDMA: identified by the server by its frequency (a crop; a survey's detection)
         freq = None
         if res is not None and lamp.uid is None:

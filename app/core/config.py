@@ -192,6 +192,10 @@ class Settings(BaseSettings):
     frame_max_pixels: int = Field(default=40_000_000, ge=1000)
     frames_max_images: int = Field(default=32, ge=1, le=256)
     frame_decode_timeout_s: float = Field(default=5.0, gt=0)
+    # A whole frame's lamps followed into the agent's next frame (decoded again every 10
+    # frames), unless more than this many seconds lie between them.
+    frame_tracking: bool = True
+    frame_track_gap_s: float = Field(default=1.0, gt=0, le=60)
     # Event-camera uploads: bytes per request and events per batch.
     events_max_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
     events_max_count: int = Field(default=5_000_000, ge=1000)

@@ -3,6 +3,7 @@ through the pipeline as an observation (the micro-batcher, with every other obse
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from datetime import datetime
@@ -42,12 +43,24 @@ def _decode_frames(
             data, max_bytes=s.frames_max_bytes, max_pixels=min(s.frame_max_pixels, sensor)
         )
         dx, dy = meta.crop_offsets[index]
-        result = decode_image(
-            image,
-            row_time_us=agent.camera.row_time_us,
-            registry=registry,
-            exposure_us=agent.camera.exposure_us,
+        whole = (
+            s.frame_tracking
+            and len(images) == 1
+            and (dx, dy) == (0.0, 0.0)
+            and image.shape[:2] == (agent.camera.height, agent.camera.width)
         )
+        with (
+            state.frame_trackers.use(agent.id, meta.ts.timestamp(), registry, agent.camera)
+            if whole
+            else contextlib.nullcontext()
+        ) as tracker:
+            result = decode_image(
+                image,
+                row_time_us=agent.camera.row_time_us,
+                registry=registry,
+                exposure_us=agent.camera.exposure_us,
+                tracker=tracker,
+            )
         for lamp in result.lamps:
             uid = lamp.uid
             if uid is None and lamp.frequency_hz is not None:

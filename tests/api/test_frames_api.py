@@ -210,3 +210,29 @@ def test_form_errors(client: TestClient, agent: tuple[int, dict[str, str]]) -> N
         files=[("image", ("a.png", png, "image/png"))],
     )
     assert r.status_code == 422 and r.json()["detail"]["lamps"] == []
+
+
+def test_whole_frames_of_one_agent_are_tracked(
+    client: TestClient, agent: tuple[int, dict[str, str]]
+) -> None:
+    agent_id, headers = agent
+    png = _png(_frame())
+    t0 = time.time() - 10.0
+
+    def methods(ts: float) -> tuple[set[str], Any]:
+        r = _post(client, agent_id, headers, [png], ts=ts)
+        assert r.status_code == 200, r.text
+        return {lp["method"] for lp in r.json()["lamps"] if lp["uid"]}, r.json()["pose"]
+
+    first, pose0 = methods(t0)
+    assert "tracked" not in first
+    for k in range(1, 4):  # 10 Hz: the lamps keep their identities, decoded once
+        again, pose = methods(t0 + 0.1 * k)
+        assert again == {"tracked"}, again
+        assert np.hypot(pose["x"] - pose0["x"], pose["y"] - pose0["y"]) < 1e-3
+    after_gap, _ = methods(t0 + 5.0)  # 4.7 s later: decoded afresh
+    assert "tracked" not in after_gap
+    # Crops are images of their own: never tracked.
+    r = _post(client, agent_id, headers, [png, png], ts=t0 + 5.1, crop_offsets=[[0, 0], [0, 0]])
+    assert r.status_code == 200, r.text
+    assert "tracked" not in {lp["method"] for lp in r.json()["lamps"]}

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -21,6 +21,7 @@ from app.positioning.decoding.classical import FDMADecoder, ITFDecoder
 from app.positioning.decoding.cnn import CnnDecoder
 from app.positioning.decoding.registry import RegistryDecoder
 from app.positioning.decoding.roi import LampRegion, centre_reliable, detect_regions
+from app.positioning.decoding.tracking import LampTracker, TrackedLamp
 from app.positioning.decoding.verified import VerifiedCnnDecoder, verified_decoders
 
 
@@ -144,9 +145,13 @@ def decode_image(
     max_lamps: int = 64,
     exposure_us: float | None = None,
     thorough: bool = False,
+    tracker: LampTracker | None = None,
 ) -> FrameDecode:
     """Detect and decode every lamp of ``image`` (H, W) uint8 grey or (H, W, 3) BGR.
-    ``thorough``: see :func:`image_decoders`.
+    ``thorough``: see :func:`image_decoders`. ``tracker``: the camera's lamps followed from
+    its previous frame (:class:`app.positioning.decoding.tracking.LampTracker`): a lamp
+    identified there keeps its identity (``method`` ``tracked``) and is decoded again every
+    few frames only.
 
     ``row_time_us``: time between successive sensor lines of *this* image (None if unknown:
     ITF codes still decode, being self-clocked, but FDMA lamps cannot be identified and are
@@ -187,32 +192,58 @@ def decode_image(
         else image_decoders(registry=use_reg, thorough=thorough)
     )
     order = sorted(regions, key=lambda r: -(r.bbox[2] * r.bbox[3]))[: max(int(max_lamps), 0)]
-    lamps: list[DecodedLamp] = []
-    for reg in order:
-        res: LampDecode | None = None
-        method = "too-small" if reg.too_small else "undecoded"
-        if not reg.too_small:
-            res = first_firm(chain, img, reg, ctx)
-        if res is None and row_time_us is None and not reg.too_small:
-            # Every decoder failed: no ITF code was read (ITF needs no row time), and FDMA
-            # frequencies could not be measured (they need one). Say both, ITF first: a sharp
-            # ITF lamp that shows no whole code frame lands here too.
-            method = UNDECODED_NO_ROW_TIME
-        lamps.append(
-            DecodedLamp(
-                uid=res.uid if res is not None else None,
-                frequency_hz=res.frequency_hz if res is not None else None,
-                center=reg.center,
-                bbox=reg.bbox,
-                confidence=float(res.confidence) if res is not None else 0.0,
-                method=res.decoder if res is not None else method,
-                reversed=(res.reversed if res.kind == "itf" else None) if res else None,
-                cut_by_border=reg.cut_by_border,
-                center_reliable=centre_reliable(reg, img.shape[1], img.shape[0]),
-                center_sigma_px=reg.center_sigma_px,
-                ambiguous=res.ambiguous if res is not None else False,
-            )
-        )
+    if tracker is not None:
+        tracked = tracker.step(
+            order, img.shape[1], img.shape[0], lambda reg: first_firm(chain, img, reg, ctx),
+            ctx.uids,
+        )  # fmt: skip
+        lamps = [_tracked_lamp(t, row_time_us) for t in tracked]
+    else:
+        lamps = [_decoded_lamp(reg, img, chain, ctx, row_time_us) for reg in order]
     lamps.sort(key=lambda d: (d.center[1], d.center[0]))
     t1 = time.perf_counter()
     return FrameDecode(lamps=lamps, elapsed_ms=(t1 - t0) * 1e3, roi_ms=(t_roi - t0) * 1e3)
+
+
+def _decoded_lamp(
+    reg: LampRegion,
+    img: ImageArray,
+    chain: Sequence[Decoder],
+    ctx: DecodeContext,
+    row_time_us: float | None,
+) -> DecodedLamp:
+    res: LampDecode | None = None
+    method = "too-small" if reg.too_small else "undecoded"
+    if not reg.too_small:
+        res = first_firm(chain, img, reg, ctx)
+    if res is None and row_time_us is None and not reg.too_small:
+        # Every decoder failed: no ITF code was read (ITF needs no row time), and FDMA
+        # frequencies could not be measured (they need one). Say both, ITF first: a sharp
+        # ITF lamp that shows no whole code frame lands here too.
+        method = UNDECODED_NO_ROW_TIME
+    reliable = centre_reliable(reg, img.shape[1], img.shape[0])
+    return _lamp(reg, res, res.decoder if res is not None else method, reliable)
+
+
+def _tracked_lamp(t: TrackedLamp, row_time_us: float | None) -> DecodedLamp:
+    method = t.method
+    if method == "undecoded" and t.decode is None and row_time_us is None:
+        method = UNDECODED_NO_ROW_TIME
+    lamp = _lamp(t.region, t.decode, method, t.reliable)
+    return replace(lamp, uid=t.uid, ambiguous=t.ambiguous)
+
+
+def _lamp(reg: LampRegion, res: LampDecode | None, method: str, reliable: bool) -> DecodedLamp:
+    return DecodedLamp(
+        uid=res.uid if res is not None else None,
+        frequency_hz=res.frequency_hz if res is not None else None,
+        center=reg.center,
+        bbox=reg.bbox,
+        confidence=float(res.confidence) if res is not None else 0.0,
+        method=method,
+        reversed=(res.reversed if res.kind == "itf" else None) if res else None,
+        cut_by_border=reg.cut_by_border,
+        center_reliable=reliable,
+        center_sigma_px=reg.center_sigma_px,
+        ambiguous=res.ambiguous if res is not None else False,
+    )

@@ -12,6 +12,9 @@ the next to decode then). With ``decode_unreliable`` False, a lamp whose centre 
 reliable (cut by the border) is not decoded at all, only followed. ``predict`` False and
 ``max_retry_skip`` 0 give the plain tracker (the last centre, every failure retried at once).
 
+An FDMA lamp (identified by the frequency its decoder measured, no UID) is followed with its
+decoder's answer the same way.
+
 Pure: the caller passes the regions and a ``decode`` function for one region; frames are
 taken in order (the caller keeps one tracker per camera and resets it when frames stop
 following each other: a gap in time, another registry).
@@ -57,6 +60,15 @@ class _Track:
     skip: int = 0
     ambiguous: bool = False
     decode: LampDecode | None = None
+
+    @property
+    def known(self) -> bool:
+        """Identified: a UID, or an FDMA lamp's frequency."""
+        return self.uid is not None or _is_fdma(self.decode)
+
+
+def _is_fdma(res: LampDecode | None) -> bool:
+    return res is not None and res.kind == "fdma" and res.frequency_hz is not None
 
 
 class LampTracker:
@@ -125,7 +137,7 @@ class LampTracker:
     ) -> TrackedLamp | None:
         """The region answered without decoding it (its track's identity, a lamp at the
         border only followed, a failing one waiting), else None."""
-        if match is not None and match.uid is not None and match.age < self.reverify_frames:
+        if match is not None and match.known and match.age < self.reverify_frames:
             tracks.append(
                 _Track(match.uid, reg.center, size, match.age + 1, vel,
                        ambiguous=match.ambiguous, decode=match.decode)
@@ -138,7 +150,7 @@ class LampTracker:
             last = match.decode if match is not None else None
             tracks.append(_Track(uid, reg.center, size, age, vel, ambiguous=amb, decode=last))
             return TrackedLamp(reg, uid, "at-border", reliable, amb, last)
-        if match is not None and match.uid is None and match.skip > 0:
+        if match is not None and not match.known and match.skip > 0:
             tracks.append(
                 _Track(None, reg.center, size, 0, vel, fails=match.fails, skip=match.skip - 1)
             )
@@ -163,9 +175,9 @@ class LampTracker:
             uid = None
         amb = bool(res is not None and res.ambiguous)
         answer = res
-        if uid is not None:
+        if uid is not None or _is_fdma(res):
             tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=res))
-        elif match is not None and match.uid is not None:
+        elif match is not None and match.known:
             # re-verification failed: keep the lamp one more frame
             uid, amb = match.uid, match.ambiguous
             tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=match.decode))
