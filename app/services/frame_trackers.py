@@ -24,7 +24,8 @@ from app.positioning.decoding.tracking import LampTracker
 
 @dataclass
 class _Entry:
-    tracker: LampTracker = field(default_factory=LampTracker)
+    # lamps whose centre the pose cannot use (cut by the border) only followed, not decoded
+    tracker: LampTracker = field(default_factory=lambda: LampTracker(decode_unreliable=False))
     lock: threading.Lock = field(default_factory=threading.Lock)
     last_ts: float | None = None
     registry: Any = None

@@ -27,6 +27,7 @@ import numpy as np
 from app.positioning.camera import CameraModel
 from app.positioning.decoding.base import ImageArray
 from app.positioning.decoding.image import DecodedLamp, FrameDecode, RegistryLamp, decode_image
+from app.positioning.decoding.tracking import LampTracker
 from app.positioning.geometry import FloatArray, Pose
 from app.positioning.pose.steps import PoseSolution
 from app.positioning.pose.tentative import solve_pose_tentative, unconfirmed
@@ -132,15 +133,19 @@ def locate_image(
     heading_deg: float | None = None,
     row_time_us: float | None = None,
     min_confidence: float = 0.0,
+    tracker: LampTracker | None = None,
 ) -> LocateResult:
     """Decode ``image`` against the registry ``lamps`` and solve the camera pose from the
     decoded lamps whose centre is reliable (inside the image, or cut by the border with most of
     the fitted disc inside); each identity used once: an uncut detection first, then the most
-    confident."""
+    confident. ``tracker``: the camera's lamps followed from its previous frame (see
+    :func:`app.positioning.decoding.image.decode_image`)."""
     t0 = time.perf_counter()
     rt = row_time_us if row_time_us is not None else camera.row_time_us
     registry = [RegistryLamp(m.uid, m.frequency_hz, m.unit_us) for m in lamps]
-    dec = decode_image(image, row_time_us=rt, registry=registry, exposure_us=camera.exposure_us)
+    dec = decode_image(
+        image, row_time_us=rt, registry=registry, exposure_us=camera.exposure_us, tracker=tracker
+    )
     by_uid = {m.uid: m for m in lamps if m.uid is not None}
     by_freq = {float(m.frequency_hz): m for m in lamps if m.frequency_hz is not None}
     best: dict[str, tuple[tuple[bool, bool, float], MapLamp, DecodedLamp]] = {}
