@@ -327,6 +327,7 @@ def plot(
     ks: list[float],
     series: dict[str, list[float]],
     xlabel: str = "K (px)",
+    ylabel: str = "% right",
 ) -> None:
     w, h, ml, mr, mt, mb = 900, 560, 70, 190, 50, 60
     img = np.full((h, w, 3), 255, np.uint8)
@@ -348,7 +349,7 @@ def plot(
     cv2.putText(img, title, (x0, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.65, (0, 0, 0), 1)
     cv2.putText(img, xlabel, ((x0 + x1) // 2, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (0, 0, 0), 1)  # fmt: skip
-    cv2.putText(img, "% right", (5, mt - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, ylabel, (5, mt - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     for i, (name, vals) in enumerate(series.items()):
         col = COLORS[i % len(COLORS)]
         pts = [px(k, v) for k, v in zip(ks, vals, strict=True) if np.isfinite(v)]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +37,7 @@ from app.positioning.synth.domain import (
     draw_imaging,
 )
 from app.positioning.synth.render import RenderLamp
+from bench.decode import plot
 
 UNIT_US = 50.0
 
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drives", type=int, default=12)
     ap.add_argument("--frames", type=int, default=20, help="frames per drive (10 Hz)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("bench/out"))
+    ap.add_argument("--out", type=Path, default=Path("var/bench"))
     args = ap.parse_args(argv)
     if args.drives < 1 or args.frames < 2:
         ap.error("--drives >= 1 and --frames >= 2")
@@ -164,9 +166,19 @@ def main(argv: list[str] | None = None) -> int:
     lines.append(
         f"tracked: {tracked.decodes} decoder runs for {tracked.frames} frames; ratio of median "
         f"CPU {np.median(tracked.cpu_ms) / np.median(plain.cpu_ms):.2f}; load "
-        f"{', '.join(f'{v:.2f}' for v in __import__('os').getloadavg())}"
+        f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}"
     )
     args.out.mkdir(parents=True, exist_ok=True)
+    top = float(np.percentile(plain.cpu_ms + tracked.cpu_ms, 95))
+    ks = [round(top * i / 20, 1) for i in range(21)]
+    cdf = {
+        name: [100.0 * float(np.mean(np.asarray(t.cpu_ms) <= k)) for k in ks]
+        for name, t in (("every frame", plain), ("tracked", tracked))
+    }
+    plot_path = args.out / "frame_tracking_cpu.png"
+    plot(plot_path, "frames decoded within a CPU time", ks, cdf, xlabel="CPU ms per frame",
+         ylabel="% of frames")  # fmt: skip
+    lines.append(f"plot: {plot_path}")
     (args.out / "frame_tracking.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
