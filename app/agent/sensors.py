@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import bisect
-import contextlib
 import json
 import logging
 import math
@@ -270,6 +269,26 @@ class SensorBuffer:
         return out
 
 
+class _StdinLines:
+    """Sensor lines read from stdin on a daemon thread; ``close`` stops taking them (the thread
+    itself ends with stdin, or with the process)."""
+
+    def __init__(self, buffer: SensorBuffer) -> None:
+        self.buffer = buffer
+        self.closed = False
+        threading.Thread(target=self._read, name="vlp-sensors", daemon=True).start()
+
+    def _read(self) -> None:
+        for line in sys.stdin:
+            if self.closed:
+                return
+            if line.strip():
+                self.buffer.add_line(line)
+
+    def close(self) -> None:
+        self.closed = True
+
+
 class _UdpLines(asyncio.DatagramProtocol):
     def __init__(self, buffer: SensorBuffer) -> None:
         self.buffer = buffer
@@ -284,14 +303,7 @@ async def start_sensor_input(spec: str, buffer: SensorBuffer) -> Any:
     """``udp://HOST:PORT`` (``udp://:PORT`` for all interfaces) or ``-`` (stdin): feed
     ``buffer``; returns something with ``close()``."""
     if spec == "-":
-
-        def read_stdin() -> None:
-            for line in sys.stdin:
-                if line.strip():
-                    buffer.add_line(line)
-
-        threading.Thread(target=read_stdin, name="vlp-sensors", daemon=True).start()
-        return contextlib.nullcontext()
+        return _StdinLines(buffer)
     if spec.startswith("udp://"):
         host, _, port = spec[len("udp://") :].rpartition(":")
         loop = asyncio.get_running_loop()

@@ -441,3 +441,56 @@ def test_survey_while_the_server_is_away(scene: dict[str, Any], tmp_path: Path) 
     assert summary["survey"]["failures"] >= 1 and summary["survey"]["dropped"] == 0
     assert summary["survey"]["posted"] == len(sampled)
     assert got.json()["samples"] == len(sampled)  # each once
+
+
+def test_survey_dead_reckoned_from_a_start_pose(
+    scene: dict[str, Any], live: Any, tmp_path: Path
+) -> None:
+    """--survey with no pose source: --survey-start and v/omega JSON lines on stdin (a robot
+    standing at its start) give every sample its pose; the survey solves to the registry."""
+    srv, agent_id, token = live
+    base = srv.base_url
+    r = httpx.post(
+        f"{base}/api/v1/surveys",
+        headers=ADMIN_HEADERS,
+        json={"agent_id": agent_id, "floor": "testbed", "lamp_height_m": 2.04},
+    )
+    assert r.status_code == 201, r.text
+    survey_id = r.json()["id"]
+    still = tmp_path / "still"
+    still.mkdir()
+    first = sorted(scene["frames"].glob("*.png"))[0]
+    for i in range(6):  # the robot stands at its start: the same view six times
+        (still / f"frame_{i:04d}.png").write_bytes(first.read_bytes())
+    start = scene["poses"][0]
+    x, y, _ = start.position
+    yaw = start.ypr()[0]
+    now = time.time()
+    lines = "".join(
+        json.dumps({"t": now - 5.0 + 0.1 * k, "v": 0.0, "omega": 0.0}) + "\n" for k in range(1200)
+    )
+    gravity = ",".join(f"{c:.6f}" for c in gravity_in_camera(start.r_wc))
+    out = tmp_path / "out.jsonl"
+    cmd = agent_cmd(
+        base, agent_id, token, scene["folder"], str(still),
+        "--rate", "10", "--survey", str(survey_id),
+        "--survey-start", f"{x:.6f},{y:.6f},{yaw:.6f}",
+        "--camera-mount", f"0,0,{HEIGHT_M},0",
+        "--sensors", "-", "--gravity", gravity,
+        "--output", f"jsonl:{out}", "-v",
+    )  # fmt: skip
+    cp = subprocess.run(cmd, cwd=REPO, input=lines, capture_output=True, text=True, timeout=120)
+    assert cp.returncode == 0, cp.stderr
+    records = read_jsonl(out)
+    assert [r["status"] for r in records] == ["sampled"] * 6, records
+    for rec in records:
+        assert rec["pose"]["x"] == pytest.approx(x, abs=1e-6)
+        assert rec["pose"]["y"] == pytest.approx(y, abs=1e-6)
+        assert rec["pose"]["z"] == pytest.approx(HEIGHT_M, abs=1e-6)
+    r = httpx.post(f"{base}/api/v1/surveys/{survey_id}/solve", headers=ADMIN_HEADERS, timeout=60)
+    assert r.status_code == 200, r.text
+    lamps = r.json()["lamps"]
+    assert len(lamps) >= 3, r.json()
+    for lp in lamps:
+        assert lp["registry_uid"] == lp["uid"]
+        assert lp["registry_delta_m"] < 0.03, lp
