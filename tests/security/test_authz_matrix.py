@@ -149,6 +149,10 @@ ROUTES: dict[str, str] = {
     "GET /omlox/v2/trackables/{trackable_id}/motion": "omlox_reader",
     # The omlox objects VLP Hub keeps itself: a floor's georeference, a fence's rules.
     "PUT /omlox/v2/fences/{fence_id}": "admin",
+    # Fences created and deleted through omlox are safety zones: the admin's, as /zones.
+    "POST /omlox/v2/fences": "admin",
+    "DELETE /omlox/v2/fences": "admin",
+    "DELETE /omlox/v2/fences/{fence_id}": "admin",
     "PUT /omlox/v2/zones/{zone_id}": "admin",
     "PUT /omlox/v2/providers/locations": "omlox_writer_bound",
     "PUT /omlox/v2/providers/{provider_id}/location": "omlox_writer",
