@@ -856,7 +856,10 @@ async def put_fence(
     if shape.task_id:
         raise OmloxError(400, f"fence {fence_id!r} is {TASK_AREA}")
     current = shape.body
-    for key in ("id", "name", "floor", "radius"):
+    keys = ["id", "name", "floor"]
+    if current["region"]["type"] == "Point":  # (the definition: ignored for a polygon)
+        keys.append("radius")
+    for key in keys:
         value = getattr(body, key)
         if value is not None and value != current.get(key):
             raise OmloxError(400, f"{key}: the safety zone's (managed with /api/v1/zones)")
