@@ -209,19 +209,35 @@ def test_rosbridge_source_unreachable(scene: dict[str, Any], live: Any) -> None:
     assert "no image on /camera/image_raw" in cp.stderr and "link down" in cp.stderr
 
 
-def test_survey_from_bag(scene: dict[str, Any], live: Any, tmp_path: Path) -> None:
-    """--survey: samples (decoded lamps with the odometry's pose, the camera 0.2 m above the
-    base) instead of observations; solved on the server, the lamps are where the registry has
-    them."""
-    srv, agent_id, token = live
-    base = srv.base_url
+def _new_survey(base: str, agent_id: int) -> int:
     r = httpx.post(
         f"{base}/api/v1/surveys",
         headers=ADMIN_HEADERS,
         json={"agent_id": agent_id, "floor": "testbed", "lamp_height_m": 2.04},
     )
     assert r.status_code == 201, r.text
-    survey_id = r.json()["id"]
+    return int(r.json()["id"])
+
+
+def _solved_to_the_registry(base: str, survey_id: int, at_least: int) -> None:
+    """The survey solved: at least ``at_least`` lamps, each within 3 cm of its registry
+    entry under its own UID."""
+    r = httpx.post(f"{base}/api/v1/surveys/{survey_id}/solve", headers=ADMIN_HEADERS, timeout=60)
+    assert r.status_code == 200, r.text
+    lamps = r.json()["lamps"]
+    assert len(lamps) >= at_least, r.json()
+    for lp in lamps:
+        assert lp["registry_uid"] == lp["uid"]
+        assert lp["registry_delta_m"] < 0.03, lp
+
+
+def test_survey_from_bag(scene: dict[str, Any], live: Any, tmp_path: Path) -> None:
+    """--survey: samples (decoded lamps with the odometry's pose, the camera 0.2 m above the
+    base) instead of observations; solved on the server, the lamps are where the registry has
+    them."""
+    srv, agent_id, token = live
+    base = srv.base_url
+    survey_id = _new_survey(base, agent_id)
     out = tmp_path / "out.jsonl"
     cp = run_agent(
         agent_cmd(
@@ -255,13 +271,7 @@ def test_survey_from_bag(scene: dict[str, Any], live: Any, tmp_path: Path) -> No
         summary["survey"]["posted"] == N_FRAMES and summary["survey"]["server_samples"] == N_FRAMES
     )
     assert "ingest" not in summary["links"]  # no observations were sent
-    r = httpx.post(f"{base}/api/v1/surveys/{survey_id}/solve", headers=ADMIN_HEADERS, timeout=60)
-    assert r.status_code == 200, r.text
-    lamps = r.json()["lamps"]
-    assert len(lamps) >= 4, r.json()
-    for lp in lamps:
-        assert lp["registry_uid"] == lp["uid"]
-        assert lp["registry_delta_m"] < 0.03, lp
+    _solved_to_the_registry(base, survey_id, 4)
 
 
 def test_survey_refused(scene: dict[str, Any], live: Any) -> None:
@@ -450,13 +460,7 @@ def test_survey_dead_reckoned_from_a_start_pose(
     standing at its start) give every sample its pose; the survey solves to the registry."""
     srv, agent_id, token = live
     base = srv.base_url
-    r = httpx.post(
-        f"{base}/api/v1/surveys",
-        headers=ADMIN_HEADERS,
-        json={"agent_id": agent_id, "floor": "testbed", "lamp_height_m": 2.04},
-    )
-    assert r.status_code == 201, r.text
-    survey_id = r.json()["id"]
+    survey_id = _new_survey(base, agent_id)
     still = tmp_path / "still"
     still.mkdir()
     first = sorted(scene["frames"].glob("*.png"))[0]
@@ -487,10 +491,4 @@ def test_survey_dead_reckoned_from_a_start_pose(
         assert rec["pose"]["x"] == pytest.approx(x, abs=1e-6)
         assert rec["pose"]["y"] == pytest.approx(y, abs=1e-6)
         assert rec["pose"]["z"] == pytest.approx(HEIGHT_M, abs=1e-6)
-    r = httpx.post(f"{base}/api/v1/surveys/{survey_id}/solve", headers=ADMIN_HEADERS, timeout=60)
-    assert r.status_code == 200, r.text
-    lamps = r.json()["lamps"]
-    assert len(lamps) >= 3, r.json()
-    for lp in lamps:
-        assert lp["registry_uid"] == lp["uid"]
-        assert lp["registry_delta_m"] < 0.03, lp
+    _solved_to_the_registry(base, survey_id, 3)

@@ -44,17 +44,22 @@ def redis_url() -> str:
     return url
 
 
-def test_one_replica_publishes_observations_answered_once(
-    settings: Settings, broker: Broker, redis_url: str, tmp_path: Path
-) -> None:
-    listener = Listener(broker.port)
-    shared = settings.model_copy(
+def _replicas_settings(settings: Settings, broker: Broker, redis_url: str) -> Settings:
+    """Two replicas' settings: one broker, one Redis bus (a prefix of their own)."""
+    return settings.model_copy(
         update={
             "mqtt_url": f"mqtt://127.0.0.1:{broker.port}",
             "redis_url": redis_url,
             "redis_prefix": f"vlptest:{uuid.uuid4().hex[:8]}",
         }
     )
+
+
+def test_one_replica_publishes_observations_answered_once(
+    settings: Settings, broker: Broker, redis_url: str, tmp_path: Path
+) -> None:
+    listener = Listener(broker.port)
+    shared = _replicas_settings(settings, broker, redis_url)
     try:
         with make_client(shared) as a, make_client(shared) as b:
             bridges = [c.app.state.mqtt for c in (a, b)]  # type: ignore[attr-defined]
@@ -97,13 +102,7 @@ def test_a_standby_taking_over_publishes_what_the_leader_did_not(
     takes the lease and publishes first the event raised in between, once, and the agents'
     latest poses."""
     listener = Listener(broker.port)
-    shared = settings.model_copy(
-        update={
-            "mqtt_url": f"mqtt://127.0.0.1:{broker.port}",
-            "redis_url": redis_url,
-            "redis_prefix": f"vlptest:{uuid.uuid4().hex[:8]}",
-        }
-    )
+    shared = _replicas_settings(settings, broker, redis_url)
     try:
         with make_client(shared) as a, make_client(shared) as b:
             clients = {id(c.app.state.mqtt): c for c in (a, b)}  # type: ignore[attr-defined]
