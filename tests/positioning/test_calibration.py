@@ -310,6 +310,9 @@ def test_bad_surveys_and_configs() -> None:
         calibrate_survey(one, CAM, CalibrationConfig(center_radius_px=-1.0))
     with pytest.raises(ValueError, match="min_observations"):
         calibrate_survey(one, CAM, CalibrationConfig(min_observations=0))
+    for share in (0.0, 1.5, math.nan):
+        with pytest.raises(ValueError, match="pose_white_share"):
+            calibrate_survey(one, CAM, CalibrationConfig(pose_white_share=share))
     empty = calibrate_survey(
         [SurveySample(0.0, (0.0, 0.0, 0.2, 0.0), None, [])], CAM, CalibrationConfig(lamp_height_m=2)
     )

@@ -1,4 +1,5 @@
-"""The survey bundle's per-lamp covariance: against the dense sandwich formula, its noise
+"""The survey bundle: its per-lamp covariance and redundancies against the dense generalised
+least squares (the pose drift correlated over time), a known drift recovered, its noise
 estimates (pixel sigma from the pixels' redundancy, the pose factor), and against the errors of
 simulated surveys over many seeds."""
 
@@ -8,9 +9,10 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 from numpy.testing import assert_allclose
 
-from app.positioning.calibration.bundle import adjust_bundle, rotations_wc
+from app.positioning.calibration.bundle import BundleResult, adjust_bundle, rotations_wc
 from app.positioning.calibration.survey import CalibrationConfig, calibrate_survey
 from app.positioning.synth import survey as ss
 
@@ -48,14 +50,11 @@ def _small_problem() -> dict[str, np.ndarray]:
     }
 
 
-def _dense_covariance(p: dict[str, np.ndarray], sigma: float, tau: float) -> np.ndarray:
-    """Lamp block of ``N^-1 (J^T W J + P Sigma_true P) N^-1`` built densely: parameters are the
-    lamps and the six pose corrections of every sample; the pose errors' true covariance has
-    x, y, yaw correlated as exp(-|dt| / tau) across samples."""
+def _pose_jacobian(p: dict[str, np.ndarray]) -> np.ndarray:
+    """d(pixels)/d(lamps, six pose corrections per sample), numerically, (2 M, 3 K + 6 S)."""
     lamps, poses, s, j = p["lamps"], p["poses"], p["s"], p["j"]
     k, n_s = len(lamps), len(poses)
     n = 3 * k + 6 * n_s
-    m = len(s)
 
     def res(theta: np.ndarray) -> np.ndarray:
         lp = theta[: 3 * k].reshape(k, 3)
@@ -63,40 +62,36 @@ def _dense_covariance(p: dict[str, np.ndarray], sigma: float, tau: float) -> np.
         return ((_project(lp, poses + dp, j, s) - p["xn"]) * np.array(FXY)).ravel()
 
     theta0 = np.concatenate([lamps.ravel(), np.zeros(6 * n_s)])
-    jac = np.zeros((2 * m, n))
+    jac = np.zeros((2 * len(s), n))
     for c in range(n):
         h = 1e-6 if c < 3 * k or (c - 3 * k) % 6 < 3 else 1e-5
         up, dn = theta0.copy(), theta0.copy()
         up[c] += h
         dn[c] -= h
         jac[:, c] = (res(up) - res(dn)) / (2 * h)
-    pinfo = np.zeros((n, n))
-    sig_pose = np.zeros((6 * n_s, 6 * n_s))
+    return jac
+
+
+def _pose_error_covariance(p: dict[str, np.ndarray], tau: float, white: float) -> np.ndarray:
+    """The pose errors' covariance (6 S, 6 S), written out densely: in x, y, yaw ``1 - white``
+    of ``cov6`` correlated across samples as exp(-|dt| / tau), the rest white."""
+    n_s = len(p["poses"])
     rho = np.exp(-np.abs(p["ts"][:, None] - p["ts"][None, :]) / tau)
+    out = np.zeros((6 * n_s, 6 * n_s))
+    xyyaw = np.ix_([0, 1, 3], [0, 1, 3])
     for a in range(n_s):
-        sl = slice(3 * k + 6 * a, 3 * k + 6 * a + 6)
-        pinfo[sl, sl] = np.linalg.inv(p["cov6"][a])
         for b in range(n_s):
-            blk = p["cov6"][a].copy() if a == b else np.zeros((6, 6))
-            if a != b:
-                for u in (0, 1, 3):
-                    for v in (0, 1, 3):
-                        blk[u, v] = rho[a, b] * p["cov6"][a][u, v]
-            sig_pose[6 * a : 6 * a + 6, 6 * b : 6 * b + 6] = blk
-    normal = jac.T @ jac / sigma**2 + pinfo
-    p_big = pinfo[3 * k :, 3 * k :]
-    middle = jac.T @ jac / sigma**2
-    middle[3 * k :, 3 * k :] += p_big @ sig_pose @ p_big
-    ninv = np.linalg.inv(normal)
-    return (ninv @ middle @ ninv)[: 3 * k, : 3 * k]
+            drift = np.zeros((6, 6))
+            drift[xyyaw] = (1.0 - white) * p["cov6"][a][xyyaw]
+            blk = rho[a, b] * drift
+            if a == b:
+                blk += p["cov6"][a] - drift
+            out[6 * a : 6 * a + 6, 6 * b : 6 * b + 6] = blk
+    return out
 
 
-def test_covariance_matches_the_dense_sandwich_formula() -> None:
-    """Pixel part, white pose part and the correlated drift, on a problem small enough to
-    build the whole normal matrix: the Schur-complement bookkeeping gives the same numbers."""
-    p = _small_problem()
-    sigma, tau = 0.7, 5.0
-    res = adjust_bundle(
+def _solve_small(p: dict[str, np.ndarray], **kw: object) -> BundleResult:
+    return adjust_bundle(
         p["lamps"],
         p["j"],
         p["s"],
@@ -105,31 +100,165 @@ def test_covariance_matches_the_dense_sandwich_formula() -> None:
         p["xn"],
         FXY,
         pose_cov6=p["cov6"],
-        pixel_sigma=sigma,
+        pixel_sigma=0.7,
         estimate_pixel_sigma=False,
-        sample_ts=p["ts"],
-        correlation_s=tau,
+        **kw,  # type: ignore[arg-type]
     )
+
+
+def test_covariance_and_redundancies_are_the_dense_generalised_least_squares() -> None:
+    """The drift chain is the correlated pose prior exactly: on a problem small enough to write
+    the pose errors' whole covariance (drift correlated over time plus white jitter) and invert
+    it, the lamps' covariance is the inverse of the dense normal matrix and the redundancies of
+    the pixels and of the pose prior are its traces."""
+    p = _small_problem()
+    tau, white = 5.0, 0.1
+    res = _solve_small(p, sample_ts=p["ts"], correlation_s=tau, white_share=white)
     assert res.converged
     assert_allclose(res.lamps, p["lamps"], atol=1e-9)
-    dense = _dense_covariance(p, sigma, tau)
-    for kk in range(2):
-        block = dense[3 * kk : 3 * kk + 3, 3 * kk : 3 * kk + 3]
+    k = len(p["lamps"])
+    jac = _pose_jacobian(p)
+    n_pix = jac.T @ jac / 0.7**2
+    n_prior = np.zeros_like(n_pix)
+    n_prior[3 * k :, 3 * k :] = np.linalg.inv(_pose_error_covariance(p, tau, white))
+    ninv = np.linalg.inv(n_pix + n_prior)
+    for kk in range(k):
+        block = ninv[3 * kk : 3 * kk + 3, 3 * kk : 3 * kk + 3]
         assert_allclose(res.covs[kk], block, rtol=1e-5, atol=1e-6 * np.abs(block).max())
-    # the correlation matters here: without the times the covariance is clearly smaller
-    white = adjust_bundle(
-        p["lamps"],
-        p["j"],
-        p["s"],
-        p["poses"][p["s"], :3],
-        p["poses"][p["s"], 3:],
-        p["xn"],
-        FXY,
-        pose_cov6=p["cov6"],
-        pixel_sigma=sigma,
-        estimate_pixel_sigma=False,
+    assert res.r_pixels == pytest.approx(len(jac) - np.trace(ninv @ n_pix), abs=1e-5)
+    assert res.r_poses == pytest.approx(6 * len(p["poses"]) - np.trace(ninv @ n_prior), abs=1e-5)
+    assert res.drift.shape == (len(p["poses"]), 3)
+
+
+def test_generalised_least_squares_beats_independent_pose_priors() -> None:
+    """With the pose errors correlated in time, the drift chain's estimate is the best linear
+    one: its covariance is below the true covariance (the sandwich) of the estimate that takes
+    each sample's pose prior as independent, which is what the refinement does without sample
+    times, and which then claims a smaller covariance than it has."""
+    p = _small_problem()
+    tau, white = 5.0, 0.1
+    gls = _solve_small(p, sample_ts=p["ts"], correlation_s=tau, white_share=white)
+    indep = _solve_small(p)
+    k = len(p["lamps"])
+    jac = _pose_jacobian(p)
+    p_info = np.zeros((jac.shape[1], jac.shape[1]))
+    for a in range(len(p["poses"])):
+        sl = slice(3 * k + 6 * a, 3 * k + 6 * a + 6)
+        p_info[sl, sl] = np.linalg.inv(p["cov6"][a])
+    middle = jac.T @ jac / 0.7**2
+    ninv = np.linalg.inv(middle + p_info)
+    pb = p_info[3 * k :, 3 * k :]
+    middle[3 * k :, 3 * k :] += pb @ _pose_error_covariance(p, tau, white) @ pb
+    sandwich = (ninv @ middle @ ninv)[: 3 * k, : 3 * k]
+    for kk in range(k):
+        sl3 = slice(3 * kk, 3 * kk + 3)
+        assert np.all(np.linalg.eigvalsh(sandwich[sl3, sl3] - gls.covs[kk]) > -1e-12)
+        assert np.trace(gls.covs[kk]) < 0.95 * np.trace(sandwich[sl3, sl3])
+        assert_allclose(indep.covs[kk], ninv[sl3, sl3], rtol=1e-5)
+        assert np.trace(indep.covs[kk]) < np.trace(sandwich[sl3, sl3])
+    assert not np.any(indep.drift)
+
+
+def _ou_bed(seed: int) -> dict[str, np.ndarray]:
+    """The bed's nine lamps and nine stops (8 frames each), exact poses plus a known drift
+    (Ornstein-Uhlenbeck, 1.4 cm per axis, 1 deg yaw, 10 s) and 0.5 px pixel noise."""
+    rng = np.random.default_rng(seed)
+    lamps = np.array([lamp.position for lamp in ss.rpi_bed_lamps()])
+    route = ss.stops_route(lamps[:, :2], frames_per_stop=8)
+    n = len(route)
+    true = np.zeros((n, 6))
+    true[:, :2], true[:, 2], true[:, 3] = route.xy, 0.15, route.yaw_deg
+    s, j = np.nonzero(np.linalg.norm(true[:, None, :2] - lamps[None, :, :2], axis=2) < 1.0)
+    xn = _project(lamps, true, j, s) + rng.normal(0.0, 0.5 / FXY[0], (len(s), 2))
+    sig = np.array([0.014, 0.014, 1.0])
+    a = np.exp(-np.diff(route.t) / 10.0)
+    drift = np.zeros((n, 3))
+    drift[0] = rng.normal(0.0, 1.0, 3) * sig
+    for k in range(1, n):
+        step = rng.normal(0.0, 1.0, 3) * sig * math.sqrt(1.0 - a[k - 1] ** 2)
+        drift[k] = a[k - 1] * drift[k - 1] + step
+    reported = true.copy()
+    reported[:, [0, 1, 3]] += drift
+    cov6 = np.diag([0.014**2, 0.014**2, 0.003**2, 1.0, 0.1**2, 0.1**2])
+    return {
+        "lamps": lamps,
+        "reported": reported,
+        "s": s,
+        "j": j,
+        "xn": xn,
+        "cov6": np.repeat(cov6[None], n, axis=0),
+        "ts": route.t,
+        "drift": drift,
+    }
+
+
+def test_a_known_drift_is_recovered_and_the_heights_with_it() -> None:
+    """Eight bed surveys with a known pose drift, from a first guess 10 cm too low: the
+    refinement follows the drift (what is left of it, past the map's own offset, is a small
+    part of it) and the lamp heights come out within 2 cm in seven of the eight (the eighth's
+    drift is the worst: 2.3 cm, within its 3 sigma); with independent pose priors (no sample
+    times) the same surveys give clearly worse heights."""
+    dz_gls, dz_ind, left, spread = [], [], [], []
+    for seed in range(8):
+        p = _ou_bed(seed)
+        init = p["lamps"] + np.array([0.03, -0.02, -0.10])
+        rep = p["reported"][p["s"]]
+        args = (init, p["j"], p["s"], rep[:, :3], rep[:, 3:], p["xn"], FXY)
+        kw = {"pose_cov6": p["cov6"], "pixel_sigma": 0.5, "estimate_pixel_sigma": False}
+        gls = adjust_bundle(*args, sample_ts=p["ts"], **kw)  # type: ignore[arg-type]
+        ind = adjust_bundle(*args, **kw)  # type: ignore[arg-type]
+        assert gls.converged and ind.converged
+        dz_gls.append(gls.lamps[:, 2] - p["lamps"][:, 2])
+        assert np.all(np.abs(dz_gls[-1]) <= 3.0 * np.sqrt(gls.covs[:, 2, 2]))
+        dz_ind.append(ind.lamps[:, 2] - p["lamps"][:, 2])
+        # the corrected poses' error, less its mean (the map's own offset, not observable)
+        after = gls.pose_delta[:, :2] + p["drift"][:, :2]
+        left.append(float(np.sqrt(np.mean((after - after.mean(axis=0)) ** 2))))
+        rel = p["drift"][:, :2] - p["drift"][:, :2].mean(axis=0)
+        spread.append(float(np.sqrt(np.mean(rel**2))))
+        # the drift is the slowly varying part of the corrections: jitter is a few mm
+        assert np.sqrt(np.mean((gls.drift[:, :2] - gls.pose_delta[:, :2]) ** 2)) < 0.003
+    gls_z, ind_z = np.abs(dz_gls), np.abs(dz_ind)
+    assert np.sum(gls_z.max(axis=1) <= 0.02) == 7
+    assert gls_z.max() < 0.025
+    assert np.sqrt(np.mean(gls_z**2)) < 0.7 * np.sqrt(np.mean(ind_z**2))
+    assert np.median(np.array(left) / np.array(spread)) < 0.3
+
+
+def test_a_drifting_ramp_does_not_scale_the_heights() -> None:
+    """The pipeline on the bed with a drift that grows steadily over the survey (8 cm in x,
+    -4.8 cm in y, 2.4 deg in yaw, end to end; the robot claims 1.4 cm): with the drift
+    modelled every height is within a few millimetres; as independent per-sample priors
+    (``pose_white_share=1``) the ramp scales the heights by about 1.5 cm."""
+    lamps = ss.rpi_bed_lamps()
+    route = ss.stops_route(np.array([lamp.position[:2] for lamp in lamps]), frames_per_stop=8)
+    quiet = ss.SurveyNoise(
+        pose_sigma_m=0.0,
+        yaw_sigma_deg=0.0,
+        jitter_m=0.0,
+        jitter_yaw_deg=0.0,
+        pixel_sigma=0.5,
+        report_cov=False,
     )
-    assert np.trace(white.covs[0]) < 0.8 * np.trace(res.covs[0])
+    survey = ss.simulate_survey(lamps, CAM, route, camera_height_m=0.15, noise=quiet, rng=0)
+    cov = np.diag([0.014**2, 0.014**2, 0.003**2, 1.0])
+    end = survey.samples[-1].ts
+    told = []
+    for smp in survey.samples:
+        f = smp.ts / end - 0.5
+        x, y, z, yaw = smp.pose
+        pose = (x + 0.08 * f, y - 0.048 * f, z, yaw + 2.4 * f)
+        told.append(dataclasses.replace(smp, pose=pose, pose_cov=cov))
+    err = {}
+    for share in (0.1, 1.0):
+        res = calibrate_survey(told, CAM, CalibrationConfig(pose_white_share=share))
+        pairs = ss.match_lamps(res, survey.lamps_map)
+        assert len(pairs) == len(res.lamps) == 9
+        err[share] = max(
+            abs(res.lamps[jj].position[2] - survey.lamps_map[i].position[2]) for i, jj in pairs
+        )
+    assert err[0.1] < 0.005
+    assert err[1.0] > 0.012
 
 
 def _bed(seed: int, noise: ss.SurveyNoise) -> ss.SimulatedSurvey:

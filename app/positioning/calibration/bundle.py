@@ -1,24 +1,39 @@
 """Joint refinement of a surveyed lamp map: lamps and robot poses (a small bundle adjustment).
 
-Unknowns: every lamp's ``(x, y, z)`` and, per survey sample, a correction ``(dx, dy, dz, dyaw,
-dpitch, droll)`` of the camera pose the robot reported. Measurements: the pixels of the
-detections (reprojection error, isotropic ``pixel_sigma``), the reported poses (a Gaussian prior
-with the pose covariance: the robot's odometry / SLAM as a prior) and, where given, a prior on a
-lamp's height. Levenberg-Marquardt on the normal equations, with the pose blocks eliminated by
-the Schur complement (each sample's 6 x 6 block is independent, so the reduced system is only
-``3 K x 3 K`` for K lamps); robust Huber weights and a gate on the whitened residual.
+Unknowns: every lamp's ``(x, y, z)``; per survey sample a correction ``(dx, dy, dz, dyaw,
+dpitch, droll)`` of the camera pose the robot reported; and the robot's pose *drift* (x, y, yaw)
+at every sample. Measurements: the pixels of the detections (reprojection error, isotropic
+``pixel_sigma``), the reported poses as a prior (the robot's odometry / SLAM) and, where given,
+a prior on a lamp's height.
+
+The prior is the robot's pose error model, a slowly varying drift plus a per-frame jitter: the
+drift is a Gauss-Markov (Ornstein-Uhlenbeck) process over time, ``d_k = a_k d_(k-1) + q_k``
+with ``a_k = exp(-dt_k / correlation_s)`` and ``q_k ~ N(0, (1 - a_k^2) D)`` (``D`` its
+stationary covariance), and each sample's correction differs from it by white noise, ``delta_s
+- d_s ~ N(0, W)``. ``D + W`` is the reported ``pose_cov``: in x, y and yaw ``white_share`` of
+it is white, the rest drift; z, pitch and roll are white. Frames close together in time thus
+share their pose error, and what the prior trusts is the motion between them (the odometry),
+not each reported pose on its own: this is the generalised least-squares solution for
+correlated pose errors, whose precision is sparse (a chain), where independent per-sample
+priors would count a pass's shared drift as many independent measurements.
+
+Levenberg-Marquardt on the normal equations. Each sample's six corrections are eliminated first
+(independent 6 x 6 blocks once the drift and the lamps are given), then the drift (block
+tridiagonal in time: :class:`~app.positioning.calibration.blocktri.BlockTridiagonal`, cyclic
+reduction), which leaves ``3 K x 3 K`` for K lamps; robust Huber weights and a gate on the
+whitened pixel residual. It starts from the reported poses (no correction, no drift) and the
+survey's own first guess of the lamps.
 
 Noise: the pixel sigma by variance-component estimation (the pixels' chi-square over their
 own redundancy ``n - tr(N^-1 N_pixels)``, where that redundancy is large enough to tell);
 convergence by the lamps' step in units of their sigma.
 
-Covariances (:func:`_pose_parts`), propagated through the linearised solution in three parts:
-the pixels', the reported poses' (as independent samples, plus the correlated part of the pose
-drift that a prior of independent samples cannot see: a SLAM pose error is slowly varying, so
-the frames that see a lamp share much of it) and the height priors'. The pixel and pose parts
+Covariances: the lamps' block of ``N^-1``, in three parts (``N^-1 N_group N^-1``): the
+pixels', the pose prior's (drift and jitter) and the height priors'. The pixel and pose parts
 are each scaled by their own variance factor when it exceeds 1 (reported ``pose_cov`` too
-optimistic; pixel sigma given but contradicted by the residuals). docs/calibration.md says
-what this covers and how it was checked.
+optimistic: the pose prior's chi-square, drift innovations included, over its redundancy; pixel
+sigma given but contradicted by the residuals). docs/calibration.md says what this covers and
+how it was checked.
 
 This is VLP Hub's own step beyond *Calibrating a VLP system with a mobile robot*
 (docs/references.md), whose filters give the first guess. Conventions: see
@@ -29,11 +44,12 @@ This is VLP Hub's own step beyond *Calibrating a VLP system with a mobile robot*
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
+from app.positioning.calibration.blocktri import BlockTridiagonal
 from app.positioning.geometry import FloatArray
 
 __all__ = ["BundleResult", "adjust_bundle", "rotations_wc"]
@@ -44,6 +60,13 @@ DEG = math.pi / 180.0
 #: A variance component is estimated only from this much redundancy (its relative standard
 #: error sqrt(2 / r) is then <= 20 %); below it the model's own value stands.
 MIN_REDUNDANCY = 50.0
+#: A variance factor of the pose priors (never below 1: it can only widen) needs less: 20
+#: (relative standard error <= 32 %); a short survey's drift chain has a few dozen.
+MIN_FACTOR_REDUNDANCY = 20.0
+#: Levenberg-Marquardt damping (times the diagonal): the start, and the factor it goes down by
+#: after a good step and up by after a bad one. Small: the first guess is close and the drift
+#: makes the problem ill-conditioned along the lamp heights, where a larger damping crawls.
+LM_START, LM_FACTOR, LM_MIN = 1e-6, 10.0, 1e-12
 
 
 def rotations_wc(yaw_deg: FloatArray, pitch_deg: FloatArray, roll_deg: FloatArray) -> FloatArray:
@@ -70,8 +93,12 @@ class BundleResult:
     deg, deg, deg), ``inliers`` (M,), ``pixel_sigma`` (the one used), ``rms_px``, ``chi2_dof``,
     ``iterations``, ``converged``; ``pixel_sigma_estimated``: the data set the pixel sigma (else
     it is the one given: the pixels' redundancy ``r_pixels`` was too small to tell);
-    ``r_pixels`` / ``r_poses``: redundancy of the pixels and of the pose priors; ``pixel_factor``
-    / ``pose_factor``: the variance factors (>= 1) applied to their parts of ``covs``."""
+    ``r_pixels`` / ``r_poses``: redundancy of the pixels and of the pose priors (jitter and
+    drift); ``pixel_factor``: the variance factor (>= 1) applied to the pixels' part of
+    ``covs``; ``pose_factor``: the larger of those applied to the jitter's and the drift's parts
+    (``drift_factor``: the drift's); ``drift`` (S, 3): the estimated drift (x, y in m, yaw in
+    deg) at each sample, the slowly varying part of ``pose_delta`` (zero without sample times);
+    ``r_drift``: the drift chain's share of ``r_poses`` (nan without it)."""
 
     lamps: FloatArray
     covs: FloatArray
@@ -87,6 +114,9 @@ class BundleResult:
     r_poses: float = math.nan
     pixel_factor: float = 1.0
     pose_factor: float = 1.0
+    drift: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    r_drift: float = math.nan
+    drift_factor: float = 1.0
 
 
 class _Problem:
@@ -170,14 +200,138 @@ def _sum_by(idx: IntArray, vals: FloatArray, n: int) -> FloatArray:
     return np.asarray(out.reshape((n, *tail)), dtype=np.float64)
 
 
-def _gram(a: FloatArray, other: FloatArray | None = None) -> FloatArray:
-    """``sum_s,l a[s, c, :, l] other[s, c, :, l]^T`` -> (C, 3, 3) for (S, C, 3, L) arrays, as
-    one matrix product per c."""
-    o = a if other is None else other
-    n_s, c, r, el = a.shape
-    at = np.moveaxis(a, 0, 2).reshape(c, r, n_s * el)
-    ot = np.moveaxis(o, 0, 2).reshape(c, r, n_s * el)
-    return np.asarray(at @ np.swapaxes(ot, 1, 2), dtype=np.float64)
+@dataclass(frozen=True)
+class _PosePrior:
+    """The reported poses as a prior. Per sample ``s``: the white part ``delta_s - el_s u_s ~
+    N(0, W_s)`` (``winfo`` = ``W_s^-1``, (S, 6, 6)), where ``u_s`` (3,) is the drift in units of
+    its stationary sigma and ``el_s`` (S, 6, 3) maps it into the pose correction (a square root
+    of the drift covariance, in the rows x, y, yaw). The drift chain, in time order
+    (``order``; ``rank`` is each sample's place in it): ``u_k = a_k u_(k-1) + q_k``, ``q_k ~
+    N(0, v_k I)``, ``a`` / ``v`` (S,) with ``a[0] = 0``, ``v[0] = 1``. ``drift`` False: no drift
+    unknowns (no sample times), the whole ``pose_cov`` white. ``wchol_t`` (S, 6, 6): ``L^T`` with
+    ``L L^T = winfo``, to whiten the white residuals."""
+
+    winfo: FloatArray
+    wchol_t: FloatArray
+    el: FloatArray
+    drift: bool
+    order: IntArray
+    rank: IntArray
+    a: FloatArray
+    v: FloatArray
+
+    def innovations(self, x: FloatArray) -> FloatArray:
+        """Whitened chain innovations ``(x_k - a_k x_(k-1)) / sqrt(v_k)`` in time order, for
+        ``x`` (S, ...) in sample order."""
+        xt = x[self.order]
+        shape = (-1,) + (1,) * (x.ndim - 1)
+        q = xt.copy()
+        q[1:] -= self.a[1:].reshape(shape) * xt[:-1]
+        return np.asarray(q / np.sqrt(self.v).reshape(shape), dtype=np.float64)
+
+    def chain(self, u: FloatArray) -> FloatArray:
+        """``Lambda u`` (S, 3) in sample order, ``Lambda`` the chain's precision."""
+        q = self.innovations(u) / np.sqrt(self.v)[:, None]
+        out = q.copy()
+        out[:-1] -= self.a[1:, None] * q[1:]
+        res = np.empty_like(out)
+        res[self.order] = out
+        return res
+
+    def chain_blocks(self) -> tuple[FloatArray, FloatArray]:
+        """``Lambda``'s diagonal (S,) in sample order and its sub-diagonal (S,) in time order
+        (``[k] = Lambda[k, k - 1]``, 0 at 0)."""
+        diag_t = 1.0 / self.v
+        diag_t[:-1] += self.a[1:] ** 2 / self.v[1:]
+        low = -self.a / self.v
+        low[0] = 0.0
+        diag = np.empty_like(diag_t)
+        diag[self.order] = diag_t
+        return diag, np.asarray(low, dtype=np.float64)
+
+
+def _pose_prior(
+    pcov: FloatArray, ts: FloatArray | None, tau: float, white_share: float
+) -> _PosePrior:
+    """Split each sample's ``pose_cov6`` (S, 6, 6) into the drift (``1 - white_share`` of the
+    x, y, yaw covariance given the others, correlated over time as ``exp(-|dt| / tau)``) and a
+    white rest; without times (or ``white_share`` 1) the whole of it is white."""
+    n_s = len(pcov)
+    eye = np.eye(6)[None] * 1e-12
+    order = np.arange(n_s, dtype=np.int64)
+    ones, zeros = np.ones(n_s), np.zeros(n_s)
+    if ts is None or n_s == 0 or not white_share < 1.0:
+        winfo = np.asarray(np.linalg.inv(pcov + eye), dtype=np.float64)
+        winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
+        wchol_t = np.swapaxes(np.linalg.cholesky(winfo), 1, 2)
+        return _PosePrior(winfo, wchol_t, np.zeros((n_s, 6, 3)), False, order, order, zeros, ones)
+    cols, rest = [0, 1, 3], [2, 4, 5]
+    c3 = pcov[:, cols][:, :, cols]
+    x = pcov[:, cols][:, :, rest]
+    # the x, y, yaw covariance given z, pitch, roll: what is left of it may be drift, and the
+    # white rest W = C - el el^T stays positive definite for any share > 0
+    cond = c3 - x @ np.linalg.pinv(pcov[:, rest][:, :, rest]) @ np.swapaxes(x, 1, 2)
+    cond = 0.5 * (cond + np.swapaxes(cond, 1, 2))
+    vals, vecs = np.linalg.eigh(cond)
+    el = np.zeros((n_s, 6, 3))
+    el[:, cols, :] = vecs * np.sqrt(np.clip((1.0 - white_share) * vals, 0.0, None))[:, None, :]
+    winfo = np.asarray(np.linalg.inv(pcov - el @ np.swapaxes(el, 1, 2) + eye), dtype=np.float64)
+    winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
+    t = np.asarray(ts, dtype=np.float64)[:n_s]
+    order = np.argsort(t, kind="stable").astype(np.int64)
+    rank = np.empty(n_s, dtype=np.int64)
+    rank[order] = np.arange(n_s)
+    a = np.zeros(n_s)
+    a[1:] = np.exp(-np.maximum(np.diff(t[order]), 0.0) / max(tau, 1e-9))
+    v = np.maximum(1.0 - a**2, 1e-6)
+    v[0] = 1.0
+    return _PosePrior(
+        winfo,
+        np.swapaxes(np.linalg.cholesky(winfo), 1, 2),
+        el,
+        True,
+        order,
+        rank,
+        a,
+        v,
+    )
+
+
+@dataclass(frozen=True)
+class _Normal:
+    """The normal equations at one state: lamps (``hll`` (K, 3, 3), ``gl`` (K, 3)), pose
+    corrections (``haa`` (S, 6, 6), ``ga`` (S, 6)), drift (``hac`` (S, 6, 3) its coupling to the
+    corrections, ``hcc`` (S, 3, 3) its own sample blocks, the chain's diagonal included, ``gc``
+    (S, 3)),
+    ``b`` (M, 6, 3) the lamp-pose blocks of each detection and the pixel residuals ``res``."""
+
+    hll: FloatArray
+    gl: FloatArray
+    haa: FloatArray
+    ga: FloatArray
+    hac: FloatArray
+    hcc: FloatArray
+    gc: FloatArray
+    b: FloatArray
+    res: FloatArray
+
+
+@dataclass(frozen=True)
+class _Reduced:
+    """The system reduced to the lamps: ``schur`` (3K, 3K) and ``rhs`` (3K,); with what it
+    takes to go back: ``haa_inv`` (S, 6, 6), ``a`` (M, 6, 3) = ``haa_inv[s] b``, ``k_ac`` =
+    ``haa_inv hac`` and, for the drift, its chain ``T`` (``chain``), its coupling to the lamps
+    ``cpl`` (S, 3, 3K) and its gradient ``g_c`` (S, 3) once the corrections are eliminated, all
+    three in time order."""
+
+    schur: FloatArray
+    rhs: FloatArray
+    haa_inv: FloatArray
+    a: FloatArray
+    k_ac: FloatArray
+    chain: BlockTridiagonal | None
+    cpl: FloatArray
+    g_c: FloatArray
 
 
 def adjust_bundle(
@@ -198,8 +352,9 @@ def adjust_bundle(
     max_iterations: int = 20,
     sample_ts: FloatArray | None = None,
     correlation_s: float = 10.0,
+    white_share: float = 0.1,
 ) -> BundleResult:
-    """Lamps (K, 3) and pose corrections from M detections.
+    """Lamps (K, 3), pose corrections and the pose drift from M detections.
 
     Detection m sees lamp ``lamp_index[m]`` at normalised undistorted ``xn[m]`` from sample
     ``sample_index[m]`` (0 .. S-1), whose reported camera centre is ``centres[m]`` (M, 3) and
@@ -208,10 +363,12 @@ def adjust_bundle(
     lamp's height (sigma ``inf``: free; a tiny sigma: fixed). ``pixel_sigma``: the pixel noise,
     re-estimated when ``estimate_pixel_sigma`` from the gated pixel residuals over their
     redundancy (left as given when that is below ``MIN_REDUNDANCY``: one lamp per frame, whose
-    pixels the frame's pose absorbs). ``sample_ts`` (S,): the samples' times; given, the covariances
-    include the correlated part of the pose drift (x, y, yaw correlated as
-    ``exp(-|dt| / correlation_s)``, the rest white), which independent priors miss.
+    pixels the frame's pose absorbs). ``sample_ts`` (S,): the samples' times; given, the x, y,
+    yaw part of ``pose_cov6`` is a drift correlated as ``exp(-|dt| / correlation_s)`` except
+    ``white_share`` of it (per-frame jitter); without them every sample's error is its own.
     """
+    if not 0.0 < white_share <= 1.0:
+        raise ValueError(f"white_share must be in (0, 1], got {white_share!r}")
     lamps = np.array(initial, dtype=np.float64).reshape(-1, 3)
     k_lamps = len(lamps)
     j = np.asarray(lamp_index, dtype=np.int64)
@@ -229,7 +386,12 @@ def adjust_bundle(
     m = len(j)
     n_s = int(s.max()) + 1 if m else 0
     pcov = np.asarray(pose_cov6, dtype=np.float64).reshape(-1, 6, 6)[:n_s]
-    pinfo = np.asarray(np.linalg.inv(pcov + np.eye(6)[None] * 1e-12), dtype=np.float64)
+    ts = None if sample_ts is None else np.asarray(sample_ts, dtype=np.float64)[:n_s]
+    prior = _pose_prior(pcov, ts, correlation_s, white_share)
+    winfo, el = prior.winfo, prior.el
+    el_t = np.swapaxes(el, 1, 2)
+    lam_diag, lam_low = prior.chain_blocks()
+    eye3 = np.eye(3)
     zp = (
         np.column_stack([lamps[:, 2], np.full(k_lamps, np.inf)])
         if z_prior is None
@@ -238,15 +400,23 @@ def adjust_bundle(
     z_info = np.where(np.isfinite(zp[:, 1]), 1.0 / np.maximum(zp[:, 1], 1e-9) ** 2, 0.0)
     z_mean = np.where(np.isfinite(zp[:, 1]), zp[:, 0], 0.0)
     delta = np.zeros((n_s, 6))
+    u = np.zeros((n_s, 3))
     sigma = float(pixel_sigma)
     inl = np.ones(m, dtype=np.bool_)
     ia, ib = _pairs_in_samples(s)
     nk = 3 * k_lamps
+    sk = s * k_lamps + j  # (sample, lamp) cell of each detection
 
-    def cost(lp: FloatArray, dl: FloatArray, w: FloatArray) -> float:
+    def white(dl: FloatArray, uu: FloatArray) -> FloatArray:
+        return np.asarray(dl - (el @ uu[:, :, None])[:, :, 0], dtype=np.float64)
+
+    def cost(lp: FloatArray, dl: FloatArray, uu: FloatArray, w: FloatArray) -> float:
         res, pc = prob.residuals(lp, dl)
+        e = white(dl, uu)
         c = float(np.sum(w * np.sum(res**2, axis=1)))
-        c += float(np.einsum("si,sij,sj->", dl, pinfo, dl))
+        c += float(np.einsum("si,sij,sj->", e, winfo, e))
+        if prior.drift:
+            c += float(np.sum(prior.innovations(uu) ** 2))
         c += float(np.sum(z_info * (lp[:, 2] - z_mean) ** 2))
         return c + 1e6 * float(np.sum(pc[:, 2] <= 1e-6))
 
@@ -255,68 +425,102 @@ def adjust_bundle(
         hub = np.where(e <= huber, 1.0, huber / np.maximum(e, 1e-12))
         return np.asarray(inl * hub / sigma**2, dtype=np.float64)
 
-    def normal(
-        w: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    def normal(w: FloatArray) -> _Normal:
         res, _ = prob.residuals(lamps, delta)
         jl, jp = prob.jacobians(lamps, delta)
-        wjl = jl * w[:, None, None]
-        wjp = jp * w[:, None, None]
-        wjl_t = np.swapaxes(wjl, 1, 2)
-        wjp_t = np.swapaxes(wjp, 1, 2)
+        wjl_t = np.swapaxes(jl * w[:, None, None], 1, 2)
+        wjp_t = np.swapaxes(jp * w[:, None, None], 1, 2)
         hll = _sum_by(j, wjl_t @ jl, k_lamps)
         hll[:, 2, 2] += z_info
         gl = _sum_by(j, (wjl_t @ res[:, :, None])[:, :, 0], k_lamps)
         gl[:, 2] += z_info * (lamps[:, 2] - z_mean)
-        hss = pinfo + _sum_by(s, wjp_t @ jp, n_s)
-        gs = (pinfo @ delta[:, :, None])[:, :, 0] + _sum_by(
-            s, (wjp_t @ res[:, :, None])[:, :, 0], n_s
-        )
-        b = wjp_t @ jl  # (M, 6, 3)
+        we = (winfo @ white(delta, u)[:, :, None])[:, :, 0]
+        haa = winfo + _sum_by(s, wjp_t @ jp, n_s)
+        ga = we + _sum_by(s, (wjp_t @ res[:, :, None])[:, :, 0], n_s)
+        hac = -(winfo @ el)
+        hcc = el_t @ winfo @ el + lam_diag[:, None, None] * eye3[None]
+        gc = -(el_t @ we[:, :, None])[:, :, 0]
+        if prior.drift:
+            gc += prior.chain(u)
         f64 = np.float64
-        return (
-            np.asarray(hll, dtype=f64),
-            np.asarray(gl, dtype=f64),
-            np.asarray(hss, dtype=f64),
-            np.asarray(gs, dtype=f64),
-            np.asarray(b, dtype=f64),
+        return _Normal(
+            np.asarray(hll, f64),
+            np.asarray(gl, f64),
+            np.asarray(haa, f64),
+            np.asarray(ga, f64),
+            np.asarray(hac, f64),
+            np.asarray(hcc, f64),
+            np.asarray(gc, f64),
+            np.asarray(wjp_t @ jl, f64),
             res,
         )
 
-    def solve(
-        hll: FloatArray, gl: FloatArray, hss: FloatArray, gs: FloatArray, b: FloatArray, lam: float
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        hll_d = hll + lam * np.einsum("kii->ki", hll)[:, :, None] * np.eye(3)[None]
-        hss_d = hss + lam * np.einsum("sii->si", hss)[:, :, None] * np.eye(6)[None]
-        hss_inv = np.linalg.inv(hss_d)
-        a = hss_inv[s] @ b  # (M, 6, 3)
-        blocks = np.swapaxes(b[ia], 1, 2) @ a[ib]  # (P, 3, 3)
+    def reduce(nm: _Normal, lam: float) -> _Reduced:
+        hll_d = nm.hll + lam * np.einsum("kii->ki", nm.hll)[:, :, None] * eye3[None]
+        haa_d = nm.haa + lam * np.einsum("sii->si", nm.haa)[:, :, None] * np.eye(6)[None]
+        haa_inv = np.linalg.inv(haa_d)
+        a = haa_inv[s] @ nm.b  # (M, 6, 3)
+        blocks = np.swapaxes(nm.b[ia], 1, 2) @ a[ib]  # (P, 3, 3)
         rows = 3 * j[ia][:, None, None] + np.arange(3)[None, :, None]
         cols = 3 * j[ib][:, None, None] + np.arange(3)[None, None, :]
         flat = np.broadcast_to(rows * nk + cols, blocks.shape).ravel()
-        schur = -np.bincount(flat, weights=blocks.ravel(), minlength=nk * nk).reshape(nk, nk)
+        pairs = np.bincount(flat, weights=blocks.ravel(), minlength=nk * nk)
+        schur = -np.asarray(pairs, dtype=np.float64).reshape(nk, nk)
         for k in range(k_lamps):
             schur[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] += hll_d[k]
-        hinv_g = (hss_inv @ gs[:, :, None])[:, :, 0]
-        rhs = -gl.reshape(-1).copy()
-        rhs += _sum_by(j, (hinv_g[s][:, None, :] @ b)[:, 0, :], k_lamps).reshape(-1)
-        try:
-            dl = np.linalg.solve(schur + 1e-12 * np.eye(nk), rhs)
-        except np.linalg.LinAlgError:
-            dl = np.linalg.lstsq(schur, rhs, rcond=None)[0]
-        dlk = dl.reshape(k_lamps, 3)
-        t = -gs.copy()
-        t -= _sum_by(s, (b @ dlk[j][:, :, None])[:, :, 0], n_s)
-        ds = (hss_inv @ t[:, :, None])[:, :, 0]
+        hinv_g = (haa_inv @ nm.ga[:, :, None])[:, :, 0]
+        rhs = -nm.gl.reshape(-1).copy()
+        rhs += _sum_by(j, (hinv_g[s][:, None, :] @ nm.b)[:, 0, :], k_lamps).reshape(-1)
+        k_ac = haa_inv @ nm.hac
+        cpl = g_c = np.zeros((0, 3))
+        chain = None
+        if prior.drift:
+            hcc_d = nm.hcc + lam * np.einsum("sii->si", nm.hcc)[:, :, None] * eye3[None]
+            hca = np.swapaxes(nm.hac, 1, 2)
+            tdiag = hcc_d - hca @ k_ac
+            # the drift's coupling to the lamps once the corrections are eliminated
+            cells = _sum_by(sk, -(hca[s] @ a), n_s * k_lamps).reshape(n_s, k_lamps, 3, 3)
+            cpl = np.swapaxes(cells, 1, 2).reshape(n_s, 3, nk)[prior.order]
+            g_c = (nm.gc - (hca @ hinv_g[:, :, None])[:, :, 0])[prior.order]
+            lower = lam_low[:, None, None] * eye3[None]
+            chain = BlockTridiagonal(tdiag[prior.order], lower)
+            # eliminating the drift: C^T T^-1 C off the lamps, C^T T^-1 g onto their rhs
+            quad = chain.quadratic(np.concatenate([cpl, g_c[:, :, None]], axis=2))
+            schur -= quad[:nk, :nk]
+            rhs += quad[:nk, nk]
         f64 = np.float64
-        return np.asarray(dlk, f64), np.asarray(ds, f64), np.asarray(schur, f64)
+        return _Reduced(
+            np.asarray(schur, f64),
+            np.asarray(rhs, f64),
+            np.asarray(haa_inv, f64),
+            np.asarray(a, f64),
+            np.asarray(k_ac, f64),
+            chain,
+            np.asarray(cpl, f64),
+            np.asarray(g_c, f64),
+        )
+
+    def step(nm: _Normal, rd: _Reduced) -> tuple[FloatArray, FloatArray, FloatArray]:
+        try:
+            dl = np.linalg.solve(rd.schur + 1e-12 * np.eye(nk), rd.rhs)
+        except np.linalg.LinAlgError:
+            dl = np.linalg.lstsq(rd.schur, rd.rhs, rcond=None)[0]
+        dlk = dl.reshape(k_lamps, 3)
+        t = -nm.ga.copy()
+        t -= _sum_by(s, (nm.b @ dlk[j][:, :, None])[:, :, 0], n_s)
+        du = np.zeros((n_s, 3))
+        if prior.drift and rd.chain is not None:
+            du[prior.order] = -rd.chain.solve(rd.g_c + rd.cpl @ dl)
+            t -= (nm.hac @ du[:, :, None])[:, :, 0]
+        ds = (rd.haa_inv @ t[:, :, None])[:, :, 0]
+        f64 = np.float64
+        return np.asarray(dlk, f64), np.asarray(ds, f64), np.asarray(du, f64)
 
     def posterior(w: FloatArray) -> _Posterior:
-        hll, gl, hss, gs, b, res = normal(w)
-        _, _, schur = solve(hll, gl, hss, gs, b, 0.0)
-        return _posterior(schur, hss, b, pinfo, delta, lamps, z_info, z_mean, res, w, inl, j, s)
+        nm = normal(w)
+        return _posterior(nm, reduce(nm, 0.0), prior, delta, u, lamps, z_info, z_mean, w, inl, j, s)
 
-    lam = 1e-3
+    lam = LM_START
     it = 0
     converged = False
     sigma_from_data = False
@@ -324,35 +528,34 @@ def adjust_bundle(
     res, _ = prob.residuals(lamps, delta)
     w = weights(res)
     stage_done = 0
-    for step in range(1, max_iterations + 1):
-        it = step
-        hll, gl, hss, gs, b, res = normal(w)
-        c0 = cost(lamps, delta, w)
-        c1 = c0
+    for step_no in range(1, max_iterations + 1):
+        it = step_no
+        nm = normal(w)
+        c0 = cost(lamps, delta, u, w)
         step_ok = False
         rel = math.inf
         for _ in range(8):
-            dl, ds, red = solve(hll, gl, hss, gs, b, lam)
-            new_l, new_d = lamps + dl, delta + ds
-            c1 = cost(new_l, new_d, w)
-            if c1 <= c0:
-                lamps, delta = new_l, new_d
-                lam = max(lam / 3.0, 1e-7)
+            rd = reduce(nm, lam)
+            dl, ds, du = step(nm, rd)
+            new_l, new_d, new_u = lamps + dl, delta + ds, u + du
+            if cost(new_l, new_d, new_u, w) <= c0:
+                lamps, delta, u = new_l, new_d, new_u
+                lam = max(lam / LM_FACTOR, LM_MIN)
                 step_ok = True
                 # the step in units of each lamp coordinate's (conditional) sigma
-                rel = float(np.max(np.abs(dl.reshape(-1)) * np.sqrt(np.abs(np.diag(red)))))
+                rel = float(np.max(np.abs(dl.reshape(-1)) * np.sqrt(np.abs(np.diag(rd.schur)))))
                 break
-            lam *= 4.0
+            lam *= LM_FACTOR
         # near the solution at this noise model: the lamps move by less than 10 % of their
         # (conditional) sigma; once the noise model is settled, converged below 1 %
         small = (not step_ok) or rel < (0.01 if settled else 0.1)
         if small and settled:
             converged = True
             break
+        res, _ = prob.residuals(lamps, delta)
+        w = weights(res)
         if small:
             # re-estimate the noise and the outliers; stop when nothing changes any more
-            res, _ = prob.residuals(lamps, delta)
-            w = weights(res)
             changed = False
             if estimate_pixel_sigma and stage_done < 4:
                 post = posterior(w)
@@ -374,38 +577,36 @@ def adjust_bundle(
                 if not step_ok or rel < 0.01:
                     converged = True
                     break
-        else:
-            res, _ = prob.residuals(lamps, delta)
-            w = weights(res)
 
-    hll, gl, hss, gs, b, res = normal(w)
-    _, _, schur = solve(hll, gl, hss, gs, b, 0.0)
-    post = _posterior(schur, hss, b, pinfo, delta, lamps, z_info, z_mean, res, w, inl, j, s)
+    post = posterior(w)
     n_res = 2 * int(inl.sum())
-    chi2 = post.omega_pix + post.omega_prior + post.omega_z
+    chi2 = post.omega_pix + post.omega_white + post.omega_drift + post.omega_z
     dof = max(1, n_res + int(np.count_nonzero(z_info)) - 3 * k_lamps)
     chi2_dof = chi2 / dof
     # each variance component scaled by its own misfit, never below its model: the pixels'
     # when the data did not already set their sigma, the reported poses' always (a SLAM that
-    # claims 2 cm but is off by 5 shows in the pose corrections the lamps demand)
+    # claims 2 cm but is off by 5 shows in the pose corrections and the drift the lamps demand),
+    # the jitter and the drift each by its own, or by both together where one alone has too
+    # little redundancy to tell
     f_pix = 1.0
     if not sigma_from_data and post.r_pix >= MIN_REDUNDANCY:
         f_pix = max(1.0, post.omega_pix / post.r_pix)
-    f_pose = max(1.0, post.omega_prior / post.r_prior) if post.r_prior >= MIN_REDUNDANCY else 1.0
+    r_prior = post.r_white + post.r_drift
+    both = _factor(post.omega_white + post.omega_drift, r_prior, 1.0)
+    f_white = _factor(post.omega_white, post.r_white, both)
+    f_drift = _factor(post.omega_drift, post.r_drift, both) if prior.drift else 1.0
     if np.all(np.isfinite(post.s_inv)):
-        parts = _pose_parts(
-            post.s_inv, b, post.hss_inv, pinfo, pcov, j, s, sample_ts, correlation_s
-        )
         lamp_blocks = _diag_blocks(post.s_inv)
         zc = post.s_inv[:, 2::3] * np.sqrt(z_info)[None, :]
         z_part = _diag_blocks(zc @ zc.T)
-        pix_part = lamp_blocks - parts.white - z_part
-        covs = f_pix * pix_part + f_pose * (parts.white + parts.excess) + z_part
+        pix_part = lamp_blocks - post.white_part - post.drift_part - z_part
+        covs = f_pix * pix_part + f_white * post.white_part + f_drift * post.drift_part + z_part
     else:
         covs = np.full((k_lamps, 3, 3), np.nan)
-    rms = float(np.sqrt(np.mean(np.sum(res[inl] ** 2, axis=1)))) if inl.any() else math.nan
+    rms = float(np.sqrt(np.mean(np.sum(post.res[inl] ** 2, axis=1)))) if inl.any() else math.nan
     inv_order = np.empty(m, dtype=np.int64)
     inv_order[order] = np.arange(m)
+    drift = (el @ u[:, :, None])[:, :, 0][:, [0, 1, 3]]
     return BundleResult(
         lamps,
         np.asarray(0.5 * (covs + covs.transpose(0, 2, 1)), dtype=np.float64),
@@ -418,84 +619,141 @@ def adjust_bundle(
         converged,
         sigma_from_data,
         post.r_pix,
-        post.r_prior,
+        r_prior,
         f_pix,
-        f_pose,
+        max(f_white, f_drift),
+        np.asarray(drift, dtype=np.float64),
+        post.r_drift if prior.drift else math.nan,
+        f_drift,
     )
+
+
+def _factor(omega: float, r: float, otherwise: float) -> float:
+    """A variance factor (>= 1) from a chi-square ``omega`` over its redundancy ``r``, or
+    ``otherwise`` where ``r`` is too small to tell (below ``MIN_FACTOR_REDUNDANCY``)."""
+    return max(1.0, omega / r) if r >= MIN_FACTOR_REDUNDANCY else otherwise
 
 
 @dataclass(frozen=True)
 class _Posterior:
-    """The inverse of the reduced system and the variance components at a solution.
+    """The lamps' covariance and the variance components at a solution.
 
-    ``s_inv`` (3K, 3K): the lamps' covariance; ``hss_inv`` (S, 6, 6); ``r_*``: redundancy
-    (number of observations minus the parameters they determine, ``n - tr(N^-1 N_group)``) of
-    the pixels, the pose priors and the height priors; ``omega_*``: their chi-square.
+    ``s_inv`` (3K, 3K): the lamps' block of ``N^-1``; ``white_part`` / ``drift_part`` (K, 3, 3):
+    the shares of its diagonal blocks that come from the white pose priors and from the drift
+    chain (``N^-1 N_group N^-1``); ``r_*``: redundancy (number of
+    observations minus the parameters they determine, ``n - tr(N^-1 N_group)``) of the pixels,
+    the white pose priors, the drift chain and the height priors; ``omega_*``: their
+    chi-square; ``res``: the pixel residuals.
     """
 
     s_inv: FloatArray
-    hss_inv: FloatArray
+    white_part: FloatArray
+    drift_part: FloatArray
     r_pix: float
-    r_prior: float
+    r_white: float
+    r_drift: float
     r_z: float
     omega_pix: float
-    omega_prior: float
+    omega_white: float
+    omega_drift: float
     omega_z: float
+    res: FloatArray
 
 
 def _posterior(
-    schur: FloatArray,
-    hss: FloatArray,
-    b: FloatArray,
-    pinfo: FloatArray,
+    nm: _Normal,
+    rd: _Reduced,
+    prior: _PosePrior,
     delta: FloatArray,
+    u: FloatArray,
     lamps: FloatArray,
     z_info: FloatArray,
     z_mean: FloatArray,
-    res: FloatArray,
     w: FloatArray,
     inl: BoolArray,
     j: IntArray,
     s: IntArray,
 ) -> _Posterior:
-    """Redundancies and chi-squares of the three groups of measurements (see _Posterior).
+    """Covariance, redundancies and chi-squares (see :class:`_Posterior`) from the system
+    reduced at ``lambda = 0``.
 
-    The pose block of ``N^-1`` for sample s is ``Hss^-1 + G_s S^-1 G_s^T`` with ``G_s`` the
-    ``Hss^-1 B`` rows of s (only the lamps s sees), so ``tr(N^-1 N_prior) = sum_s tr(Hss_s^-1
-    P_s) + sum over detection pairs (a, b) of one sample of tr(S^-1_ab h_b^T P_s h_a)``, ``h =
-    Hss^-1 b``; the pixels take what is left of the ``3 K + 6 S`` parameters.
+    With ``P`` the pose part of ``N`` (corrections and drift) and ``C`` its coupling to the
+    lamps, the pose rows of ``N^-1``'s lamp columns are ``G = -H S^-1`` with ``H = P^-1 C`` (S
+    the reduced system) and its pose block is ``P^-1 + H S^-1 H^T``. So the pose prior's share
+    of the lamps' covariance is ``G^T N_prior G = S^-1 (H^T N_prior H) S^-1`` and
+    ``tr(N^-1 N_prior) = tr(P^-1 N_prior) + tr(S^-1 H^T N_prior H)``; ``P^-1`` is needed only on
+    the blocks ``N_prior`` touches: each sample's own and the chain's neighbours, from the
+    selected inverse of the drift chain. The pixels take what is left of the ``3 K + 6 S
+    (+ 3 S)`` parameters.
     """
     k_lamps = len(lamps)
     nk = 3 * k_lamps
-    n_s = len(hss)
+    n_s = len(nm.haa)
+    nan = math.nan
+    res = nm.res
+    omega_pix = float(np.sum(w * np.sum(res**2, axis=1)))
+    e = delta - (prior.el @ u[:, :, None])[:, :, 0]
+    omega_white = float(np.einsum("si,sij,sj->", e, prior.winfo, e))
+    omega_drift = float(np.sum(prior.innovations(u) ** 2)) if prior.drift else 0.0
+    omega_z = float(np.sum(z_info * (lamps[:, 2] - z_mean) ** 2))
     try:
-        s_inv = np.asarray(np.linalg.inv(schur), dtype=np.float64)
-        hss_inv = np.asarray(np.linalg.inv(hss), dtype=np.float64)
+        s_inv = np.asarray(np.linalg.inv(rd.schur), dtype=np.float64)
     except np.linalg.LinAlgError:
-        nan = math.nan
-        return _Posterior(np.full((nk, nk), nan), hss, nan, nan, nan, nan, nan, nan)
-    ia, ib = _pairs_in_samples(s)
-    h = hss_inv[s] @ b  # (M, 6, 3)
-    q = pinfo[s] @ h
-    tr_prior = float(np.einsum("sij,sji->", hss_inv, pinfo))
-    s4 = s_inv.reshape(k_lamps, 3, k_lamps, 3)
-    for lo in range(0, len(ia), 20000):
-        pa, pb = ia[lo : lo + 20000], ib[lo : lo + 20000]
-        s_ab = s4[j[pa], :, j[pb], :]  # (P, 3, 3)
-        u = np.einsum("pki,pkj->pij", h[pb], q[pa])
-        tr_prior += float(np.einsum("pij,pji->", s_ab, u))
+        s_inv = np.full((nk, nk), nan)
+    if not np.all(np.isfinite(s_inv)):
+        z3 = np.full((k_lamps, 3, 3), nan)
+        return _Posterior(
+            s_inv, z3, z3, nan, nan, nan, nan, omega_pix, omega_white, omega_drift, omega_z, res
+        )
+    el = prior.el
+    # H = P^-1 C: the drift's rows (S, 3, 3K) T^-1 C_u and the corrections' haa^-1 C - k_ac H_u;
+    # the whitened rows of the white priors' residual (delta - el u) and of the chain's
+    a_cells = _sum_by(s * k_lamps + j, rd.a, n_s * k_lamps).reshape(n_s, k_lamps, 6, 3)
+    h_e = np.swapaxes(a_cells, 1, 2).reshape(n_s, 6, nk)
+    h_u = np.zeros((n_s, 3, nk))
+    if prior.drift and rd.chain is not None:
+        h_u[prior.order] = rd.chain.solve(rd.cpl)
+        h_e -= (rd.k_ac + el) @ h_u
+    v = (prior.wchol_t @ h_e).reshape(-1, nk)
+    m_white = v.T @ v
+    m_drift = np.zeros((nk, nk))
+    if prior.drift:
+        q = prior.innovations(h_u).reshape(-1, nk)
+        m_drift = q.T @ q
+    # G^T N_g G = S^-1 (H^T N_g H) S^-1; tr(G^T N_g G S) = tr(S^-1 H^T N_g H)
+    white_part = _diag_blocks(s_inv @ m_white @ s_inv)
+    drift_part = _diag_blocks(s_inv @ m_drift @ s_inv)
+    tr_white = float(np.sum(m_white * s_inv))
+    tr_drift = float(np.sum(m_drift * s_inv))
+    n_pose = 6 * n_s
+    sd = np.zeros((n_s, 3, 3))
+    if prior.drift and rd.chain is not None:
+        sd_t, sl_t = rd.chain.inverse_blocks()
+        lam_diag, lam_low = prior.chain_blocks()
+        sd = sd_t[prior.rank]
+        tr_drift += float(np.sum(lam_diag * np.einsum("sii->s", sd)))
+        tr_drift += 2.0 * float(np.sum(lam_low * np.einsum("sii->s", sl_t)))
+        n_pose += 3 * n_s
+    # P^-1's blocks of (delta - el u) per sample: haa^-1 + (k_ac + el) T^-1_ss (k_ac + el)^T
+    ke = rd.k_ac + el
+    cov_e = rd.haa_inv + ke @ sd @ np.swapaxes(ke, 1, 2)
+    tr_white += float(np.einsum("sij,sji->", prior.winfo, cov_e))
     tr_z = float(np.sum(z_info * np.diag(s_inv)[2::3]))
-    tr_pix = nk + 6 * n_s - tr_prior - tr_z
+    tr_pix = nk + n_pose - tr_white - tr_drift - tr_z
     n_pix = 2 * int(inl.sum())
     return _Posterior(
         s_inv,
-        hss_inv,
+        white_part,
+        drift_part,
         n_pix - tr_pix,
-        6 * n_s - tr_prior,
+        6 * n_s - tr_white,
+        3 * n_s - tr_drift if prior.drift else 0.0,
         int(np.count_nonzero(z_info)) - tr_z,
-        float(np.sum(w * np.sum(res**2, axis=1))),
-        float(np.einsum("si,sij,sj->", delta, pinfo, delta)),
-        float(np.sum(z_info * (lamps[:, 2] - z_mean) ** 2)),
+        omega_pix,
+        omega_white,
+        omega_drift,
+        omega_z,
+        res,
     )
 
 
@@ -505,105 +763,3 @@ def _diag_blocks(full: FloatArray) -> FloatArray:
     f4 = full.reshape(k, 3, k, 3)
     idx = np.arange(k)
     return np.asarray(f4[idx, :, idx, :], dtype=np.float64)
-
-
-@dataclass(frozen=True)
-class _PoseParts:
-    """Per-lamp (K, 3, 3) covariance from the reported poses: ``white`` as if every sample's
-    error were its own (the part inside ``S^-1``), ``excess`` the correlated drift adds."""
-
-    white: FloatArray
-    excess: FloatArray
-
-
-def _pose_parts(
-    s_inv: FloatArray,
-    b: FloatArray,
-    hss_inv: FloatArray,
-    pinfo: FloatArray,
-    pcov: FloatArray,
-    j: IntArray,
-    s: IntArray,
-    ts: FloatArray | None,
-    tau: float,
-) -> _PoseParts:
-    """The reported poses' share of the lamps' covariance.
-
-    Shifting the prior mean of sample s by ``e`` moves the lamps by ``A_s e`` with
-    ``A_s = -S^-1 sum_{m in s} B_m^T Hss_s^-1 P_s`` (S the Schur complement). Independent
-    errors give ``sum_s A_s C_s A_s^T``; with x, y, yaw errors correlated as ``rho(t, t') =
-    exp(-|t - t'| / tau)`` (a SLAM pose error is slowly varying, so the frames that see a lamp
-    share much of it) the cross terms ``sum_{s != s'} rho A_s C A_s'^T`` add to it. The sum over
-    s' is an exponential filter run forwards and backwards in time: O(S). Lamps in chunks so
-    that the (S, chunk, 3, 6) arrays stay small.
-    """
-    nk = s_inv.shape[0]
-    k_lamps = nk // 3
-    n_s = len(hss_inv)
-    cols = [0, 1, 3]
-    eye6 = 1e-12 * np.eye(6)[None]
-    l6 = np.linalg.cholesky(pcov + eye6)
-    sub = pcov[:, cols][:, :, cols]
-    l3 = np.linalg.cholesky(sub + eye6[:, :3, :3])
-    e = np.swapaxes(b, 1, 2) @ (hss_inv @ pinfo)[s]  # (M, 3, 6): lamp axes x error axes
-    # the detections of each lamp, their error maps side by side: (3, 6 n) for one product
-    by_lamp = []
-    for jj in range(k_lamps):
-        idx = np.flatnonzero(j == jj)
-        if len(idx):
-            wide = np.swapaxes(e[idx], 0, 1).reshape(3, -1)
-            by_lamp.append((jj, idx, wide, len(np.unique(s[idx])) == len(idx)))
-    use_ts = ts is not None and n_s > 1
-    if use_ts:
-        t = np.asarray(ts, dtype=np.float64)[:n_s]
-        order = np.argsort(t, kind="stable")
-        t_sorted = t[order]
-    s4 = s_inv.reshape(k_lamps, 3, k_lamps, 3)
-    white = np.zeros((k_lamps, 3, 3))
-    excess = np.zeros((k_lamps, 3, 3))
-    chunk = max(1, 250_000 // max(1, n_s))
-    for lo in range(0, k_lamps, chunk):
-        kk = np.arange(lo, min(k_lamps, lo + chunk))
-        c = len(kk)
-        a = np.zeros((n_s, c, 3, 6))
-        for jj, idx, wide, unique in by_lamp:
-            # -S^-1[kk, jj] e_m for every detection m of lamp jj, one matrix product
-            prod = (s4[kk, :, jj, :].reshape(3 * c, 3) @ wide).reshape(c, 3, len(idx), 6)
-            prod = -np.moveaxis(prod, 2, 0)
-            if unique:
-                a[s[idx]] += prod
-            else:
-                np.add.at(a, s[idx], prod)
-        white[kk] = _gram(a @ l6[:, None])
-        if not use_ts:
-            continue
-        a3 = (a[..., cols] @ l3[:, None])[order]
-        fwd = _exp_filter(t_sorted, a3, tau)
-        bwd = _exp_filter(-t_sorted[::-1], a3[::-1], tau)[::-1]
-        other = fwd + bwd - 2.0 * a3  # sum over s' != s of rho * a_s'
-        out = _gram(a3, other)
-        excess[kk] = 0.5 * (out + np.swapaxes(out, 1, 2))
-    return _PoseParts(np.asarray(white, dtype=np.float64), np.asarray(excess, dtype=np.float64))
-
-
-def _exp_filter(t: FloatArray, a: FloatArray, tau: float) -> FloatArray:
-    """``out[k] = sum_{i <= k} exp(-(t_k - t_i) / tau) a[i]`` for sorted times ``t`` (S,) and
-    ``a`` (S, ...), without a loop over S: ``exp(-t_k / tau) * cumsum(exp(t_i / tau) a_i)`` in
-    segments short enough (500 tau) for the exponentials to stay finite; the partial sums are
-    dominated by their latest terms, so the rounding stays relative to ``out[k]``."""
-    tau = max(tau, 1e-9)
-    out = np.empty_like(a)
-    lo, n = 0, len(t)
-    carry = np.zeros_like(a[0]) if n else None
-    while lo < n:
-        hi = int(np.searchsorted(t, t[lo] + 500.0 * tau, side="right"))
-        x = (t[lo:hi] - t[lo]) / tau
-        shape = (-1,) + (1,) * (a.ndim - 1)
-        w = np.exp(x).reshape(shape)
-        seg = np.cumsum(w * a[lo:hi], axis=0) / w
-        if lo:
-            seg += np.exp(-(t[lo:hi] - t[lo - 1]) / tau).reshape(shape) * carry
-        out[lo:hi] = seg
-        carry = seg[-1]
-        lo = hi
-    return out

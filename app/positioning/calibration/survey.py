@@ -17,10 +17,13 @@ many lamps there are:
    (:func:`sigma_filter`), averaging (:func:`average_positions`), minimum occurrences
    (:func:`min_occurrence_filter`), spatial filter (:func:`spatial_filter`, minimum lamp spacing)
    and, for FDMA, spectral filter (:func:`spectral_filter`, minimum frequency spacing).
-4. *Beyond that paper*: a joint weighted least-squares refinement of all lamp positions (and the
-   common lamp height when it is estimated) from the reprojection error of all their detections
-   (:func:`refine_lamps`), each detection weighted by its pixel noise plus the robot pose
-   covariance projected into the image; a per-lamp covariance and ``spread_m``.
+4. *Beyond that paper*: a joint refinement of the lamps and the robot's poses
+   (:func:`~app.positioning.calibration.bundle.adjust_bundle`) from the reprojection error of all
+   detections, the reported poses a prior whose error is a slowly varying drift (a Gauss-Markov
+   process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_white_share``); a
+   per-lamp covariance and ``spread_m``. (:func:`refine_lamps` is the older lamps-only
+   refinement, each detection weighted by its pixel noise plus the pose covariance projected
+   into the image.)
 
 The map in the site frame (anchor lamps) and the frame-free metric:
 :mod:`app.positioning.calibration.align`.
@@ -177,7 +180,10 @@ class CalibrationConfig:
     ``default_pose_sigma``: 1-sigma of (x, y, z in m, yaw in deg) for samples without
     ``pose_cov``; ``tilt_sigma_deg``: unreported pitch/roll noise. ``pose_correlation_s``: the
     correlation time of the pose drift (SLAM error is slowly varying): frames closer in time
-    share their pose error, which widens the covariance of lamps seen in one pass.
+    share their pose error, and the refinement takes the drift as a Gauss-Markov process over
+    time, so that what it trusts is the motion between frames, not each pose on its own.
+    ``pose_white_share``: the share of the reported x, y, yaw variance that is per-frame jitter
+    (white); the rest is the drift.
     ``min_detect_ratio``: a lamp must be detected in at least this fraction of the frames that
     had it in view (a cluster of stray blobs is not).
     """
@@ -199,6 +205,7 @@ class CalibrationConfig:
     default_pose_sigma: tuple[float, float, float, float] = (0.02, 0.02, 0.01, 1.0)
     tilt_sigma_deg: float = 0.2
     pose_correlation_s: float = 10.0
+    pose_white_share: float = 0.1
     refine: bool = True
     refine_gate: float = 4.0
     max_iterations: int = 30
@@ -238,6 +245,10 @@ class CalibrationConfig:
             raise ValueError("config lamp_height_m must be finite or None")
         if not (isinstance(self.min_observations, int) and self.min_observations >= 1):
             raise ValueError("config min_observations must be an integer >= 1")
+        if not (_finite(self.pose_white_share) and 0.0 < self.pose_white_share <= 1.0):
+            raise ValueError(
+                f"config pose_white_share must be in (0, 1], got {self.pose_white_share!r}"
+            )
         if not 0.0 < self.frequency_valley_ratio < 1.0:
             raise ValueError("config frequency_valley_ratio must be in (0, 1)")
         sig = self.default_pose_sigma
@@ -302,6 +313,7 @@ class SurveyStats:
     pixel_redundancy: float = math.nan
     pixel_factor: float = math.nan
     pose_factor: float = math.nan
+    drift_factor: float = math.nan
     spacing_m: float = math.nan
     group_radius_m: float = math.nan
     height_spread_m: float = math.nan
@@ -1259,6 +1271,7 @@ def calibrate_survey(
             max_iterations=cfg.max_iterations,
             sample_ts=np.array([float(samples[int(i)].ts) for i in samp_ids]),
             correlation_s=cfg.pose_correlation_s,
+            white_share=cfg.pose_white_share,
         )
         positions, covs, inl = br.lamps, br.covs.copy(), br.inliers
         if not br.converged:
@@ -1267,8 +1280,7 @@ def calibrate_survey(
             warnings.append(
                 f"the lamps need pose corrections {math.sqrt(br.pose_factor):.1f} x larger than "
                 "the reported pose_cov says: the robot's pose covariance looks optimistic; the "
-                "lamp covariances are widened by that factor (a slowly varying drift hides from "
-                "this test, so they may still be too small)"
+                "lamp covariances are widened by that factor"
             )
     else:
         positions, inl = init, np.ones(len(used), dtype=np.bool_)
@@ -1360,6 +1372,7 @@ def calibrate_survey(
         pixel_redundancy=br.r_pixels if br else math.nan,
         pixel_factor=br.pixel_factor if br else math.nan,
         pose_factor=br.pose_factor if br else math.nan,
+        drift_factor=br.drift_factor if br else math.nan,
         spacing_m=float(spacing),
         group_radius_m=float(radius),
         height_spread_m=height_spread,
