@@ -37,23 +37,35 @@ bed it is still about 4 % with 30 runs). A timing row solves the first 500 sampl
 warehouse survey. The full mode (no ``--quick``) also closes the loop: camera positioning with
 the calibrated map vs the true map. On a shared machine run it with ``OPENBLAS_NUM_THREADS=1``:
 BLAS threads contending for busy cores make small solves 50x slower.
+
+``--baseline REF`` solves every survey a second time with the refinement
+(``app/positioning/calibration/bundle.py``) as it was at git ``REF``, the rest of the pipeline as
+it is now, and prints the two side by side: same surveys, same process, so the accuracy and the
+solve-time ratio compare like with like.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import platform
+import subprocess
+import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+import types
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import MISSING, dataclass, field, fields
 from datetime import UTC, datetime
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from app.positioning.calibration import survey as survey_module
 from app.positioning.calibration.align import pairwise_distance_errors
+from app.positioning.calibration.bundle import BundleResult
 from app.positioning.calibration.survey import (
     CalibrationConfig,
     SurveyResult,
@@ -322,6 +334,74 @@ def draw(panels: list[tuple[str, list[ss.SimLamp], SurveyResult]], path: Path) -
     cv2.imwrite(str(path), np.hstack(tiles))
 
 
+def baseline_bundle(ref: str) -> Callable[..., object]:
+    """``adjust_bundle`` of ``app/positioning/calibration/bundle.py`` at git ``ref``, called with
+    the keyword arguments it knows (a newer pipeline may pass more)."""
+    src = subprocess.run(
+        ["git", "-C", str(REPO), "show", f"{ref}:app/positioning/calibration/bundle.py"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    mod = types.ModuleType(f"bundle_at_{ref.replace('/', '_')}")
+    sys.modules[mod.__name__] = mod  # dataclasses look their module up
+    exec(compile(src, f"{ref}:app/positioning/calibration/bundle.py", "exec"), mod.__dict__)
+    fn = mod.adjust_bundle
+    known = set(inspect.signature(fn).parameters)
+    # what today's result has and the old one may lack: their defaults
+    later = {
+        f.name: f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
+        for f in fields(BundleResult)
+        if f.default is not MISSING or f.default_factory is not MISSING
+    }
+
+    def call(*args: object, **kwargs: object) -> object:
+        res = fn(*args, **{k: v for k, v in kwargs.items() if k in known})
+        return types.SimpleNamespace(**(later | vars(res)))
+
+    return call
+
+
+@contextmanager
+def bundle_of(fn: Callable[..., object] | None) -> Iterator[None]:
+    """Run the pipeline with ``fn`` as its refinement (None: its own)."""
+    if fn is None:
+        yield
+        return
+    own = survey_module.adjust_bundle
+    survey_module.adjust_bundle = fn  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        survey_module.adjust_bundle = own
+
+
+def _pair(a: dict[str, float], b: dict[str, float], key: str, scale: float, digits: int) -> str:
+    return f"{fmt(scale * a[key], digits)} -> {fmt(scale * b[key], digits)}"
+
+
+def compare_table(ref: str, rows: list[tuple[str, str, Agg]], base: list[Agg]) -> str:
+    """The baseline (``ref``) and the working tree on the same surveys, row by row."""
+    lines = [
+        f"| site, route | surveys | lamps right | pairwise mean / p80 / max cm | height err "
+        f"mean (max) cm | height <= 2 cm | within 2 sigma | cpu s/run (each: {ref} -> now) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (scene_name, kind, now), old in zip(rows, base, strict=True):
+        a, b = old.row(), now.row()
+
+        lines.append(
+            f"| {scene_name}, {kind} | {now.runs} | {old.count_ok} -> {now.count_ok} | "
+            f"{fmt(a['mean_cm'])} / {fmt(a['p80_cm'])} / {fmt(a['max_cm'])} -> "
+            f"{fmt(b['mean_cm'])} / {fmt(b['p80_cm'])} / {fmt(b['max_cm'])} | "
+            f"{fmt(a['height_cm'])} ({fmt(a['height_max_cm'])}) -> "
+            f"{fmt(b['height_cm'])} ({fmt(b['height_max_cm'])}) | "
+            f"{_pair(a, b, 'height_2cm', 100, 1)} % | {_pair(a, b, 'within2s', 100, 1)} % | "
+            f"{_pair(a, b, 'cpu_per_run', 1, 3)} (x {b['cpu_per_run'] / a['cpu_per_run']:.2f}) |"
+        )
+    return "\n".join(lines)
+
+
 def fmt(x: float, digits: int = 2) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
@@ -339,7 +419,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SITE[/ROUTE]",
         help="run these rows only (e.g. bed fdma/zigzag); the goals are then not judged",
     )
+    ap.add_argument(
+        "--baseline",
+        metavar="GITREF",
+        default=None,
+        help="also solve every survey with bundle.py as of GITREF and compare (same surveys)",
+    )
     args = ap.parse_args(argv)
+    baseline = baseline_bundle(args.baseline) if args.baseline else None
     runs = 1 if args.quick else args.runs
     t_start = time.perf_counter()
     camera = ss.rpi_camera()
@@ -349,12 +436,15 @@ def main(argv: list[str] | None = None) -> int:
     panels: list[tuple[str, list[ss.SimLamp], SurveyResult]] = []
     rng_pos = np.random.default_rng(args.seed + 999)
     timing = Agg()
+    base_rows: list[Agg] = []
+    base_timing = Agg()
     for si, scene in enumerate(scenes()):
         for ri, (kind, make_route) in enumerate(scene.routes.items()):
             if args.only and not {scene.name, f"{scene.name}/{kind}"} & set(args.only):
                 continue
             route = make_route()
             agg = Agg()
+            base = Agg()
             for run in range(runs):
                 survey = ss.simulate_survey(
                     scene.lamps,
@@ -364,17 +454,23 @@ def main(argv: list[str] | None = None) -> int:
                     noise=scene.noise,
                     rng=np.random.default_rng([args.seed, si, ri, run]),
                 )
-                t0, c0 = time.perf_counter(), time.process_time()
-                res = calibrate_survey(survey.samples, camera, config)
-                agg.cpu.append(time.process_time() - c0)
-                evaluate(res, survey, agg, time.perf_counter() - t0)
-                if scene.name == "warehouse":
-                    part = survey.samples[:500]
-                    t0, c0 = time.perf_counter(), time.process_time()
-                    calibrate_survey(part, camera, config)
-                    timing.cpu.append(time.process_time() - c0)
-                    timing.seconds.append(time.perf_counter() - t0)
-                    timing.samples.append(len(part))
+                for fn, into, into_timing in ((None, agg, timing), (baseline, base, base_timing)):
+                    if into is base and baseline is None:
+                        continue
+                    with bundle_of(fn):
+                        t0, c0 = time.perf_counter(), time.process_time()
+                        got = calibrate_survey(survey.samples, camera, config)
+                        into.cpu.append(time.process_time() - c0)
+                        evaluate(got, survey, into, time.perf_counter() - t0)
+                        if fn is None:
+                            res = got
+                        if scene.name == "warehouse":
+                            part = survey.samples[:500]
+                            t0, c0 = time.perf_counter(), time.process_time()
+                            calibrate_survey(part, camera, config)
+                            into_timing.cpu.append(time.process_time() - c0)
+                            into_timing.seconds.append(time.perf_counter() - t0)
+                            into_timing.samples.append(len(part))
                 if run == 0 and ri == 0:
                     panels.append((f"{scene.name}, {kind}, defaults", survey.lamps_map, res))
                     if not args.quick:
@@ -382,6 +478,7 @@ def main(argv: list[str] | None = None) -> int:
                         loop_rows.append((scene.name, "true map", loop["true map"]))
                         loop_rows.append((scene.name, "calibrated", loop["calibrated map"]))
             rows.append((scene.name, kind, agg))
+            base_rows.append(base)
     elapsed = time.perf_counter() - t_start
 
     head = (
@@ -448,6 +545,20 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(timing_line)
     print(verdict)
+    compare = ""
+    if args.baseline:
+        b500, n500 = base_timing.row(), timing.row()
+        compare = compare_table(args.baseline, rows, base_rows)
+        if base_timing.cpu:
+            compare += (
+                f"\n\n500-sample solve, cpu s (mean, max wall): {args.baseline} "
+                f"{b500['cpu_per_run']:.3f} ({b500['s_max']:.2f}) -> now "
+                f"{n500['cpu_per_run']:.3f} ({n500['s_max']:.2f}), "
+                f"x {n500['cpu_per_run'] / b500['cpu_per_run']:.2f}"
+            )
+        print()
+        print(f"Against {args.baseline} (bundle.py only), the same surveys:")
+        print(compare)
     if loop_rows:
         print()
         print(loop_table)
@@ -476,6 +587,8 @@ def main(argv: list[str] | None = None) -> int:
         verdict,
         "",
     ]
+    if compare:
+        md += [f"## Against {args.baseline} (bundle.py only), the same surveys", "", compare, ""]
     if loop_rows:
         md += [
             "## Closing the loop: positioning with the calibrated map",
