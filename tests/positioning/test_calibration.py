@@ -14,6 +14,7 @@ from app.positioning.calibration.survey import (
     Detection,
     LampCandidate,
     SurveySample,
+    _velocities,
     average_positions,
     calibrate_survey,
     cluster_frequencies,
@@ -313,6 +314,8 @@ def test_bad_surveys_and_configs() -> None:
     for share in (0.0, 1.5, math.nan):
         with pytest.raises(ValueError, match="pose_white_share"):
             calibrate_survey(one, CAM, CalibrationConfig(pose_white_share=share))
+    with pytest.raises(ValueError, match="pose_sync_s"):
+        calibrate_survey(one, CAM, CalibrationConfig(pose_sync_s=-0.01))
     empty = calibrate_survey(
         [SurveySample(0.0, (0.0, 0.0, 0.2, 0.0), None, [])], CAM, CalibrationConfig(lamp_height_m=2)
     )
@@ -328,6 +331,21 @@ def test_bad_surveys_and_configs() -> None:
     assert len(lone.lamps) == 1 and any("single place" in w for w in lone.warnings)
     single = calibrate_survey(one, CAM, CalibrationConfig(lamp_height_m=2.0))
     assert single.lamps == [] and single.dropped[0].reason.startswith("min_occurrences")
+
+
+def test_velocities_from_the_reported_poses() -> None:
+    """The synchronisation error scales with the speed, taken from the reported poses: a
+    zig-zag at 0.3 m/s has it along each leg; standing at a stop, or a gap in time, has none."""
+    route = ss.zigzag_route(PAPER_BOUNDS, 0.2, speed_mps=0.3)
+    vel = _velocities(route.t, route.xy)
+    speed = np.linalg.norm(vel, axis=1)
+    assert np.median(speed) == pytest.approx(0.3, rel=1e-6)
+    turn = np.linalg.norm(route.vel[1:] - route.vel[:-1], axis=1) > 1e-9
+    straight = ~(np.concatenate([[False], turn]) | np.concatenate([turn, [False]]))
+    assert_allclose(vel[straight], route.vel[straight], atol=1e-9)
+    stops = ss.stop_and_go_route(PAPER_BOUNDS, 0.2, 0.1)
+    assert not np.any(_velocities(stops.t, stops.xy))  # frames at a stop, legs > 0.5 s
+    assert not np.any(_velocities(np.zeros(1), np.zeros((1, 2))))
 
 
 def test_simulator_inputs_and_truth() -> None:

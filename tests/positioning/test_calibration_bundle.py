@@ -72,9 +72,12 @@ def _pose_jacobian(p: dict[str, np.ndarray]) -> np.ndarray:
     return jac
 
 
-def _pose_error_covariance(p: dict[str, np.ndarray], tau: float, white: float) -> np.ndarray:
+def _pose_error_covariance(
+    p: dict[str, np.ndarray], tau: float, white: float, sync: np.ndarray | None = None
+) -> np.ndarray:
     """The pose errors' covariance (6 S, 6 S), written out densely: in x, y, yaw ``1 - white``
-    of ``cov6`` correlated across samples as exp(-|dt| / tau), the rest white."""
+    of ``cov6`` correlated across samples as exp(-|dt| / tau), the rest white, and ``sync`` (S,
+    2), a white error along it, on top."""
     n_s = len(p["poses"])
     rho = np.exp(-np.abs(p["ts"][:, None] - p["ts"][None, :]) / tau)
     out = np.zeros((6 * n_s, 6 * n_s))
@@ -86,6 +89,8 @@ def _pose_error_covariance(p: dict[str, np.ndarray], tau: float, white: float) -
             blk = rho[a, b] * drift
             if a == b:
                 blk += p["cov6"][a] - drift
+                if sync is not None:
+                    blk[:2, :2] += np.outer(sync[a], sync[a])
             out[6 * a : 6 * a + 6, 6 * b : 6 * b + 6] = blk
     return out
 
@@ -108,19 +113,23 @@ def _solve_small(p: dict[str, np.ndarray], **kw: object) -> BundleResult:
 
 def test_covariance_and_redundancies_are_the_dense_generalised_least_squares() -> None:
     """The drift chain is the correlated pose prior exactly: on a problem small enough to write
-    the pose errors' whole covariance (drift correlated over time plus white jitter) and invert
-    it, the lamps' covariance is the inverse of the dense normal matrix and the redundancies of
-    the pixels and of the pose prior are its traces."""
+    the pose errors' whole covariance (drift correlated over time, white jitter, a
+    synchronisation error along the velocity) and invert it, the lamps' covariance is the
+    inverse of the dense normal matrix and the redundancies of the pixels and of the pose prior
+    are its traces."""
     p = _small_problem()
     tau, white = 5.0, 0.1
-    res = _solve_small(p, sample_ts=p["ts"], correlation_s=tau, white_share=white)
+    vel = np.gradient(p["poses"][:, :2], p["ts"], axis=0)  # about 0.15 m/s
+    res = _solve_small(
+        p, sample_ts=p["ts"], correlation_s=tau, white_share=white, velocity=vel, sync_s=0.03
+    )
     assert res.converged
     assert_allclose(res.lamps, p["lamps"], atol=1e-9)
     k = len(p["lamps"])
     jac = _pose_jacobian(p)
     n_pix = jac.T @ jac / 0.7**2
     n_prior = np.zeros_like(n_pix)
-    n_prior[3 * k :, 3 * k :] = np.linalg.inv(_pose_error_covariance(p, tau, white))
+    n_prior[3 * k :, 3 * k :] = np.linalg.inv(_pose_error_covariance(p, tau, white, 0.03 * vel))
     ninv = np.linalg.inv(n_pix + n_prior)
     for kk in range(k):
         block = ninv[3 * kk : 3 * kk + 3, 3 * kk : 3 * kk + 3]

@@ -251,17 +251,23 @@ class _PosePrior:
 
 
 def _pose_prior(
-    pcov: FloatArray, ts: FloatArray | None, tau: float, white_share: float
+    pcov: FloatArray,
+    ts: FloatArray | None,
+    tau: float,
+    white_share: float,
+    extra: FloatArray | None = None,
 ) -> _PosePrior:
     """Split each sample's ``pose_cov6`` (S, 6, 6) into the drift (``1 - white_share`` of the
     x, y, yaw covariance given the others, correlated over time as ``exp(-|dt| / tau)``) and a
-    white rest; without times (or ``white_share`` 1) the whole of it is white."""
+    white rest; without times (or ``white_share`` 1) the whole of it is white. ``extra`` (S, 6,
+    6): more white covariance on top (the synchronisation error while moving)."""
     n_s = len(pcov)
-    eye = np.eye(6)[None] * 1e-12
+    # added to the white part: a floor (a pose_cov may be singular) and the extra
+    more = np.eye(6)[None] * 1e-12 + (0.0 if extra is None else extra)
     order = np.arange(n_s, dtype=np.int64)
     ones, zeros = np.ones(n_s), np.zeros(n_s)
     if ts is None or n_s == 0 or not white_share < 1.0:
-        winfo = np.asarray(np.linalg.inv(pcov + eye), dtype=np.float64)
+        winfo = np.asarray(np.linalg.inv(pcov + more), dtype=np.float64)
         winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
         wchol_t = np.swapaxes(np.linalg.cholesky(winfo), 1, 2)
         return _PosePrior(winfo, wchol_t, np.zeros((n_s, 6, 3)), False, order, order, zeros, ones)
@@ -275,7 +281,7 @@ def _pose_prior(
     vals, vecs = np.linalg.eigh(cond)
     el = np.zeros((n_s, 6, 3))
     el[:, cols, :] = vecs * np.sqrt(np.clip((1.0 - white_share) * vals, 0.0, None))[:, None, :]
-    winfo = np.asarray(np.linalg.inv(pcov - el @ np.swapaxes(el, 1, 2) + eye), dtype=np.float64)
+    winfo = np.asarray(np.linalg.inv(pcov - el @ np.swapaxes(el, 1, 2) + more), dtype=np.float64)
     winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
     t = np.asarray(ts, dtype=np.float64)[:n_s]
     order = np.argsort(t, kind="stable").astype(np.int64)
@@ -353,6 +359,8 @@ def adjust_bundle(
     sample_ts: FloatArray | None = None,
     correlation_s: float = 10.0,
     white_share: float = 0.1,
+    velocity: FloatArray | None = None,
+    sync_s: float = 0.0,
 ) -> BundleResult:
     """Lamps (K, 3), pose corrections and the pose drift from M detections.
 
@@ -366,6 +374,8 @@ def adjust_bundle(
     pixels the frame's pose absorbs). ``sample_ts`` (S,): the samples' times; given, the x, y,
     yaw part of ``pose_cov6`` is a drift correlated as ``exp(-|dt| / correlation_s)`` except
     ``white_share`` of it (per-frame jitter); without them every sample's error is its own.
+    ``velocity`` (S, 2) m/s and ``sync_s``: a pose/image synchronisation error of ``sync_s``
+    (1-sigma, s) adds a white error along the velocity, ``sync_s * velocity``, to the pose.
     """
     if not 0.0 < white_share <= 1.0:
         raise ValueError(f"white_share must be in (0, 1], got {white_share!r}")
@@ -387,7 +397,11 @@ def adjust_bundle(
     n_s = int(s.max()) + 1 if m else 0
     pcov = np.asarray(pose_cov6, dtype=np.float64).reshape(-1, 6, 6)[:n_s]
     ts = None if sample_ts is None else np.asarray(sample_ts, dtype=np.float64)[:n_s]
-    prior = _pose_prior(pcov, ts, correlation_s, white_share)
+    sync = np.zeros((n_s, 6, 6))
+    if velocity is not None and sync_s > 0.0:
+        vel = np.asarray(velocity, dtype=np.float64).reshape(-1, 2)[:n_s]
+        sync[:, :2, :2] = sync_s**2 * vel[:, :, None] * vel[:, None, :]
+    prior = _pose_prior(pcov, ts, correlation_s, white_share, sync)
     winfo, el = prior.winfo, prior.el
     el_t = np.swapaxes(el, 1, 2)
     lam_diag, lam_low = prior.chain_blocks()

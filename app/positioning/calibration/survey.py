@@ -183,7 +183,9 @@ class CalibrationConfig:
     share their pose error, and the refinement takes the drift as a Gauss-Markov process over
     time, so that what it trusts is the motion between frames, not each pose on its own.
     ``pose_white_share``: the share of the reported x, y, yaw variance that is per-frame jitter
-    (white); the rest is the drift.
+    (white); the rest is the drift. ``pose_sync_s``: the 1-sigma mismatch between a frame's time
+    and its pose's while the robot moves (it shifts the pose along the velocity; the velocity is
+    taken from the reported poses); 0 for a camera triggered from the pose clock.
     ``min_detect_ratio``: a lamp must be detected in at least this fraction of the frames that
     had it in view (a cluster of stray blobs is not).
     """
@@ -206,6 +208,7 @@ class CalibrationConfig:
     tilt_sigma_deg: float = 0.2
     pose_correlation_s: float = 10.0
     pose_white_share: float = 0.1
+    pose_sync_s: float = 0.03
     refine: bool = True
     refine_gate: float = 4.0
     max_iterations: int = 30
@@ -237,6 +240,7 @@ class CalibrationConfig:
             "outlier_floor_m": self.outlier_floor_m,
             "min_frequency_spacing_hz": self.min_frequency_spacing_hz,
             "tilt_sigma_deg": self.tilt_sigma_deg,
+            "pose_sync_s": self.pose_sync_s,
             "min_detect_ratio": self.min_detect_ratio,
         }.items():
             if not (_finite(value) and float(value) >= 0.0):
@@ -1253,6 +1257,7 @@ def calibrate_survey(
     samp_ids, samp_idx = np.unique(obs.sample[used], return_inverse=True)
     pose_cov6 = np.zeros((len(samp_ids), 6, 6))
     pose_cov6[samp_idx] = obs.pose_cov6[used]
+    ts_all = np.array([float(smp.ts) for smp in samples])
     br = None
     if cfg.refine:
         br = adjust_bundle(
@@ -1269,9 +1274,11 @@ def calibrate_survey(
             estimate_pixel_sigma=cfg.estimate_pixel_sigma,
             gate=cfg.refine_gate,
             max_iterations=cfg.max_iterations,
-            sample_ts=np.array([float(samples[int(i)].ts) for i in samp_ids]),
+            sample_ts=ts_all[samp_ids],
             correlation_s=cfg.pose_correlation_s,
             white_share=cfg.pose_white_share,
+            velocity=_velocities(ts_all, poses4[:, :2])[samp_ids],
+            sync_s=cfg.pose_sync_s,
         )
         positions, covs, inl = br.lamps, br.covs.copy(), br.inliers
         if not br.converged:
@@ -1378,6 +1385,28 @@ def calibrate_survey(
         height_spread_m=height_spread,
     )
     return SurveyResult(lamps, dropped, stats, warnings)
+
+
+def _velocities(ts: FloatArray, xy: FloatArray, max_gap_s: float = 0.5) -> FloatArray:
+    """Each sample's horizontal velocity (N, 2) from its neighbours in time (central
+    differences; one-sided at a gap of more than ``max_gap_s``; zero where both are)."""
+    n = len(ts)
+    out = np.zeros((n, 2))
+    if n < 2:
+        return out
+    order = np.argsort(ts, kind="stable")
+    t, p = ts[order], xy[order]
+    dt = np.diff(t)
+    ok = (dt > 1e-6) & (dt <= max_gap_s)
+    v_seg = np.where(ok[:, None], np.diff(p, axis=0) / np.where(ok, dt, 1.0)[:, None], 0.0)
+    num = np.zeros((n, 2))
+    cnt = np.zeros(n)
+    num[1:] += v_seg
+    cnt[1:] += ok
+    num[:-1] += v_seg
+    cnt[:-1] += ok
+    out[order] = num / np.maximum(cnt, 1.0)[:, None]
+    return out
 
 
 def _in_view(
