@@ -312,8 +312,8 @@ def test_bad_surveys_and_configs() -> None:
     with pytest.raises(ValueError, match="min_observations"):
         calibrate_survey(one, CAM, CalibrationConfig(min_observations=0))
     for share in (0.0, 1.5, math.nan):
-        with pytest.raises(ValueError, match="pose_white_share"):
-            calibrate_survey(one, CAM, CalibrationConfig(pose_white_share=share))
+        with pytest.raises(ValueError, match="pose_jitter_share"):
+            calibrate_survey(one, CAM, CalibrationConfig(pose_jitter_share=share))
     with pytest.raises(ValueError, match="pose_sync_s"):
         calibrate_survey(one, CAM, CalibrationConfig(pose_sync_s=-0.01))
     empty = calibrate_survey(

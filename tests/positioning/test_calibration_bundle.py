@@ -73,11 +73,11 @@ def _pose_jacobian(p: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def _pose_error_covariance(
-    p: dict[str, np.ndarray], tau: float, white: float, sync: np.ndarray | None = None
+    p: dict[str, np.ndarray], tau: float, jitter: float, sync: np.ndarray | None = None
 ) -> np.ndarray:
-    """The pose errors' covariance (6 S, 6 S), written out densely: in x, y, yaw ``1 - white``
-    of ``cov6`` correlated across samples as exp(-|dt| / tau), the rest white, and ``sync`` (S,
-    2), a white error along it, on top."""
+    """The pose errors' covariance (6 S, 6 S), written out densely: in x, y, yaw ``cov6``
+    correlated across samples as exp(-|dt| / tau), the rest white; on top, white, ``jitter``
+    times the x, y, yaw part and ``sync`` (S, 2) a white error along it."""
     n_s = len(p["poses"])
     rho = np.exp(-np.abs(p["ts"][:, None] - p["ts"][None, :]) / tau)
     out = np.zeros((6 * n_s, 6 * n_s))
@@ -85,10 +85,10 @@ def _pose_error_covariance(
     for a in range(n_s):
         for b in range(n_s):
             drift = np.zeros((6, 6))
-            drift[xyyaw] = (1.0 - white) * p["cov6"][a][xyyaw]
+            drift[xyyaw] = p["cov6"][a][xyyaw]
             blk = rho[a, b] * drift
             if a == b:
-                blk += p["cov6"][a] - drift
+                blk += p["cov6"][a] - drift + jitter * drift
                 if sync is not None:
                     blk[:2, :2] += np.outer(sync[a], sync[a])
             out[6 * a : 6 * a + 6, 6 * b : 6 * b + 6] = blk
@@ -121,7 +121,7 @@ def test_covariance_and_redundancies_are_the_dense_generalised_least_squares() -
     tau, white = 5.0, 0.1
     vel = np.gradient(p["poses"][:, :2], p["ts"], axis=0)  # about 0.15 m/s
     res = _solve_small(
-        p, sample_ts=p["ts"], correlation_s=tau, white_share=white, velocity=vel, sync_s=0.03
+        p, sample_ts=p["ts"], correlation_s=tau, jitter_share=white, velocity=vel, sync_s=0.03
     )
     assert res.converged
     assert_allclose(res.lamps, p["lamps"], atol=1e-9)
@@ -146,7 +146,7 @@ def test_generalised_least_squares_beats_independent_pose_priors() -> None:
     times, and which then claims a smaller covariance than it has."""
     p = _small_problem()
     tau, white = 5.0, 0.1
-    gls = _solve_small(p, sample_ts=p["ts"], correlation_s=tau, white_share=white)
+    gls = _solve_small(p, sample_ts=p["ts"], correlation_s=tau, jitter_share=white)
     indep = _solve_small(p)
     k = len(p["lamps"])
     jac = _pose_jacobian(p)
@@ -237,8 +237,9 @@ def test_a_known_drift_is_recovered_and_the_heights_with_it() -> None:
 def test_a_drifting_ramp_does_not_scale_the_heights() -> None:
     """The pipeline on the bed with a drift that grows steadily over the survey (8 cm in x,
     -4.8 cm in y, 2.4 deg in yaw, end to end; the robot claims 1.4 cm): with the drift
-    modelled every height is within a few millimetres; as independent per-sample priors
-    (``pose_white_share=1``) the ramp scales the heights by about 1.5 cm."""
+    modelled every height is within a few millimetres; as independent per-sample priors (a
+    correlation time far below the frame interval) the ramp scales the heights by about 1.5
+    cm."""
     lamps = ss.rpi_bed_lamps()
     route = ss.stops_route(np.array([lamp.position[:2] for lamp in lamps]), frames_per_stop=8)
     quiet = ss.SurveyNoise(
@@ -259,15 +260,15 @@ def test_a_drifting_ramp_does_not_scale_the_heights() -> None:
         pose = (x + 0.08 * f, y - 0.048 * f, z, yaw + 2.4 * f)
         told.append(dataclasses.replace(smp, pose=pose, pose_cov=cov))
     err = {}
-    for share in (0.1, 1.0):
-        res = calibrate_survey(told, CAM, CalibrationConfig(pose_white_share=share))
+    for tau in (10.0, 1e-3):
+        res = calibrate_survey(told, CAM, CalibrationConfig(pose_correlation_s=tau))
         pairs = ss.match_lamps(res, survey.lamps_map)
         assert len(pairs) == len(res.lamps) == 9
-        err[share] = max(
+        err[tau] = max(
             abs(res.lamps[jj].position[2] - survey.lamps_map[i].position[2]) for i, jj in pairs
         )
-    assert err[0.1] < 0.005
-    assert err[1.0] > 0.012
+    assert err[10.0] < 0.005
+    assert err[1e-3] > 0.012
 
 
 def _bed(seed: int, noise: ss.SurveyNoise) -> ss.SimulatedSurvey:

@@ -10,8 +10,12 @@ The prior is the robot's pose error model, a slowly varying drift plus a per-fra
 drift is a Gauss-Markov (Ornstein-Uhlenbeck) process over time, ``d_k = a_k d_(k-1) + q_k``
 with ``a_k = exp(-dt_k / correlation_s)`` and ``q_k ~ N(0, (1 - a_k^2) D)`` (``D`` its
 stationary covariance), and each sample's correction differs from it by white noise, ``delta_s
-- d_s ~ N(0, W)``. ``D + W`` is the reported ``pose_cov``: in x, y and yaw ``white_share`` of
-it is white, the rest drift; z, pitch and roll are white. Frames close together in time thus
+- d_s ~ N(0, W)``. ``D`` is the reported ``pose_cov`` in x, y and yaw; ``W`` its z, pitch and
+roll, a per-frame jitter of ``jitter_share`` times ``D`` on top and, while the robot moves, its
+pose/image synchronisation error along the velocity. Taking the whole reported covariance as
+the drift and adding the jitter to it errs on the safe side: whatever the true split of
+``pose_cov`` into drift and a jitter of up to ``jitter_share``, the model's pose covariance is
+at least the true one, and so is the lamps' covariance it gives. Frames close together in time thus
 share their pose error, and what the prior trusts is the motion between them (the odometry),
 not each reported pose on its own: this is the generalised least-squares solution for
 correlated pose errors, whose precision is sparse (a chain), where independent per-sample
@@ -254,19 +258,20 @@ def _pose_prior(
     pcov: FloatArray,
     ts: FloatArray | None,
     tau: float,
-    white_share: float,
+    jitter_share: float,
     extra: FloatArray | None = None,
 ) -> _PosePrior:
-    """Split each sample's ``pose_cov6`` (S, 6, 6) into the drift (``1 - white_share`` of the
-    x, y, yaw covariance given the others, correlated over time as ``exp(-|dt| / tau)``) and a
-    white rest; without times (or ``white_share`` 1) the whole of it is white. ``extra`` (S, 6,
-    6): more white covariance on top (the synchronisation error while moving)."""
+    """Each sample's ``pose_cov6`` (S, 6, 6) as the drift (its x, y, yaw covariance given the
+    others, correlated over time as ``exp(-|dt| / tau)``) and a white rest (z, pitch, roll),
+    with a white jitter on top, ``jitter_share`` of the drift's covariance; without times the
+    whole of ``pose_cov6`` is white. ``extra`` (S, 6, 6): more white covariance on top (the
+    synchronisation error while moving)."""
     n_s = len(pcov)
     # added to the white part: a floor (a pose_cov may be singular) and the extra
     more = np.eye(6)[None] * 1e-12 + (0.0 if extra is None else extra)
     order = np.arange(n_s, dtype=np.int64)
     ones, zeros = np.ones(n_s), np.zeros(n_s)
-    if ts is None or n_s == 0 or not white_share < 1.0:
+    if ts is None or n_s == 0:
         winfo = np.asarray(np.linalg.inv(pcov + more), dtype=np.float64)
         winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
         wchol_t = np.swapaxes(np.linalg.cholesky(winfo), 1, 2)
@@ -274,13 +279,14 @@ def _pose_prior(
     cols, rest = [0, 1, 3], [2, 4, 5]
     c3 = pcov[:, cols][:, :, cols]
     x = pcov[:, cols][:, :, rest]
-    # the x, y, yaw covariance given z, pitch, roll: what is left of it may be drift, and the
-    # white rest W = C - el el^T stays positive definite for any share > 0
+    # the x, y, yaw covariance given z, pitch, roll is the drift's; the white rest W = C - el
+    # el^T (z, pitch, roll) plus the jitter on top stays positive definite for any share > 0
     cond = c3 - x @ np.linalg.pinv(pcov[:, rest][:, :, rest]) @ np.swapaxes(x, 1, 2)
     cond = 0.5 * (cond + np.swapaxes(cond, 1, 2))
     vals, vecs = np.linalg.eigh(cond)
     el = np.zeros((n_s, 6, 3))
-    el[:, cols, :] = vecs * np.sqrt(np.clip((1.0 - white_share) * vals, 0.0, None))[:, None, :]
+    el[:, cols, :] = vecs * np.sqrt(np.clip(vals, 0.0, None))[:, None, :]
+    more = more + jitter_share * (el @ np.swapaxes(el, 1, 2))
     winfo = np.asarray(np.linalg.inv(pcov - el @ np.swapaxes(el, 1, 2) + more), dtype=np.float64)
     winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
     t = np.asarray(ts, dtype=np.float64)[:n_s]
@@ -358,7 +364,7 @@ def adjust_bundle(
     max_iterations: int = 20,
     sample_ts: FloatArray | None = None,
     correlation_s: float = 10.0,
-    white_share: float = 0.1,
+    jitter_share: float = 0.1,
     velocity: FloatArray | None = None,
     sync_s: float = 0.0,
 ) -> BundleResult:
@@ -372,13 +378,14 @@ def adjust_bundle(
     re-estimated when ``estimate_pixel_sigma`` from the gated pixel residuals over their
     redundancy (left as given when that is below ``MIN_REDUNDANCY``: one lamp per frame, whose
     pixels the frame's pose absorbs). ``sample_ts`` (S,): the samples' times; given, the x, y,
-    yaw part of ``pose_cov6`` is a drift correlated as ``exp(-|dt| / correlation_s)`` except
-    ``white_share`` of it (per-frame jitter); without them every sample's error is its own.
+    yaw part of ``pose_cov6`` is a drift correlated as ``exp(-|dt| / correlation_s)``, with a
+    white per-frame jitter of ``jitter_share`` of it on top; without them every sample's error
+    is its own (``pose_cov6``, white).
     ``velocity`` (S, 2) m/s and ``sync_s``: a pose/image synchronisation error of ``sync_s``
     (1-sigma, s) adds a white error along the velocity, ``sync_s * velocity``, to the pose.
     """
-    if not 0.0 < white_share <= 1.0:
-        raise ValueError(f"white_share must be in (0, 1], got {white_share!r}")
+    if not 0.0 < jitter_share <= 1.0:
+        raise ValueError(f"jitter_share must be in (0, 1], got {jitter_share!r}")
     lamps = np.array(initial, dtype=np.float64).reshape(-1, 3)
     k_lamps = len(lamps)
     j = np.asarray(lamp_index, dtype=np.int64)
@@ -401,7 +408,7 @@ def adjust_bundle(
     if velocity is not None and sync_s > 0.0:
         vel = np.asarray(velocity, dtype=np.float64).reshape(-1, 2)[:n_s]
         sync[:, :2, :2] = sync_s**2 * vel[:, :, None] * vel[:, None, :]
-    prior = _pose_prior(pcov, ts, correlation_s, white_share, sync)
+    prior = _pose_prior(pcov, ts, correlation_s, jitter_share, sync)
     winfo, el = prior.winfo, prior.el
     el_t = np.swapaxes(el, 1, 2)
     lam_diag, lam_low = prior.chain_blocks()

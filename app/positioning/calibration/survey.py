@@ -20,7 +20,7 @@ many lamps there are:
 4. *Beyond that paper*: a joint refinement of the lamps and the robot's poses
    (:func:`~app.positioning.calibration.bundle.adjust_bundle`) from the reprojection error of all
    detections, the reported poses a prior whose error is a slowly varying drift (a Gauss-Markov
-   process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_white_share``); a
+   process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_jitter_share``); a
    per-lamp covariance and ``spread_m``. (:func:`refine_lamps` is the older lamps-only
    refinement, each detection weighted by its pixel noise plus the pose covariance projected
    into the image.)
@@ -182,10 +182,12 @@ class CalibrationConfig:
     correlation time of the pose drift (SLAM error is slowly varying): frames closer in time
     share their pose error, and the refinement takes the drift as a Gauss-Markov process over
     time, so that what it trusts is the motion between frames, not each pose on its own.
-    ``pose_white_share``: the share of the reported x, y, yaw variance that is per-frame jitter
-    (white); the rest is the drift. ``pose_sync_s``: the 1-sigma mismatch between a frame's time
-    and its pose's while the robot moves (it shifts the pose along the velocity; the velocity is
-    taken from the reported poses); 0 for a camera triggered from the pose clock.
+    ``pose_jitter_share``: the robot's per-frame pose jitter (white), as a share of the reported
+    x, y, yaw covariance, on top of it (the reported covariance is taken as the drift's: on the
+    safe side for any true split with up to this much jitter). ``pose_sync_s``: the 1-sigma
+    mismatch between a frame's time and its pose's while the robot moves (it shifts the pose
+    along the velocity; the velocity is taken from the reported poses); 0 for a camera
+    triggered from the pose clock.
     ``min_detect_ratio``: a lamp must be detected in at least this fraction of the frames that
     had it in view (a cluster of stray blobs is not).
     """
@@ -207,7 +209,7 @@ class CalibrationConfig:
     default_pose_sigma: tuple[float, float, float, float] = (0.02, 0.02, 0.01, 1.0)
     tilt_sigma_deg: float = 0.2
     pose_correlation_s: float = 10.0
-    pose_white_share: float = 0.1
+    pose_jitter_share: float = 0.1
     pose_sync_s: float = 0.03
     refine: bool = True
     refine_gate: float = 4.0
@@ -249,9 +251,9 @@ class CalibrationConfig:
             raise ValueError("config lamp_height_m must be finite or None")
         if not (isinstance(self.min_observations, int) and self.min_observations >= 1):
             raise ValueError("config min_observations must be an integer >= 1")
-        if not (_finite(self.pose_white_share) and 0.0 < self.pose_white_share <= 1.0):
+        if not (_finite(self.pose_jitter_share) and 0.0 < self.pose_jitter_share <= 1.0):
             raise ValueError(
-                f"config pose_white_share must be in (0, 1], got {self.pose_white_share!r}"
+                f"config pose_jitter_share must be in (0, 1], got {self.pose_jitter_share!r}"
             )
         if not 0.0 < self.frequency_valley_ratio < 1.0:
             raise ValueError("config frequency_valley_ratio must be in (0, 1)")
@@ -1276,7 +1278,7 @@ def calibrate_survey(
             max_iterations=cfg.max_iterations,
             sample_ts=ts_all[samp_ids],
             correlation_s=cfg.pose_correlation_s,
-            white_share=cfg.pose_white_share,
+            jitter_share=cfg.pose_jitter_share,
             velocity=_velocities(ts_all, poses4[:, :2])[samp_ids],
             sync_s=cfg.pose_sync_s,
         )
