@@ -333,6 +333,24 @@ def test_bad_surveys_and_configs() -> None:
     assert single.lamps == [] and single.dropped[0].reason.startswith("min_occurrences")
 
 
+def test_stray_detections_sharing_a_frequency_are_no_lamp() -> None:
+    """Two misdetections (random frequencies) that happen to share one, seen from two places
+    only: no parallax, so the refinement holds them at the other lamps' height only by a
+    prior, and two views fit exactly by a "lamp" just above the camera, which hardly a frame
+    has in view. Judged at the height it was given, it is what it is: detected in 2 of the
+    577 frames that would see it (the zig-zag survey of the bench where it once got through)."""
+    survey = ss.simulate_survey(
+        ss.paper_fdma_lamps(),
+        CAM,
+        ss.zigzag_route(PAPER_BOUNDS, 0.2, speed_mps=0.3),
+        camera_height_m=0.2,
+        rng=np.random.default_rng([30, 1, 1, 96]),
+    )
+    res = calibrate_survey(survey.samples, CAM)
+    assert len(res.lamps) == len(ss.match_lamps(res, survey.lamps_map)) == 4
+    assert any(d.reason.startswith("spurious: detected in 2 of") for d in res.dropped)
+
+
 def test_velocities_from_the_reported_poses() -> None:
     """The synchronisation error scales with the speed, taken from the reported poses: a
     zig-zag at 0.3 m/s has it along each leg; standing at a stop, or a gap in time, has none."""

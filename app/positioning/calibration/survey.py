@@ -1305,7 +1305,13 @@ def calibrate_survey(
         mine = used[(lamp_of[used] == jj) & inl]
         n_det = len(mine)
         seen = np.unique(obs.sample[mine])
-        in_view = _in_view(positions[jj], poses4, tilts, camera, margin, reach)
+        judged_at = np.asarray(positions[jj], dtype=np.float64)
+        if not given and not parallax[jj]:
+            # a lamp without parallax is as high as the others: judged there (a few stray
+            # detections fit exactly by a "lamp" just above the camera, which hardly any frame
+            # would have in view)
+            judged_at = np.array([judged_at[0], judged_at[1], z_prior[jj, 0]])
+        in_view = _in_view(judged_at, poses4, tilts, camera, margin, reach)
         ratio = len(seen) / max(1, int(in_view.sum()))
         if n_det < cfg.min_observations:
             dropped.append(
