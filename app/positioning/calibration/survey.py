@@ -17,10 +17,13 @@ many lamps there are:
    (:func:`sigma_filter`), averaging (:func:`average_positions`), minimum occurrences
    (:func:`min_occurrence_filter`), spatial filter (:func:`spatial_filter`, minimum lamp spacing)
    and, for FDMA, spectral filter (:func:`spectral_filter`, minimum frequency spacing).
-4. *Beyond that paper*: a joint weighted least-squares refinement of all lamp positions (and the
-   common lamp height when it is estimated) from the reprojection error of all their detections
-   (:func:`refine_lamps`), each detection weighted by its pixel noise plus the robot pose
-   covariance projected into the image; a per-lamp covariance and ``spread_m``.
+4. *Beyond that paper*: a joint refinement of the lamps and the robot's poses
+   (:func:`~app.positioning.calibration.bundle.adjust_bundle`) from the reprojection error of all
+   detections, the reported poses a prior whose error is a slowly varying drift (a Gauss-Markov
+   process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_jitter_share``); a
+   per-lamp covariance and ``spread_m``. (:func:`refine_lamps` is the older lamps-only
+   refinement, each detection weighted by its pixel noise plus the pose covariance projected
+   into the image.)
 
 The map in the site frame (anchor lamps) and the frame-free metric:
 :mod:`app.positioning.calibration.align`.
@@ -177,7 +180,14 @@ class CalibrationConfig:
     ``default_pose_sigma``: 1-sigma of (x, y, z in m, yaw in deg) for samples without
     ``pose_cov``; ``tilt_sigma_deg``: unreported pitch/roll noise. ``pose_correlation_s``: the
     correlation time of the pose drift (SLAM error is slowly varying): frames closer in time
-    share their pose error, which widens the covariance of lamps seen in one pass.
+    share their pose error, and the refinement takes the drift as a Gauss-Markov process over
+    time, so that what it trusts is the motion between frames, not each pose on its own.
+    ``pose_jitter_share``: the robot's per-frame pose jitter (white), as a share of the reported
+    x, y, yaw covariance, on top of it (the reported covariance is taken as the drift's: on the
+    safe side for any true split with up to this much jitter). ``pose_sync_s``: the 1-sigma
+    mismatch between a frame's time and its pose's while the robot moves (it shifts the pose
+    along the velocity; the velocity is taken from the reported poses); 0 for a camera
+    triggered from the pose clock.
     ``min_detect_ratio``: a lamp must be detected in at least this fraction of the frames that
     had it in view (a cluster of stray blobs is not).
     """
@@ -199,6 +209,8 @@ class CalibrationConfig:
     default_pose_sigma: tuple[float, float, float, float] = (0.02, 0.02, 0.01, 1.0)
     tilt_sigma_deg: float = 0.2
     pose_correlation_s: float = 10.0
+    pose_jitter_share: float = 0.1
+    pose_sync_s: float = 0.03
     refine: bool = True
     refine_gate: float = 4.0
     max_iterations: int = 30
@@ -230,6 +242,7 @@ class CalibrationConfig:
             "outlier_floor_m": self.outlier_floor_m,
             "min_frequency_spacing_hz": self.min_frequency_spacing_hz,
             "tilt_sigma_deg": self.tilt_sigma_deg,
+            "pose_sync_s": self.pose_sync_s,
             "min_detect_ratio": self.min_detect_ratio,
         }.items():
             if not (_finite(value) and float(value) >= 0.0):
@@ -238,6 +251,10 @@ class CalibrationConfig:
             raise ValueError("config lamp_height_m must be finite or None")
         if not (isinstance(self.min_observations, int) and self.min_observations >= 1):
             raise ValueError("config min_observations must be an integer >= 1")
+        if not (_finite(self.pose_jitter_share) and 0.0 < self.pose_jitter_share <= 1.0):
+            raise ValueError(
+                f"config pose_jitter_share must be in (0, 1], got {self.pose_jitter_share!r}"
+            )
         if not 0.0 < self.frequency_valley_ratio < 1.0:
             raise ValueError("config frequency_valley_ratio must be in (0, 1)")
         sig = self.default_pose_sigma
@@ -302,6 +319,7 @@ class SurveyStats:
     pixel_redundancy: float = math.nan
     pixel_factor: float = math.nan
     pose_factor: float = math.nan
+    drift_factor: float = math.nan
     spacing_m: float = math.nan
     group_radius_m: float = math.nan
     height_spread_m: float = math.nan
@@ -1241,6 +1259,7 @@ def calibrate_survey(
     samp_ids, samp_idx = np.unique(obs.sample[used], return_inverse=True)
     pose_cov6 = np.zeros((len(samp_ids), 6, 6))
     pose_cov6[samp_idx] = obs.pose_cov6[used]
+    ts_all = np.array([float(smp.ts) for smp in samples])
     br = None
     if cfg.refine:
         br = adjust_bundle(
@@ -1257,8 +1276,11 @@ def calibrate_survey(
             estimate_pixel_sigma=cfg.estimate_pixel_sigma,
             gate=cfg.refine_gate,
             max_iterations=cfg.max_iterations,
-            sample_ts=np.array([float(samples[int(i)].ts) for i in samp_ids]),
+            sample_ts=ts_all[samp_ids],
             correlation_s=cfg.pose_correlation_s,
+            jitter_share=cfg.pose_jitter_share,
+            velocity=_velocities(ts_all, poses4[:, :2])[samp_ids],
+            sync_s=cfg.pose_sync_s,
         )
         positions, covs, inl = br.lamps, br.covs.copy(), br.inliers
         if not br.converged:
@@ -1267,8 +1289,7 @@ def calibrate_survey(
             warnings.append(
                 f"the lamps need pose corrections {math.sqrt(br.pose_factor):.1f} x larger than "
                 "the reported pose_cov says: the robot's pose covariance looks optimistic; the "
-                "lamp covariances are widened by that factor (a slowly varying drift hides from "
-                "this test, so they may still be too small)"
+                "lamp covariances are widened by that factor"
             )
     else:
         positions, inl = init, np.ones(len(used), dtype=np.bool_)
@@ -1284,7 +1305,13 @@ def calibrate_survey(
         mine = used[(lamp_of[used] == jj) & inl]
         n_det = len(mine)
         seen = np.unique(obs.sample[mine])
-        in_view = _in_view(positions[jj], poses4, tilts, camera, margin, reach)
+        judged_at = np.asarray(positions[jj], dtype=np.float64)
+        if not given and not parallax[jj]:
+            # a lamp without parallax is as high as the others: judged there (a few stray
+            # detections fit exactly by a "lamp" just above the camera, which hardly any frame
+            # would have in view)
+            judged_at = np.array([judged_at[0], judged_at[1], z_prior[jj, 0]])
+        in_view = _in_view(judged_at, poses4, tilts, camera, margin, reach)
         ratio = len(seen) / max(1, int(in_view.sum()))
         if n_det < cfg.min_observations:
             dropped.append(
@@ -1360,11 +1387,34 @@ def calibrate_survey(
         pixel_redundancy=br.r_pixels if br else math.nan,
         pixel_factor=br.pixel_factor if br else math.nan,
         pose_factor=br.pose_factor if br else math.nan,
+        drift_factor=br.drift_factor if br else math.nan,
         spacing_m=float(spacing),
         group_radius_m=float(radius),
         height_spread_m=height_spread,
     )
     return SurveyResult(lamps, dropped, stats, warnings)
+
+
+def _velocities(ts: FloatArray, xy: FloatArray, max_gap_s: float = 0.5) -> FloatArray:
+    """Each sample's horizontal velocity (N, 2) from its neighbours in time (central
+    differences; one-sided at a gap of more than ``max_gap_s``; zero where both are)."""
+    n = len(ts)
+    out = np.zeros((n, 2))
+    if n < 2:
+        return out
+    order = np.argsort(ts, kind="stable")
+    t, p = ts[order], xy[order]
+    dt = np.diff(t)
+    ok = (dt > 1e-6) & (dt <= max_gap_s)
+    v_seg = np.where(ok[:, None], np.diff(p, axis=0) / np.where(ok, dt, 1.0)[:, None], 0.0)
+    num = np.zeros((n, 2))
+    cnt = np.zeros(n)
+    num[1:] += v_seg
+    cnt[1:] += ok
+    num[:-1] += v_seg
+    cnt[:-1] += ok
+    out[order] = num / np.maximum(cnt, 1.0)[:, None]
+    return out
 
 
 def _in_view(
