@@ -14,11 +14,11 @@ from app.positioning.calibration.survey import (
     Detection,
     LampCandidate,
     SurveySample,
-    _velocities,
     average_positions,
     calibrate_survey,
     cluster_frequencies,
     min_occurrence_filter,
+    pose_velocities,
     sigma_filter,
     spatial_filter,
     spectral_filter,
@@ -355,15 +355,15 @@ def test_velocities_from_the_reported_poses() -> None:
     """The synchronisation error scales with the speed, taken from the reported poses: a
     zig-zag at 0.3 m/s has it along each leg; standing at a stop, or a gap in time, has none."""
     route = ss.zigzag_route(PAPER_BOUNDS, 0.2, speed_mps=0.3)
-    vel = _velocities(route.t, route.xy)
+    vel = pose_velocities(route.t, route.xy)
     speed = np.linalg.norm(vel, axis=1)
     assert np.median(speed) == pytest.approx(0.3, rel=1e-6)
     turn = np.linalg.norm(route.vel[1:] - route.vel[:-1], axis=1) > 1e-9
     straight = ~(np.concatenate([[False], turn]) | np.concatenate([turn, [False]]))
     assert_allclose(vel[straight], route.vel[straight], atol=1e-9)
     stops = ss.stop_and_go_route(PAPER_BOUNDS, 0.2, 0.1)
-    assert not np.any(_velocities(stops.t, stops.xy))  # frames at a stop, legs > 0.5 s
-    assert not np.any(_velocities(np.zeros(1), np.zeros((1, 2))))
+    assert not np.any(pose_velocities(stops.t, stops.xy))  # frames at a stop, legs > 0.5 s
+    assert not np.any(pose_velocities(np.zeros(1), np.zeros((1, 2))))
 
 
 def test_simulator_inputs_and_truth() -> None:

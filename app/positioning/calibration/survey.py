@@ -1279,7 +1279,7 @@ def calibrate_survey(
             sample_ts=ts_all[samp_ids],
             correlation_s=cfg.pose_correlation_s,
             jitter_share=cfg.pose_jitter_share,
-            velocity=_velocities(ts_all, poses4[:, :2])[samp_ids],
+            velocity=pose_velocities(ts_all, poses4[:, :2])[samp_ids],
             sync_s=cfg.pose_sync_s,
         )
         positions, covs, inl = br.lamps, br.covs.copy(), br.inliers
@@ -1395,7 +1395,7 @@ def calibrate_survey(
     return SurveyResult(lamps, dropped, stats, warnings)
 
 
-def _velocities(ts: FloatArray, xy: FloatArray, max_gap_s: float = 0.5) -> FloatArray:
+def pose_velocities(ts: FloatArray, xy: FloatArray, max_gap_s: float = 0.5) -> FloatArray:
     """Each sample's horizontal velocity (N, 2) from its neighbours in time (central
     differences; one-sided at a gap of more than ``max_gap_s``; zero where both are)."""
     n = len(ts)
