@@ -179,6 +179,29 @@ def _kernel_spectra(
 _DISC_STEP = 5e-4
 
 
+#: The disc's 401 weight points are ``1 / 200`` apart and the table's ``x`` every
+#: ``_DISC_STEP``: ``x y`` steps by ``1 / _DISC_PERIOD_N``, so the sum is one DFT of that length,
+#: periodic in ``x`` with period ``_DISC_PERIOD_N * _DISC_STEP`` (200 cycles).
+_DISC_PERIOD_N = 400_000
+
+
+@functools.lru_cache(maxsize=1)
+def _disc_period() -> FloatArray:
+    """``S(x)`` (see :func:`_disc_table`) over one period of ``x``, ``[0, 200)``, computed as
+    one FFT: the weights centred at index 0 (``y = k / 200``, ``k`` from -200 to 200, wrapped)
+    make the transform real, ``sum_k w_k cos(2 pi i k / N)``; exact to rounding (1e-13 of the
+    direct sum), 15-40 ms once where the direct sum took 0.5 s for every 32 cycles."""
+    y = np.linspace(-1.0, 1.0, 401)
+    weight = np.sqrt(np.clip(1.0 - y * y, 0.0, None))
+    weight /= weight.sum()
+    wrapped = np.zeros(_DISC_PERIOD_N)
+    wrapped[:201] = weight[200:]
+    wrapped[-200:] = weight[:200]
+    out = np.ascontiguousarray(np.fft.fft(wrapped).real)
+    out.setflags(write=False)
+    return out
+
+
 @functools.lru_cache(maxsize=8)
 def _disc_table(x_cap: float) -> FloatArray:
     """``S(x) = sum_y w(y) cos(2 pi x y)`` on ``[0, x_cap]`` every ``_DISC_STEP``: the
@@ -186,13 +209,9 @@ def _disc_table(x_cap: float) -> FloatArray:
     points) at ``x`` = frequency x radius. A refined kernel's size is a continuous value,
     different for every profile, so the spectra of :func:`kernel_one` are looked up here
     rather than summed anew (15 ms a frame of 6-9 lamps)."""
-    y = np.linspace(-1.0, 1.0, 401)
-    weight = np.sqrt(np.clip(1.0 - y * y, 0.0, None))
-    weight /= weight.sum()
-    x = np.arange(0.0, x_cap + _DISC_STEP, _DISC_STEP)
-    out = np.empty_like(x)
-    for a in range(0, x.size, 4096):  # (4096, 401) temporaries
-        out[a : a + 4096] = np.cos(2.0 * np.pi * x[a : a + 4096, None] * y[None, :]) @ weight
+    n = np.arange(0.0, x_cap + _DISC_STEP, _DISC_STEP).size
+    period = _disc_period()
+    out = period[:n].copy() if n <= period.size else period[np.arange(n) % period.size]
     out.setflags(write=False)
     return out
 
@@ -236,6 +255,9 @@ def _registry_tables(
     return g, ga * w, ga * ga * w
 
 
+#: float32 scoring's rho is within 1e-5 of float64's (measured 2e-6); rows this close to a
+#: threshold are scored again in float64.
+_SCORE32_MARGIN = 1e-4
 _OPEN_LOW = 40  # frequencies of the open-set check's first bound
 _OPEN_SELECT = 1000  # more UIDs left than this: the second bound covers all 10,000
 
@@ -794,6 +816,42 @@ class RegistryDecoder:
         rho /= np.sqrt(np.maximum(fold.syy[dirs][:, None] * den, 1e-18))
         return rho.max(axis=1), np.argmax(rho, axis=1)
 
+    def _score_outsiders(self, fold: _Fold, m_spec: ComplexArray, floor: float) -> FloatArray:
+        """Best rho over phases (2U,) of the templates ``m_spec`` (U, F) read both ways
+        (forward rows first, as :meth:`_score` with the templates stacked twice). A whole
+        fold is scored by :meth:`_score`. A partial fold's phase-dependent variance needs
+        the template and its square back in time, shared by both directions here and in
+        float32 (about 40 % of the float64 cost, where a partial view's outsider search
+        scores its 1,500 candidates); rows within ``_SCORE32_MARGIN`` of ``floor`` or above
+        are scored again in float64, so every comparison with ``floor`` is exact."""
+        both = np.repeat(np.array([0, 1], dtype=np.intp), m_spec.shape[0])
+        if fold.full or m_spec.shape[0] == 0:
+            return self._score(fold, np.concatenate([m_spec, m_spec]), both)[0]
+        nb = FRAME_TAU * self.bins_per_tau
+        ms = m_spec.astype(np.complex64)
+        m = np.fft.irfft(ms, nb, axis=1)
+        m2 = np.fft.rfft(m * m, axis=1)
+        rho = np.empty(2 * ms.shape[0], dtype=np.float64)
+        for d in (0, 1):
+            yc = fold.y_conj[d].astype(np.complex64)
+            wc = fold.w_conj[d].astype(np.complex64)
+            num = np.fft.irfft(ms * yc, nb, axis=1)
+            s1 = np.fft.irfft(ms * wc, nb, axis=1)
+            s2 = np.fft.irfft(m2 * wc, nb, axis=1)
+            s1 *= s1
+            s1 *= np.float32(1.0 / max(int(fold.n[d]), 1))
+            s2 -= s1
+            s2 *= np.float32(fold.syy[d])
+            np.maximum(s2, np.float32(1e-18), out=s2)
+            np.sqrt(s2, out=s2)
+            num /= s2
+            rho[d * ms.shape[0] : (d + 1) * ms.shape[0]] = num.max(axis=1)
+        near = np.flatnonzero(rho > floor - _SCORE32_MARGIN)
+        if near.size:
+            exact = m_spec[near % ms.shape[0]].astype(np.complex128)
+            rho[near] = self._score(fold, exact, near // ms.shape[0])[0]
+        return rho
+
     def match_profile(
         self,
         values: FloatArray,
@@ -1052,7 +1110,6 @@ class RegistryDecoder:
             bound = partial[order]
         if order.size > self.open_max:
             return float("inf"), -1
-        both = np.array([0, 1], dtype=np.intp)
         best, best_u = thr, -1
         for a in range(0, order.size, 128):
             u = order[a : a + 128].astype(np.intp)
@@ -1062,7 +1119,7 @@ class RegistryDecoder:
             elif fold.full and not bound[a] > best:
                 break
             uu = np.concatenate([u, u])
-            rho, _ = self._score(fold, allg[uu] * k, np.repeat(both, u.size))
+            rho = self._score_outsiders(fold, np.asarray(allg[u] * k, np.complex128), best)
             if collect is not None and rho.size:
                 per_u = np.maximum(rho[: u.size], rho[u.size :])
                 top = np.argsort(-per_u)[:n_collect]
