@@ -14,7 +14,6 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from prometheus_fastapi_instrumentator import Instrumentator
 
 from app import __version__
 from app.api.auth import AuthMiddleware
@@ -39,6 +38,7 @@ from app.api.routes import (
 )
 from app.api.security_headers import SecurityHeadersMiddleware
 from app.core.config import Settings, get_settings
+from app.core.http_metrics import instrument
 from app.core.logging import RequestIdMiddleware
 from app.core.metrics import SOLVE_BATCH, bind_live_source
 from app.db.session import make_engine, make_session_factory
@@ -194,7 +194,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse({"detail": exc.detail()}, status_code=exc.status_code)
 
-    app.include_router(agents.observation_router)  # first: the route every fix takes
+    app.include_router(agents.observation_router)  # first: the routes every fix takes
+    app.include_router(omlox_routes.locations_router)
     for module in (
         misc,
         lamps,
@@ -214,9 +215,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         omlox_ws,
     ):
         app.include_router(module.router)
-    Instrumentator(excluded_handlers=["/metrics", "/healthz"]).instrument(app).expose(
-        app, include_in_schema=False
-    )
+    instrument(app, ["/metrics", "/healthz"])
     # Outermost last. Request ids; authentication before anything reads a body (the principal
     # goes in the scope, see app.api.auth); budgets of the validated identity; body limit;
     # idempotency keys (authenticated callers only, bodies up to the route's limit).

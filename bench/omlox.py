@@ -10,7 +10,9 @@ agents and one fence (a safety zone, x 2..5 m), opens ``--subscribers`` omlox We
 (``location_updates``), one more on ``fence_events`` and one MQTT subscriber
 (``vlp/+/+/pose``), then posts ``--rate`` external (UWB) fixes per second with ``PUT
 /omlox/v2/providers/locations`` for ``--duration`` seconds: ``--senders`` concurrent providers,
-each for its share of the agents, one batch every 50 ms (each agent's fixes in order). Every
+each for its share of the agents, one batch every 50 ms (each agent's fixes in order; the
+providers' batches spread evenly over the 50 ms, or with ``--phase burst`` all sent at the
+same instant, a worst case that no set of independent providers keeps up). Every
 agent swings along x between 0.5 and 3.5 m (4 s period, phases spread), so it enters the fence
 every 4 s.
 
@@ -151,12 +153,15 @@ async def _sender(
     duration: float,
     t_start: float,
     put_ms: list[float],
+    offset: float = 0.0,
 ) -> int:
     """One provider: a batch of its ``agents``' fixes every ``period``, ``share`` fixes a
-    batch on average."""
+    batch on average, the first ``offset`` s after ``t_start``."""
     sent = 0
     k = 0
     cursor = 0
+    t_start += offset
+    await asyncio.sleep(max(0.0, t_start - time.perf_counter()))
     while time.perf_counter() - t_start < duration:
         now = time.time()
         stamp = datetime.fromtimestamp(now, UTC).isoformat()
@@ -265,6 +270,7 @@ async def run(args: argparse.Namespace) -> str:
                         args.duration,
                         t_start,
                         put_ms,
+                        period * j / senders if args.phase == "spread" else 0.0,
                     )
                     for j in range(senders)
                 )
@@ -295,7 +301,7 @@ async def run(args: argparse.Namespace) -> str:
     expected_entries = int(args.duration / 4.0 * len(agents))
     lines = [
         f"{sent} fixes in {elapsed:.1f} s ({sent / elapsed:.0f}/s asked {args.rate:.0f}/s), "
-        f"{senders} senders x {share:.1f} per PUT; PUT p50 {np.percentile(put_ms, 50):.1f} ms, "
+        f"{senders} senders x {share:.1f} per PUT ({args.phase}); PUT p50 {np.percentile(put_ms, 50):.1f} ms, "
         f"p99 {np.percentile(put_ms, 99):.1f} ms; server CPU {cpu_s / elapsed:.2f} cores, "
         f"bench client {own_s / elapsed:.2f}; "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
@@ -345,6 +351,13 @@ def main() -> None:
     parser.add_argument("--subscribers", type=int, default=10)
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--senders", type=int, default=4, help="concurrent providers")
+    parser.add_argument(
+        "--phase",
+        choices=("spread", "burst"),
+        default="spread",
+        help="spread: the providers' batches evenly apart in each period (independent "
+        "providers); burst: all at the same instant (a worst case)",
+    )
     parser.add_argument("--profile", help="run the server under cProfile, write it here")
     print(asyncio.run(run(parser.parse_args())))  # noqa: T201
 

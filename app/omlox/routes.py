@@ -47,6 +47,11 @@ from app.state import AppState
 
 PREFIX = "/omlox/v2"
 router = APIRouter(prefix=PREFIX, tags=["omlox"], route_class=OmloxRoute, responses=RESPONSES)
+#: The providers' location writes, the routes every external fix takes: included ahead of the
+#: other routers (FastAPI matches a request against the routes in order, ~5 us each).
+locations_router = APIRouter(
+    prefix=PREFIX, tags=["omlox"], route_class=OmloxRoute, responses=RESPONSES
+)
 
 #: The coordinate references VLP Hub serves and accepts: a floor's metres, or WGS84 where the
 #: floor is georeferenced.
@@ -628,7 +633,7 @@ def _agent_of(
     )
 
 
-@router.put("/providers/locations", status_code=204)
+@locations_router.put("/providers/locations", status_code=204)
 async def put_locations(
     body: Annotated[list[LocationIn], Field(max_length=MAX_LOCATIONS)],
     state: StateDep,
@@ -639,7 +644,7 @@ async def put_locations(
     return Response(status_code=204)
 
 
-@router.put("/providers/{provider_id}/location", status_code=204)
+@locations_router.put("/providers/{provider_id}/location", status_code=204)
 async def put_location(
     provider_id: str,
     body: LocationIn,

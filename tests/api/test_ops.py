@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from fastapi.testclient import TestClient
+from pytest import MonkeyPatch
+from starlette.requests import Request
 
+from app.core import http_metrics
 from app.core.config import Settings
 from app.positioning.geometry import Pose
 from tests.api.test_observations import LAMPS, post, sightings
-from tests.conftest import create_agent, create_lamps, make_client
+from tests.conftest import ADMIN_HEADERS, create_agent, create_lamps, make_client
 
 
 def test_readyz_reports_database_and_bus(client: TestClient) -> None:
@@ -36,6 +39,48 @@ def test_metrics_count_observations_and_solve_time(client: TestClient) -> None:
     assert "http_request_duration_seconds" in text
 
 
+def _route_middleware(client: TestClient) -> http_metrics.CachedRouteMiddleware:
+    client.get("/healthz")  # the middleware stack is built on the first request
+    middleware = client.app.middleware_stack  # type: ignore[attr-defined]
+    while middleware is not None and not isinstance(middleware, http_metrics.CachedRouteMiddleware):
+        middleware = getattr(middleware, "app", None)
+    assert middleware is not None, "the memoised instrumentator middleware is in the stack"
+    return middleware
+
+
+def _scope(client: TestClient, method: str, path: str) -> dict[str, object]:
+    return {"type": "http", "method": method, "path": path, "root_path": "",
+            "app": client.app, "headers": [], "query_string": b""}  # fmt: skip
+
+
+def test_request_metrics_name_the_route_template_once_looked_up(client: TestClient) -> None:
+    """The handler label is the route's template (ids folded), looked up once per method and
+    path; paths no route serves are not templated (the instrumentator groups them as
+    ``none``, never labelled with what a client sent)."""
+    mw = _route_middleware(client)
+    path = "/omlox/v2/providers/uwb-7/location"
+    first = mw._get_handler(Request(_scope(client, "PUT", path)))
+    assert first == ("/omlox/v2/providers/{provider_id}/location", True)
+    assert mw._get_handler(Request(_scope(client, "PUT", path))) == first
+    assert ("PUT", path, "") in mw._names
+    assert mw._get_handler(Request(_scope(client, "GET", "/api/v1/agents/12"))) == (
+        "/api/v1/agents/{agent_id}",
+        True,
+    )
+    assert mw._get_handler(Request(_scope(client, "GET", "/no-such-thing")))[1] is False
+    text = client.get("/metrics").text
+    assert "http_request_duration_seconds" in text and "no-such-thing" not in text
+
+
+def test_route_cache_is_bounded(monkeypatch: MonkeyPatch, client: TestClient) -> None:
+    monkeypatch.setattr(http_metrics, "ROUTE_CACHE_SIZE", 4)
+    mw = _route_middleware(client)
+    for i in range(20):
+        mw._get_handler(Request(_scope(client, "GET", f"/api/v1/agents/{1000 + i}")))
+    assert len(mw._names) <= 4
+    assert ("GET", "/api/v1/agents/1019", "") in mw._names  # the newest kept
+
+
 def test_request_id_is_echoed_or_made(client: TestClient) -> None:
     assert (
         client.get("/healthz", headers={"X-Request-ID": "abc-1"}).headers["x-request-id"] == "abc-1"
@@ -48,8 +93,6 @@ def test_rate_limit_per_token_gives_429_with_retry_after(settings: Settings) -> 
         update={"rate_limit_per_token": "5/minute", "rate_limit_anonymous": "3/minute"}
     )
     with make_client(tight) as client:
-        from tests.conftest import ADMIN_HEADERS
-
         codes = [client.get("/api/v1/lamps", headers=ADMIN_HEADERS).status_code for _ in range(7)]
         assert codes[:5] == [200] * 5 and codes[5:] == [429, 429]
         r = client.get("/api/v1/lamps", headers=ADMIN_HEADERS)
