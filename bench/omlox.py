@@ -301,7 +301,8 @@ async def run(args: argparse.Namespace) -> str:
     expected_entries = int(args.duration / 4.0 * len(agents))
     lines = [
         f"{sent} fixes in {elapsed:.1f} s ({sent / elapsed:.0f}/s asked {args.rate:.0f}/s), "
-        f"{senders} senders x {share:.1f} per PUT ({args.phase}); PUT p50 {np.percentile(put_ms, 50):.1f} ms, "
+        f"{senders} senders x {share:.1f} per PUT ({args.phase}); "
+        f"PUT p50 {np.percentile(put_ms, 50):.1f} ms, "
         f"p99 {np.percentile(put_ms, 99):.1f} ms; server CPU {cpu_s / elapsed:.2f} cores, "
         f"bench client {own_s / elapsed:.2f}; "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
