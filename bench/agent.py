@@ -6,7 +6,10 @@
   at 2 cm a frame and at 5 cm a frame;
 - the agent process's peak resident memory;
 - bytes sent per fix for ``local``, ``auto`` and ``server``;
-- capture -> pose back on the robot, p50 / p99, at 10 Hz over loopback.
+- capture -> pose back on the robot, p50 / p99, at 10 Hz over loopback: over the 40-frame drive
+  (its p99 is about its slowest frame, the first, decoded cold) and over ``--laps`` runs of the
+  drive back and forth (a robot that keeps driving: about 40 x laps frames), with the first
+  frame's latency and the maximum beside them.
 Goals (issue 20): edge <= 15 ms median, RSS <= 200 MB, local <= 600 B a fix, p50 <= 30 ms,
 p99 <= 80 ms.
 """
@@ -85,6 +88,9 @@ def print_edge(title: str, edge: dict[str, dict[str, float]]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames")
+    ap.add_argument(
+        "--laps", type=int, default=5, help="the drive played back and forth this many times"
+    )
     args = ap.parse_args()
     n = 12 if args.quick else 40
     from app.sim.scenarios import testbed_lamps
@@ -98,6 +104,7 @@ def main() -> None:
         edge_fast = edge_cpu(fast["frames"], folder / "camera.json", testbed_lamps())
         grav = ",".join(f"{c:.6f}" for c in sc["gravity"])
         rows = []
+        lat: dict[str, list[tuple[float, float]]] = {}
         with server(folder) as srv:
             agent_id, token = setup_server(srv.base_url)
             for mode in ("local", "auto", "server"):
@@ -122,6 +129,15 @@ def main() -> None:
                 summary = json.loads(cp.stderr.split("summary ", 1)[1].splitlines()[0])
                 rss_mb = summary["peak_rss_mb"]  # the agent process's own
                 rows.append((mode, summary, rss_mb, cp.returncode))
+                lat[mode] = frame_latencies(out)
+            if args.laps > 1:
+                long_dir = back_and_forth(sc["frames"], folder / "long", args.laps)
+                out = folder / "long.jsonl"
+                cmd = agent_cmd(srv.base_url, agent_id, token, folder, str(long_dir),
+                                "--rate", "10", "--decode", "local", "--output", f"jsonl:{out}",
+                                "--gravity", grav)  # fmt: skip
+                subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+                lat[f"local, {args.laps} laps"] = frame_latencies(out)
     print_edge(
         f"edge CPU per 1600x1200 frame, local mode (ms, {n} frames at 2 cm a frame); "
         "goal <= 15 ms median (tracked)",
@@ -138,7 +154,44 @@ def main() -> None:
             f"{s['edge_ms_p50'] or 0:>9.1f} {s['latency_ms_p50'] or 0:>8.1f} "
             f"{s['latency_ms_p99'] or 0:>8.1f} {rss:>11.0f} {rc}"
         )
+    print(
+        f"\n{'latency (ms)':18} {'fixes':>5} {'p50':>6} {'p99':>6} {'max':>6} {'frame 0':>8}"
+        f" {'(edge)':>7}"
+    )
+    for name, v in lat.items():
+        if not v:
+            print(f"{name:18} {0:>5}")
+            continue
+        a = np.array([t for t, _ in v])
+        print(
+            f"{name:18} {a.size:>5} {np.percentile(a, 50):>6.1f} {np.percentile(a, 99):>6.1f} "
+            f"{a.max():>6.1f} {a[0]:>8.1f} {v[0][1]:>7.1f}"
+        )
     print("goals: local <= 600 B/fix, latency p50 <= 30 ms, p99 <= 80 ms, agent RSS <= 200 MB")
+
+
+def frame_latencies(jsonl: Path) -> list[tuple[float, float]]:
+    """(capture -> pose back, decode CPU on the robot) in ms of each frame that got a pose,
+    in frame order."""
+    out = []
+    for line in jsonl.read_text().splitlines():
+        rec = json.loads(line)
+        if rec.get("pose") and "latency_ms" in rec:
+            out.append((float(rec["latency_ms"]), float(rec.get("edge_ms") or 0.0)))
+    return out
+
+
+def back_and_forth(frames: Path, out: Path, laps: int) -> Path:
+    """The drive's frames played forward, back, forward... ``laps`` times (links, numbered in
+    play order): a robot that keeps driving, tracked lamps and new ones as in the drive."""
+    src = sorted(frames.glob("*.png"))
+    order = list(src)
+    for lap in range(1, laps):
+        order += src[-2::-1] if lap % 2 else src[1:]
+    out.mkdir(parents=True, exist_ok=True)
+    for i, path in enumerate(order):
+        (out / f"frame_{i:04d}.png").symlink_to(path.resolve())
+    return out
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@ without a pose; ``no_lamps``: nothing decoded to send; ``superseded`` / ``droppe
 / ``skipped`` / ``error``), ``pose`` (the API's ``{x, y, z, yaw_deg, pitch_deg, roll_deg}``),
 ``accuracy_m``, ``covariance`` (6 x 6 row-major over x, y, z, roll, pitch, yaw: m^2, rad^2),
 ``track`` (the fused track, as the API answers it), ``method``, ``lamps_used``, ``lamps_seen``,
-``latency_ms`` (capture to answer), ``bytes_sent``.
+``latency_ms`` (capture to answer), ``edge_ms`` (CPU ms the robot spent decoding the frame),
+``bytes_sent``.
 """
 
 from __future__ import annotations

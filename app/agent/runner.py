@@ -128,6 +128,8 @@ class Agent:
         rec = self.base_record(out.frame)
         rec["lamps_seen"] = len(out.payload.get("lamps", [])) or len(out.files)
         rec["bytes_sent"] = out.bytes_sent
+        if out.edge_ms is not None:
+            rec["edge_ms"] = round(out.edge_ms, 2)
         for key in ("gravity_cam", "odometry", "heading_deg"):  # the sensors sent with it
             if key in out.payload:
                 rec[key] = out.payload[key]
@@ -428,6 +430,7 @@ class Agent:
                 rec.update(status="no_lamps", lamps_seen=len(seen))
                 self.emit(rec)
             else:
+                msg.edge_ms = cpu_ms
                 try:
                     link = self.frames_link if msg.files else self.ingest
                     assert link is not None
@@ -502,17 +505,26 @@ class Agent:
         return None
 
     async def _refresh_loop(self, client: httpx.AsyncClient) -> None:
+        """The registry checked every ``registry_refresh_s`` and at once when asked (a
+        ``lamps_changed``, a reconnect). A check that fails is tried again after 1, 2, 4 ... s
+        (at most the period): the one a reconnect asks for may meet a server still starting,
+        or a pooled connection to the one that died, and a change missed while the link was
+        down must not wait a whole period."""
+        retry_s: float | None = None
         while True:
+            wait_s = self.cfg.registry_refresh_s if retry_s is None else retry_s
             # asyncio.timeout, not wait_for: 3.11's wait_for can swallow the cancellation that
             # stops this task when the two meet (the task then never ends)
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(self.cfg.registry_refresh_s):
+                async with asyncio.timeout(wait_s):
                     await self._refresh_now.wait()
             self._refresh_now.clear()
             try:
                 await self.registry.refresh(client)  # the decoder takes it up at the next frame
             except (httpx.HTTPError, ValueError):
-                pass
+                retry_s = min(2.0 * retry_s if retry_s else 1.0, self.cfg.registry_refresh_s)
+            else:
+                retry_s = None
 
     async def _stream_loop(self, client: httpx.AsyncClient) -> None:
         """The positions stream (a viewer token): a ``lamps_changed`` message refreshes the

@@ -49,6 +49,7 @@ class Outgoing:
     offsets: list[list[int]] = field(default_factory=list)
     sent_at: float | None = None
     bytes_sent: int = 0
+    edge_ms: float | None = None  # CPU ms the robot spent decoding the frame
 
 
 @dataclass

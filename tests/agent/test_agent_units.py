@@ -290,3 +290,39 @@ def test_the_agent_refreshes_its_registry_on_a_notice_and_a_reconnect() -> None:
     agent._refresh_now.clear()
     Agent.on_reconnect(agent)  # type: ignore[arg-type]
     assert agent._refresh_now.is_set()
+
+
+def test_a_failed_registry_check_is_retried_soon() -> None:
+    """A refresh that fails (the server restarting) is tried again after about 1 s, not a
+    whole period (30 s) later; once it succeeds the period is back."""
+    import asyncio
+    import time
+
+    import httpx
+
+    calls: list[float] = []
+
+    class FlakyRegistry:
+        async def refresh(self, client: object) -> bool:
+            calls.append(time.monotonic())
+            if len(calls) < 3:
+                raise httpx.ConnectError("refused")
+            return False
+
+    async def scenario() -> None:
+        agent = SimpleNamespace(
+            cfg=SimpleNamespace(registry_refresh_s=30.0),
+            _refresh_now=asyncio.Event(),
+            registry=FlakyRegistry(),
+        )
+        agent._refresh_now.set()  # a reconnect asks for a check
+        task = asyncio.create_task(Agent._refresh_loop(agent, None))  # type: ignore[arg-type]
+        await asyncio.sleep(3.6)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    asyncio.run(scenario())
+    assert len(calls) == 3, calls  # at once, after 1 s, after 2 s; then the 30 s period
+    gaps = [b - a for a, b in zip(calls, calls[1:], strict=False)]
+    assert 0.9 < gaps[0] < 1.6 and 1.9 < gaps[1] < 2.8, gaps
