@@ -21,9 +21,7 @@ many lamps there are:
    (:func:`~app.positioning.calibration.bundle.adjust_bundle`) from the reprojection error of all
    detections, the reported poses a prior whose error is a slowly varying drift (a Gauss-Markov
    process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_jitter_share``); a
-   per-lamp covariance and ``spread_m``. (:func:`refine_lamps` is the older lamps-only
-   refinement, each detection weighted by its pixel noise plus the pose covariance projected
-   into the image.)
+   per-lamp covariance and ``spread_m``.
 
 The map in the site frame (anchor lamps) and the frame-free metric:
 :mod:`app.positioning.calibration.align`.
@@ -46,7 +44,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -63,7 +61,6 @@ __all__ = [
     "FrequencyClusters",
     "LampCandidate",
     "RayFit",
-    "RefineResult",
     "SurveyResult",
     "SurveySample",
     "SurveyStats",
@@ -72,7 +69,6 @@ __all__ = [
     "calibrate_survey",
     "cluster_frequencies",
     "min_occurrence_filter",
-    "refine_lamps",
     "sigma_filter",
     "spatial_filter",
     "spectral_filter",
@@ -704,200 +700,6 @@ def spectral_filter(
         fdma, np.abs(f[:, None] - f[None]), min_spacing_hz, "spectral", "Hz"
     )
     return other + kept, dropped
-
-
-# ------------------------------------------------------------------------------ refinement
-
-
-@dataclass(frozen=True)
-class RefineResult:
-    """Output of :func:`refine_lamps`: ``positions`` (K, 3), ``covs`` (K, 3, 3), ``inliers``
-    (M,), ``height_m`` / ``height_sigma_m`` (the common plane; sigma nan when fixed or per-lamp),
-    ``rms_px`` (pixel RMS of inlier residuals), ``chi2_dof``, ``iterations``."""
-
-    positions: FloatArray
-    covs: FloatArray
-    inliers: BoolArray
-    height_m: float
-    height_sigma_m: float
-    rms_px: float
-    chi2_dof: float
-    iterations: int
-
-
-def _camera_points(lamps: FloatArray, centres: FloatArray, rots: FloatArray) -> FloatArray:
-    """Lamp (M, 3) in the camera axes of detections with centres (M, 3), ``R_wc`` (M, 3, 3)."""
-    return np.asarray(np.einsum("mji,mj->mi", rots, lamps - centres), dtype=np.float64)
-
-
-def _pose_pixel_cov(
-    lamps: FloatArray,
-    centres: FloatArray,
-    angles: FloatArray,
-    pose_cov6: FloatArray,
-    fxy: tuple[float, float],
-) -> FloatArray:
-    """Pixel covariance (M, 2, 2) induced by the pose covariance (M, 6, 6) of
-    (x, y, z, yaw, pitch, roll [deg]) at detections with ``angles`` (M, 3) (yaw, pitch, roll)."""
-    m = len(lamps)
-    fx, fy = fxy
-
-    def proj(c: FloatArray, ang: FloatArray) -> FloatArray:
-        pc = _camera_points(lamps, c, _rotations(ang[:, 0], ang[:, 1], ang[:, 2]))
-        return np.column_stack([fx * pc[:, 0] / pc[:, 2], fy * pc[:, 1] / pc[:, 2]])
-
-    base = proj(centres, angles)
-    jac = np.empty((m, 2, 6))
-    for k in range(6):
-        c, ang = centres.copy(), angles.copy()
-        eps = 1e-4 if k < 3 else 1e-3
-        if k < 3:
-            c[:, k] += eps
-        else:
-            ang[:, k - 3] += eps
-        jac[:, :, k] = (proj(c, ang) - base) / eps
-    return np.asarray(np.einsum("mik,mkl,mjl->mij", jac, pose_cov6, jac), dtype=np.float64)
-
-
-def refine_lamps(
-    initial: FloatArray,
-    lamp_index: IntArray,
-    centres: FloatArray,
-    angles_deg: FloatArray,
-    xn: FloatArray,
-    camera: CameraModel,
-    *,
-    pose_cov6: FloatArray,
-    pixel_sigma: float = 1.0,
-    height: Literal["fixed", "common", "per_lamp"] = "fixed",
-    gate: float = 4.0,
-    max_iterations: int = 15,
-    ts: FloatArray | None = None,
-    correlation_s: float = 5.0,
-) -> RefineResult:
-    """Joint weighted least squares of lamp positions from their detections' reprojection error.
-
-    ``initial`` (K, 3) lamps; detection m (M of them) sees lamp ``lamp_index[m]`` at undistorted
-    normalised coordinates ``xn`` (M, 2) from a camera at ``centres`` (M, 3) with ``angles_deg``
-    (M, 3) = (yaw, pitch, roll). Residuals are in pixels (``fx``, ``fy`` times the normalised
-    error); each detection's covariance is ``pixel_sigma^2 I`` plus ``pose_cov6`` (M, 6, 6) of
-    (x, y, z, yaw, pitch, roll [deg]) projected to the image. ``height``: z of every lamp fixed,
-    one common lamp plane, or free per lamp. Detections whose whitened residual exceeds ``gate``
-    are dropped (iteratively). Covariances are ``(J^T W J)^-1`` scaled by ``max(1, chi2/dof)``
-    and, when ``ts`` (M,) is given, by ``n / n_eff`` with ``n_eff`` the number of distinct
-    ``correlation_s`` time windows among a lamp's detections (correlated SLAM drift).
-    """
-    lamps = np.array(initial, dtype=np.float64).reshape(-1, 3)
-    k_lamps = len(lamps)
-    idx = np.asarray(lamp_index, dtype=np.int64)
-    m = len(idx)
-    rots = _rotations(angles_deg[:, 0], angles_deg[:, 1], angles_deg[:, 2])
-    fx, fy = camera.fx, camera.fy
-    scale = np.array([fx, fy])
-    inl = np.ones(m, dtype=np.bool_)
-    npar = 2 * k_lamps + (1 if height == "common" else k_lamps if height == "per_lamp" else 0)
-    h_common = float(np.mean(lamps[:, 2])) if k_lamps else math.nan
-    if height == "common":
-        lamps[:, 2] = h_common
-    cinv = np.zeros((m, 2, 2))
-    it = 0
-    hmat = np.eye(max(npar, 1))
-    chi2 = 0.0
-
-    def param_index(j: IntArray) -> IntArray:
-        """Column index (M, 3) of x, y, z of lamps ``j``; -1 for a fixed z."""
-        cols = np.empty((len(j), 3), dtype=np.int64)
-        cols[:, 0] = 2 * j
-        cols[:, 1] = 2 * j + 1
-        if height == "common":
-            cols[:, 2] = 2 * k_lamps
-        elif height == "per_lamp":
-            cols[:, 2] = 2 * k_lamps + j
-        else:
-            cols[:, 2] = -1
-        return cols
-
-    cols = param_index(idx)
-    for it in range(1, max_iterations + 1):
-        # weights from the current lamp estimate (pose covariance projected to the image)
-        cov = _pose_pixel_cov(lamps[idx], centres, angles_deg, pose_cov6, (fx, fy))
-        cov[:, 0, 0] += pixel_sigma**2
-        cov[:, 1, 1] += pixel_sigma**2
-        det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
-        cinv[:, 0, 0] = cov[:, 1, 1] / det
-        cinv[:, 1, 1] = cov[:, 0, 0] / det
-        cinv[:, 0, 1] = cinv[:, 1, 0] = -cov[:, 0, 1] / det
-        pc = _camera_points(lamps[idx], centres, rots)
-        z = pc[:, 2]
-        bad_z = z <= 1e-6
-        zs = np.where(bad_z, 1.0, z)
-        res = (pc[:, :2] / zs[:, None] - xn) * scale  # (M, 2) pixels
-        chi = np.einsum("mi,mij,mj->m", res, cinv, res)
-        new_inl = (chi <= gate**2) & ~bad_z
-        # keep every lamp alive with at least one detection (its best one)
-        if it > 1:
-            inl = new_inl
-        w = inl.astype(np.float64)
-        # d(res)/d(lamp) = scale * dpi/dpc @ R^T
-        dpi = np.zeros((m, 2, 3))
-        dpi[:, 0, 0] = 1.0 / zs
-        dpi[:, 1, 1] = 1.0 / zs
-        dpi[:, 0, 2] = -pc[:, 0] / zs**2
-        dpi[:, 1, 2] = -pc[:, 1] / zs**2
-        jl = scale[None, :, None] * np.einsum("mik,mjk->mij", dpi, rots)  # (M, 2, 3)
-        jtw = np.einsum("mai,mab->mib", jl, cinv) * w[:, None, None]  # (M, 3, 2)
-        hblk = np.einsum("mib,mbj->mij", jtw, jl)  # (M, 3, 3)
-        gblk = np.einsum("mib,mb->mi", jtw, res)  # (M, 3)
-        hmat = np.zeros((npar, npar))
-        gvec = np.zeros(npar)
-        for a in range(3):
-            ca = cols[:, a]
-            va = ca >= 0
-            np.add.at(gvec, ca[va], gblk[va, a])
-            for b in range(3):
-                cb = cols[:, b]
-                vb = va & (cb >= 0)
-                np.add.at(hmat, (ca[vb], cb[vb]), hblk[vb, a, b])
-        chi2 = float((chi * w).sum())
-        # unobserved parameters (no inlier) stay put
-        diag = np.diag(hmat).copy()
-        dead = diag <= 0
-        hmat[dead, dead] = 1.0
-        try:
-            step = -np.linalg.solve(hmat + 1e-12 * np.eye(npar) * max(1.0, diag.max()), gvec)
-        except np.linalg.LinAlgError:
-            step = np.zeros(npar)
-        lamps[:, 0] += step[0 : 2 * k_lamps : 2]
-        lamps[:, 1] += step[1 : 2 * k_lamps : 2]
-        if height == "common":
-            lamps[:, 2] += step[2 * k_lamps]
-        elif height == "per_lamp":
-            lamps[:, 2] += step[2 * k_lamps :]
-        if float(np.abs(step).max(initial=0.0)) < 1e-7 and it > 2:
-            break
-    dof = max(1, 2 * int(inl.sum()) - npar)
-    chi2_dof = chi2 / dof
-    try:
-        cov_all = np.linalg.inv(hmat) * max(1.0, chi2_dof)
-    except np.linalg.LinAlgError:
-        cov_all = np.full((npar, npar), np.nan)
-    covs = np.zeros((k_lamps, 3, 3))
-    for j in range(k_lamps):
-        c = param_index(np.array([j]))[0]
-        use = [a for a in range(3) if c[a] >= 0]
-        sel = c[use]
-        covs[j][np.ix_(use, use)] = cov_all[np.ix_(sel, sel)]
-        if ts is not None:
-            mine = inl & (idx == j)
-            n = int(mine.sum())
-            n_eff = len(np.unique(np.floor(np.asarray(ts)[mine] / correlation_s))) if n else 1
-            covs[j] *= max(1.0, n / max(1, n_eff))
-    pc = _camera_points(lamps[idx], centres, rots)
-    res = (pc[:, :2] / np.where(pc[:, 2] > 1e-6, pc[:, 2], 1.0)[:, None] - xn) * scale
-    rms = float(np.sqrt(np.mean(np.sum(res[inl] ** 2, axis=1)))) if inl.any() else math.nan
-    h_sig = math.sqrt(float(cov_all[-1, -1])) if height == "common" else math.nan
-    h_out = float(lamps[0, 2]) if height == "common" and k_lamps else math.nan
-    return RefineResult(lamps, covs, inl, h_out, h_sig, rms, chi2_dof, it)
 
 
 # ------------------------------------------------------------------------------ the pipeline
