@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
@@ -37,6 +37,75 @@ class SurveyCreate(BaseModel):
         "distance in the data",
     )
     min_frequency_spacing_hz: Finite = Field(default=100.0, ge=0, le=1e5)
+
+
+# Settings of the solve (app.positioning.calibration.survey.CalibrationConfig), all optional: a
+# field left out keeps the survey's setting (its creation's, or an earlier solve's), null
+# puts back the solver's default. Bounds: what a survey can physically need, no more.
+SigmaM = Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)]
+SigmaDeg = Annotated[float, Field(ge=0, le=90, allow_inf_nan=False)]
+
+
+class SurveySolve(BaseModel):
+    """Optional body of ``POST /surveys/{id}/solve``: the solver's settings (docs/api.md,
+    docs/calibration.md). The fields given are stored in the survey's ``config``."""
+
+    model_config = INPUT
+
+    lamp_height_m: Finite | None = Field(
+        default=None, gt=-100, lt=100, description="Known lamp height; null: estimated"
+    )
+    center_radius_px: Finite | None = Field(default=None, gt=0, le=20000)
+    refine_radius_px: Finite | None = Field(default=None, gt=0, le=20000)
+    min_observations: int | None = Field(default=None, ge=1, le=10000)
+    min_spacing_m: Finite | None = Field(default=None, gt=0, le=100)
+    min_frequency_spacing_hz: Finite | None = Field(default=None, ge=0, le=1e5)
+    frequency_bandwidth_hz: Finite | None = Field(
+        default=None, gt=0, le=1e4, description="FDMA frequency clustering kernel (60 Hz)"
+    )
+    pixel_sigma: Finite | None = Field(
+        default=None, gt=0, le=100, description="Pixel noise to start from, px (1.0)"
+    )
+    estimate_pixel_sigma: bool | None = Field(
+        default=None, description="Re-estimate the pixel noise from the residuals (true)"
+    )
+    default_pose_sigma: tuple[SigmaM, SigmaM, SigmaM, SigmaDeg] | None = Field(
+        default=None,
+        description="1-sigma of (x, y, z in m, yaw in deg) of poses without cov "
+        "([0.02, 0.02, 0.01, 1.0])",
+    )
+    tilt_sigma_deg: Finite | None = Field(
+        default=None, ge=0, le=20, description="Unreported camera pitch/roll noise, deg (0.2)"
+    )
+    pose_correlation_s: Finite | None = Field(
+        default=None,
+        gt=0,
+        le=1e6,
+        description="Correlation time of the robot's pose drift, s (10)",
+    )
+    pose_jitter_share: Finite | None = Field(
+        default=None,
+        gt=0,
+        le=1,
+        description="Per-frame pose jitter as a share of the reported pose covariance (0.1)",
+    )
+    pose_sync_s: Finite | None = Field(
+        default=None,
+        ge=0,
+        le=1,
+        description="1-sigma mismatch between a frame's time and its pose's, s (0.03)",
+    )
+    min_detect_ratio: Finite | None = Field(
+        default=None,
+        ge=0,
+        le=1,
+        description="A lamp must be detected in this share of the frames with it in view (0.25)",
+    )
+    min_ray_spread_deg: Finite | None = Field(
+        default=None, gt=0, le=90, description="Least ray spread for a lamp's parallax, deg (3)"
+    )
+    refine: bool | None = Field(default=None, description="Joint refinement of lamps and poses")
+    max_iterations: int | None = Field(default=None, ge=1, le=200)
 
 
 class SurveyPose(BaseModel):

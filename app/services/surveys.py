@@ -24,7 +24,14 @@ from app.positioning.calibration.survey import (
     calibrate_survey,
 )
 from app.schemas.lamp import LampCreate
-from app.schemas.survey import ProposedLamp, SurveyApply, SurveyCreate, SurveyRead, SurveySampleIn
+from app.schemas.survey import (
+    ProposedLamp,
+    SurveyApply,
+    SurveyCreate,
+    SurveyRead,
+    SurveySampleIn,
+    SurveySolve,
+)
 from app.services.agents import get_agent
 from app.services.cameras import camera_from_spec
 from app.services.errors import Conflict, Invalid, NotFound
@@ -37,6 +44,22 @@ CONFIG_FIELDS = (
     "min_observations",
     "min_spacing_m",
     "min_frequency_spacing_hz",
+)
+# what a solve request may set besides (app.schemas.survey.SurveySolve): CalibrationConfig's
+SOLVE_FIELDS = (
+    *CONFIG_FIELDS,
+    "frequency_bandwidth_hz",
+    "pixel_sigma",
+    "estimate_pixel_sigma",
+    "default_pose_sigma",
+    "tilt_sigma_deg",
+    "pose_correlation_s",
+    "pose_jitter_share",
+    "pose_sync_s",
+    "min_detect_ratio",
+    "min_ray_spread_deg",
+    "refine",
+    "max_iterations",
 )
 FREQUENCY_MATCH = 0.05  # an FDMA lamp matches a registry lamp within 5 % of its frequency
 
@@ -112,10 +135,30 @@ def _to_sample(row: dict[str, Any]) -> SurveySample:
     )
 
 
-def solve_survey(session: Session, survey: Survey) -> Survey:
-    """Run the pipeline over every stored sample and keep the proposed map."""
+def solver_config(config: dict[str, Any]) -> CalibrationConfig:
+    """The pipeline's settings from a survey's stored ``config`` (a missing or null field: the
+    solver's default). Raises ``Invalid`` when they do not make a valid configuration."""
+    kwargs: dict[str, Any] = {k: config[k] for k in SOLVE_FIELDS if config.get(k) is not None}
+    if "default_pose_sigma" in kwargs:
+        kwargs["default_pose_sigma"] = tuple(float(v) for v in kwargs["default_pose_sigma"])
+    cfg = CalibrationConfig(**kwargs)
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise Invalid(f"survey cannot be solved: {exc}") from exc
+    return cfg
+
+
+def solve_survey(session: Session, survey: Survey, settings: SurveySolve | None = None) -> Survey:
+    """Run the pipeline over every stored sample and keep the proposed map. ``settings``: the
+    solve request's fields, stored in the survey's config once the solve succeeds (left out:
+    the survey's own; null: the solver's default)."""
     if survey.status == "applied":
         raise Conflict(f"survey {survey.id} was already applied")
+    cfg = dict(survey.config)
+    if settings is not None:
+        cfg |= settings.model_dump(mode="json", exclude_unset=True)
+    config = solver_config(cfg)
     rows = session.scalars(
         select(SurveySampleRow)
         .where(SurveySampleRow.survey_id == survey.id)
@@ -124,12 +167,11 @@ def solve_survey(session: Session, survey: Survey) -> Survey:
     samples = [_to_sample({"ts": r.ts, "pose": r.pose, "detections": r.detections}) for r in rows]
     if not samples:
         raise Invalid("the survey has no samples yet")
-    cfg = survey.config
-    config = CalibrationConfig(**{k: cfg[k] for k in CONFIG_FIELDS if cfg.get(k) is not None})
     try:
         result = calibrate_survey(samples, camera_from_spec(cfg["camera"]), config)
     except ValueError as exc:
         raise Invalid(f"survey cannot be solved: {exc}") from exc
+    survey.config = cfg
     survey.result = _result_json(result)
     survey.status, survey.solved_at = "solved", datetime.now(UTC)
     session.commit()

@@ -11,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.db.models import Survey
+from app.positioning.calibration.survey import CalibrationConfig
 from app.positioning.synth.survey import (
     SurveyNoise,
     paper_fdma_lamps,
@@ -21,6 +22,7 @@ from app.positioning.synth.survey import (
     stops_route,
     warehouse_itf_lamps,
 )
+from app.services import surveys as surveys_service
 from tests.conftest import ADMIN_HEADERS, create_agent, create_lamps
 
 H = ADMIN_HEADERS
@@ -372,3 +374,96 @@ def test_single_stop_survey_is_warned(client: TestClient) -> None:
     out = client.post(f"/api/v1/surveys/{survey_id}/solve", headers=H).json()
     assert len(out["lamps"]) == 9
     assert len([w for w in out["warnings"] if "single place" in w]) == 9
+
+
+SOLVE_SETTINGS: dict[str, Any] = {
+    "pose_correlation_s": 30.0,
+    "pose_jitter_share": 0.25,
+    "pose_sync_s": 0.0,
+    "pixel_sigma": 0.8,
+    "estimate_pixel_sigma": False,
+    "default_pose_sigma": [0.03, 0.03, 0.01, 2.0],
+    "tilt_sigma_deg": 0.3,
+    "min_detect_ratio": 0.3,
+    "min_ray_spread_deg": 4.0,
+    "frequency_bandwidth_hz": 50.0,
+    "max_iterations": 40,
+}
+
+
+def test_solve_settings_reach_the_solver_and_are_kept(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The solve request's settings go into the pipeline's CalibrationConfig, are stored in the
+    survey's config (a later solve without a body keeps them), and null puts back a default."""
+    seen: list[CalibrationConfig] = []
+    real = surveys_service.calibrate_survey
+
+    def spy(samples: Any, camera: Any, config: CalibrationConfig) -> Any:
+        seen.append(config)
+        return real(samples, camera, config)
+
+    monkeypatch.setattr(surveys_service, "calibrate_survey", spy)
+    agent_id, headers = create_agent(client, "bed-settings", camera=CAMERA)
+    survey_id = _post_samples(client, _bed(), headers, agent_id=agent_id)
+    url = f"/api/v1/surveys/{survey_id}/solve"
+    r = client.post(url, headers=H)
+    assert r.status_code == 200, r.text
+    assert seen[-1] == CalibrationConfig(min_observations=2, min_frequency_spacing_hz=100.0)
+    r = client.post(url, json=SOLVE_SETTINGS, headers=H)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    cfg = seen[-1]
+    for key, value in SOLVE_SETTINGS.items():
+        got = getattr(cfg, key)
+        assert (list(got) if isinstance(got, tuple) else got) == value, key
+        assert out["config"][key] == value, key
+    assert out["stats"]["pixel_sigma"] == 0.8 and out["stats"]["pixel_sigma_estimated"] is False
+    assert len(out["lamps"]) == 9
+    # a solve without a body keeps them; one setting changed, the rest kept; null: default
+    r = client.post(url, json={"pose_sync_s": 0.05, "pose_correlation_s": None}, headers=H)
+    assert r.status_code == 200, r.text
+    assert seen[-1].pose_sync_s == 0.05 and seen[-1].pose_jitter_share == 0.25
+    assert seen[-1].pose_correlation_s == CalibrationConfig().pose_correlation_s
+    assert client.post(url, headers=H).status_code == 200
+    assert seen[-1] == seen[-2]
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"pose_correlation_s": 0}, "pose_correlation_s"),
+        ({"pose_correlation_s": -5}, "pose_correlation_s"),
+        ({"pose_correlation_s": "NaN"}, "pose_correlation_s"),
+        ({"pose_jitter_share": 0}, "pose_jitter_share"),
+        ({"pose_jitter_share": 1.5}, "pose_jitter_share"),
+        ({"pose_sync_s": -0.01}, "pose_sync_s"),
+        ({"pose_sync_s": 5}, "pose_sync_s"),
+        ({"pixel_sigma": 0}, "pixel_sigma"),
+        ({"default_pose_sigma": [0.02, 0.02, 0.01]}, "default_pose_sigma"),
+        ({"default_pose_sigma": [0.02, -0.02, 0.01, 1.0]}, "default_pose_sigma"),
+        ({"min_detect_ratio": 2}, "min_detect_ratio"),
+        ({"max_iterations": 0}, "max_iterations"),
+        ({"pose_corelation_s": 10}, "pose_corelation_s"),  # a typo is not ignored
+    ],
+)
+def test_bad_solve_settings_are_422_and_change_nothing(
+    client: TestClient, body: dict[str, Any], field: str
+) -> None:
+    agent_id, headers = create_agent(client, "bed-bad", camera=CAMERA)
+    survey_id = _post_samples(client, _bed(np.zeros((2, 2))), headers, agent_id=agent_id)
+    r = client.post(f"/api/v1/surveys/{survey_id}/solve", json=body, headers=H)
+    assert r.status_code == 422, r.text
+    assert field in r.text
+    survey = client.get(f"/api/v1/surveys/{survey_id}", headers=H).json()
+    assert survey["status"] == "open" and field not in survey["config"]
+
+
+def test_solve_settings_the_pipeline_refuses_are_422(client: TestClient) -> None:
+    """Valid on their own, refused by the pipeline: a lamp height below the cameras."""
+    agent_id, headers = create_agent(client, "bed-low", camera=CAMERA)
+    survey_id = _post_samples(client, _bed(), headers, agent_id=agent_id)
+    r = client.post(f"/api/v1/surveys/{survey_id}/solve", json={"lamp_height_m": 0.1}, headers=H)
+    assert r.status_code == 422 and "lamp_height_m" in r.text
+    survey = client.get(f"/api/v1/surveys/{survey_id}", headers=H).json()
+    assert survey["status"] == "open" and survey["config"]["lamp_height_m"] is None

@@ -16,6 +16,7 @@ from app.schemas.survey import (
     SurveyRead,
     SurveySampleIn,
     SurveySamplesIn,
+    SurveySolve,
 )
 from app.services import surveys as service
 from app.services.auth import Principal
@@ -78,10 +79,15 @@ def post_samples(
     response_model=SurveyRead,
     summary="Run the calibration pipeline over the samples",
 )
-async def solve_survey(survey_id: IdPath, state: StateDep, _: AdminDep) -> SurveyRead:
+async def solve_survey(
+    survey_id: IdPath, state: StateDep, _: AdminDep, body: SurveySolve | None = None
+) -> SurveyRead:
+    """The body (optional): the solver's settings, each left out keeps the survey's (422 for a
+    value out of bounds; docs/api.md)."""
+
     def run() -> SurveyRead:
         with state.session_factory() as session:
-            survey = service.solve_survey(session, service.get_survey(session, survey_id))
+            survey = service.solve_survey(session, service.get_survey(session, survey_id), body)
             return service.survey_read(session, survey)
 
     return await to_thread.run_sync(run, limiter=state.cpu_limiter)
