@@ -17,6 +17,11 @@ Sites, all seen by an RPi-like 3280 x 2464 camera (:func:`app.positioning.synth.
   2.87, 4.92 kHz) about 1.4 m apart at 1.5 m, camera at 0.2 m, stop-and-go and zig-zag routes.
 - *warehouse*: 40 ITF lamps (8 x 5, 2.5 m apart) at 4 m, camera at 0.5 m, stop-and-go.
 - *mixed*: 4 x 3 lamps 1.5 m apart at 3 m, the corners FDMA, the rest ITF; camera at 0.3 m.
+- *bed-odometry*, *mixed-odometry*: the bed and the mixed site's stop-and-go route surveyed
+  by a robot with dead reckoning only (odometry, no external reference: its pose error a
+  random walk, 1 cm per sqrt(m) travelled and 0.5 deg per sqrt(m) in heading, the growing
+  covariance reported as an odometry node propagates it). Not sites of the issue: their rows
+  are not judged by its goals.
 
 Noise elsewhere as :class:`app.positioning.synth.survey.SurveyNoise` (3 % missed, 2 % wrong
 identity, 1 % spurious blobs per frame, 100 Hz FDMA frequency noise; blur and pose/image sync
@@ -84,6 +89,9 @@ P80_GOAL_CM = 2.0  # bed and warehouse
 HEIGHT_GOAL_CM = 2.0
 CONSISTENT_GOAL = 0.9
 SECONDS_500_GOAL = 2.0
+#: The dead-reckoned rows' odometry: 1 cm per sqrt(m) travelled, heading 0.5 deg per sqrt(m)
+#: (SurveyNoise's defaults for the rest); not sites of the issue, so not judged by its goals.
+ODOMETRY_M_PER_SQRT_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -137,6 +145,23 @@ def scenes() -> list[Scene]:
                 "stop_and_go": lambda: ss.stop_and_go_route(mix_b, 0.4, 0.2),
                 "zigzag": lambda: ss.zigzag_route(mix_b, 0.4, speed_mps=0.3),
             },
+        ),
+        # dead reckoning (after the four sites: their surveys keep their random streams)
+        Scene(
+            "bed-odometry",
+            bed,
+            0.15,
+            (-0.9, -0.9, 0.9, 0.9),
+            {"stops x8": lambda: ss.stops_route(stops, frames_per_stop=8)},
+            ss.SurveyNoise(pixel_sigma=0.5, odometry_m_per_sqrt_m=ODOMETRY_M_PER_SQRT_M),
+        ),
+        Scene(
+            "mixed-odometry",
+            ss.mixed_site_lamps(),
+            0.3,
+            mix_b,
+            {"stop_and_go": lambda: ss.stop_and_go_route(mix_b, 0.4, 0.2)},
+            ss.SurveyNoise(odometry_m_per_sqrt_m=ODOMETRY_M_PER_SQRT_M),
         ),
     ]
 
@@ -496,12 +521,13 @@ def main(argv: list[str] | None = None) -> int:
     goal_ok = True
     for scene_name, kind, agg in rows:
         r = agg.row()
-        goal_ok &= agg.count_ok == agg.runs
-        goal_ok &= r["mean_cm"] <= GOALS[scene_name]
-        if scene_name in ("bed", "warehouse"):
-            goal_ok &= r["p80_cm"] <= P80_GOAL_CM
-        goal_ok &= r["height_max_cm"] <= HEIGHT_GOAL_CM
-        goal_ok &= r["within2s"] >= CONSISTENT_GOAL
+        if scene_name in GOALS:
+            goal_ok &= agg.count_ok == agg.runs
+            goal_ok &= r["mean_cm"] <= GOALS[scene_name]
+            if scene_name in ("bed", "warehouse"):
+                goal_ok &= r["p80_cm"] <= P80_GOAL_CM
+            goal_ok &= r["height_max_cm"] <= HEIGHT_GOAL_CM
+            goal_ok &= r["within2s"] >= CONSISTENT_GOAL
         if r["within2s"] < worst[1]:
             worst = (f"{scene_name} {kind}", r["within2s"])
         freq = (
@@ -528,7 +554,8 @@ def main(argv: list[str] | None = None) -> int:
     verdict = (
         "Goals (defaults only: every lamp, none invented; pairwise mean <= 1 cm on bed and "
         "warehouse, <= 2 cm on fdma and mixed; p80 <= 2 cm on bed and warehouse; height within "
-        f"2 cm; >= 90 % within 2 sigma; <= 2 s for 500 samples): "
+        f"2 cm; >= 90 % within 2 sigma; <= 2 s for 500 samples; the dead-reckoned rows "
+        f"not judged): "
         f"{'not judged (--only)' if args.only else 'MET' if goal_ok else 'NOT MET'}"
     )
     loop_lines = ["| site | map | solved | position mean cm | p80 cm |", "|---|---|---|---|---|"]

@@ -95,6 +95,12 @@ class SurveySolve(BaseModel):
         le=1,
         description="1-sigma mismatch between a frame's time and its pose's, s (0.03)",
     )
+    pose_model: Literal["auto", "gauss_markov", "random_walk"] | None = Field(
+        default=None,
+        description="How the reported poses err: 'gauss_markov' (a SLAM's bounded drift), "
+        "'random_walk' (dead reckoning), 'auto' (default: the random walk where the reported "
+        "pose covariance grows as dead reckoning's does)",
+    )
     min_detect_ratio: Finite | None = Field(
         default=None,
         ge=0,

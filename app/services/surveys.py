@@ -56,6 +56,7 @@ SOLVE_FIELDS = (
     "pose_correlation_s",
     "pose_jitter_share",
     "pose_sync_s",
+    "pose_model",
     "min_detect_ratio",
     "min_ray_spread_deg",
     "refine",

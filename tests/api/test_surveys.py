@@ -380,6 +380,7 @@ SOLVE_SETTINGS: dict[str, Any] = {
     "pose_correlation_s": 30.0,
     "pose_jitter_share": 0.25,
     "pose_sync_s": 0.0,
+    "pose_model": "random_walk",
     "pixel_sigma": 0.8,
     "estimate_pixel_sigma": False,
     "default_pose_sigma": [0.03, 0.03, 0.01, 2.0],
@@ -419,6 +420,7 @@ def test_solve_settings_reach_the_solver_and_are_kept(
         assert (list(got) if isinstance(got, tuple) else got) == value, key
         assert out["config"][key] == value, key
     assert out["stats"]["pixel_sigma"] == 0.8 and out["stats"]["pixel_sigma_estimated"] is False
+    assert out["stats"]["pose_model"] == "random_walk"
     assert len(out["lamps"]) == 9
     # a solve without a body keeps them; one setting changed, the rest kept; null: default
     r = client.post(url, json={"pose_sync_s": 0.05, "pose_correlation_s": None}, headers=H)
@@ -439,6 +441,7 @@ def test_solve_settings_reach_the_solver_and_are_kept(
         ({"pose_jitter_share": 1.5}, "pose_jitter_share"),
         ({"pose_sync_s": -0.01}, "pose_sync_s"),
         ({"pose_sync_s": 5}, "pose_sync_s"),
+        ({"pose_model": "kalman"}, "pose_model"),
         ({"pixel_sigma": 0}, "pixel_sigma"),
         ({"default_pose_sigma": [0.02, 0.02, 0.01]}, "default_pose_sigma"),
         ({"default_pose_sigma": [0.02, -0.02, 0.01, 1.0]}, "default_pose_sigma"),

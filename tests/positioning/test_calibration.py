@@ -493,3 +493,92 @@ def test_degenerate_views_are_warned_not_silent() -> None:
     lamp = next(lp for lp in res.lamps if lp.uid == "1299")
     assert lamp.height_from == "others"
     assert any(w.startswith("uid:1299: no parallax") for w in res.warnings)
+
+
+ODOMETRY = ss.SurveyNoise(pixel_sigma=0.5, odometry_m_per_sqrt_m=0.01)
+
+
+def _odometry_bed(seed: int, noise: ss.SurveyNoise = ODOMETRY) -> ss.SimulatedSurvey:
+    bed = ss.rpi_bed_lamps()
+    stops = np.array([lp.position[:2] for lp in bed])
+    route = ss.stops_route(stops, frames_per_stop=8)
+    return ss.simulate_survey(bed, CAM, route, camera_height_m=0.15, noise=noise, rng=seed)
+
+
+def _errors(result, survey):  # type: ignore[no-untyped-def]
+    """Pairwise horizontal errors, height errors and the reported height sigmas."""
+    pairs = ss.match_lamps(result, survey.lamps_map)
+    assert len(pairs) == len(result.lamps) == len(survey.lamps_map)
+    t = np.array([survey.lamps_map[i].position for i, _ in pairs])
+    e = np.array([result.lamps[j].position for _, j in pairs])
+    sz = np.array([math.sqrt(result.lamps[j].cov[2, 2]) for _, j in pairs])
+    return pairwise_distance_errors(t, e, dims=2), e[:, 2] - t[:, 2], sz
+
+
+def test_simulated_dead_reckoning_is_a_random_walk() -> None:
+    """The simulator's odometry: the error starts at zero and grows with the distance driven,
+    as the covariance it reports does (which grows, never shrinking in heading)."""
+    errs, spans = [], []
+    for seed in range(20):
+        sv = _odometry_bed(seed)
+        err = sv.reported_poses[:, :2] - sv.true_poses[:, :2]
+        assert np.all(np.abs(err[0]) < 0.01)  # the start: only the per-frame jitter
+        errs.append(err[-1])
+        cov = np.array([s.pose_cov for s in sv.samples])
+        assert np.all(np.diff(cov[:, 3, 3]) >= 0)
+        spans.append(cov[-1, 0, 0] + cov[-1, 1, 1])
+    # the end's spread is what the propagated covariance says (20 walks: within a factor 2)
+    spread = float(np.mean(np.sum(np.array(errs) ** 2, axis=1)))
+    assert 0.5 < spread / float(np.mean(spans)) < 2.0
+
+
+def test_dead_reckoned_survey_with_defaults_is_solved_as_a_random_walk() -> None:
+    """Odometry only (no external reference): the defaults see the reported covariance grow
+    and take the poses' error as a random walk; the map is as good as with a SLAM's bounded
+    drift and the reported height sigma is the error's, where the Gauss-Markov drift of a SLAM
+    (forced) finds heights twice as far off and claims a sigma several times too small."""
+    got: dict[str, tuple[list[float], list[float], list[float]]] = {
+        "random_walk": ([], [], []),
+        "gauss_markov": ([], [], []),
+    }
+    for seed in range(300, 308):
+        sv = _odometry_bed(seed)
+        for model, cfg in (
+            ("random_walk", CalibrationConfig()),
+            ("gauss_markov", CalibrationConfig(pose_model="gauss_markov")),
+        ):
+            res = calibrate_survey(sv.samples, CAM, cfg)
+            assert res.stats.pose_model == model
+            if model == "random_walk":
+                assert not res.warnings
+            pair, dz, sz = _errors(res, sv)
+            got[model][0].extend(pair.tolist())
+            got[model][1].extend(dz.tolist())
+            got[model][2].extend(sz.tolist())
+
+    def rms(v: list[float]) -> float:
+        return math.sqrt(float(np.mean(np.square(v))))
+
+    pair_rw, z_rw, s_rw = got["random_walk"]
+    _, z_gm, s_gm = got["gauss_markov"]
+    assert float(np.mean(pair_rw)) < 0.006 and float(np.max(np.abs(z_rw))) < 0.025
+    assert 0.5 < rms(z_rw) / rms(s_rw) < 1.6, (rms(z_rw), rms(s_rw))
+    assert rms(z_gm) > 1.5 * rms(z_rw) and rms(z_gm) / rms(s_gm) > 1.8, (rms(z_gm), rms(s_gm))
+
+
+def test_random_walk_asked_for_with_a_constant_pose_covariance() -> None:
+    """A robot that reports a fixed covariance (or none) gives the data nothing to tell dead
+    reckoning by: the defaults take its drift as a SLAM's; asked for, the random walk steps by
+    ``2 dt / pose_correlation_s`` of the covariance, and its sigma is on the safe side."""
+    noise = ss.SurveyNoise(pixel_sigma=0.5, odometry_m_per_sqrt_m=0.01, report_cov=False)
+    z, s = [], []
+    for seed in (310, 311, 312):
+        sv = _odometry_bed(seed, noise)
+        assert calibrate_survey(sv.samples, CAM).stats.pose_model == "gauss_markov"
+        res = calibrate_survey(sv.samples, CAM, CalibrationConfig(pose_model="random_walk"))
+        assert res.stats.pose_model == "random_walk"
+        pair, dz, sz = _errors(res, sv)
+        assert float(np.mean(pair)) < 0.01 and float(np.max(np.abs(dz))) < 0.025
+        z += dz.tolist()
+        s += sz.tolist()
+    assert math.sqrt(float(np.mean(np.square(z)))) < math.sqrt(float(np.mean(np.square(s))))

@@ -12,7 +12,12 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from app.positioning.calibration.bundle import BundleResult, adjust_bundle, rotations_wc
+from app.positioning.calibration.bundle import (
+    BundleResult,
+    adjust_bundle,
+    pose_covariance_grows,
+    rotations_wc,
+)
 from app.positioning.calibration.survey import CalibrationConfig, calibrate_survey
 from app.positioning.synth import survey as ss
 
@@ -335,3 +340,81 @@ def test_reported_sigma_matches_the_errors_over_seeds() -> None:
     assert len(d2) == 16 * 9
     assert 2.0 < float(np.mean(d2)) < 4.5
     assert float(np.mean(within)) >= 0.85
+
+
+def _dead_reckoned(p: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The small problem's poses as dead reckoning reports them: the x, y, yaw covariance
+    propagated from sample to sample, ``P_k = F_k P_(k-1) F_k^T + Q_k``, ``F_k`` the heading
+    error's effect on the step's position. Returns the samples' ``cov6`` (S, 6, 6) and the
+    dense covariance (6 S, 6 S) of their errors (the walk, the rest white, and the first
+    sample's covariance white on top, as the model takes it)."""
+    poses = p["poses"]
+    n_s = len(poses)
+    xyyaw = [0, 1, 3]
+    deg = math.pi / 180.0
+    f = np.repeat(np.eye(3)[None], n_s, axis=0)
+    step = np.diff(poses[:, :2], axis=0)
+    f[1:, 0, 2], f[1:, 1, 2] = -step[:, 1] * deg, step[:, 0] * deg
+    q = np.diag([0.004**2, 0.003**2, 0.3**2])
+    p3 = np.zeros((n_s, 3, 3))
+    p3[0] = np.diag([0.002**2, 0.002**2, 0.1**2])
+    for k in range(1, n_s):
+        p3[k] = f[k] @ p3[k - 1] @ f[k].T + q * (1.0 + 0.5 * math.sin(k))
+    cov6 = np.repeat(np.diag([0.0, 0.0, 0.004**2, 0.0, 0.2**2, 0.2**2])[None], n_s, axis=0)
+    cov6[:, 0:2, 0:2] = p3[:, 0:2, 0:2]
+    cov6[:, 0:2, 3] = p3[:, 0:2, 2]
+    cov6[:, 3, 0:2] = p3[:, 2, 0:2]
+    cov6[:, 3, 3] = p3[:, 2, 2]
+    dense = np.zeros((6 * n_s, 6 * n_s))
+    for a in range(n_s):
+        phi = np.eye(3)  # F_a ... F_(b+1)
+        for b in range(a, -1, -1):
+            blk = phi @ p3[b]
+            ia, ib = [6 * a + c for c in xyyaw], [6 * b + c for c in xyyaw]
+            dense[np.ix_(ia, ib)] = blk
+            dense[np.ix_(ib, ia)] = blk.T
+            phi = phi @ f[b]
+        white = cov6[a].copy()
+        white[np.ix_(xyyaw, xyyaw)] = p3[0]
+        dense[6 * a : 6 * a + 6, 6 * a : 6 * a + 6] += white
+    return cov6, dense
+
+
+def test_random_walk_is_the_dense_generalised_least_squares() -> None:
+    """Dead-reckoned poses: the random-walk chain, with the heading error carried into the
+    position along each step, is the prior of the whole walk's covariance exactly: the lamps'
+    covariance is the inverse of the dense normal matrix, the redundancies its traces."""
+    p = _small_problem()
+    cov6, dense = _dead_reckoned(p)
+    p["cov6"] = cov6
+    assert pose_covariance_grows(cov6, p["ts"])
+    res = _solve_small(p, sample_ts=p["ts"], pose_model="random_walk")
+    assert res.converged
+    assert_allclose(res.lamps, p["lamps"], atol=1e-9)
+    k = len(p["lamps"])
+    jac = _pose_jacobian(p)
+    n_pix = jac.T @ jac / 0.7**2
+    n_prior = np.zeros_like(n_pix)
+    n_prior[3 * k :, 3 * k :] = np.linalg.inv(dense)
+    ninv = np.linalg.inv(n_pix + n_prior)
+    for kk in range(k):
+        block = ninv[3 * kk : 3 * kk + 3, 3 * kk : 3 * kk + 3]
+        assert_allclose(res.covs[kk], block, rtol=1e-4, atol=1e-5 * np.abs(block).max())
+    assert res.r_pixels == pytest.approx(len(jac) - np.trace(ninv @ n_pix), abs=1e-3)
+    assert res.r_poses == pytest.approx(6 * len(p["poses"]) - np.trace(ninv @ n_prior), abs=1e-3)
+
+
+def test_which_pose_covariances_grow_like_dead_reckoning() -> None:
+    ts = np.arange(50, dtype=np.float64)
+    base = np.diag([0.02**2, 0.02**2, 0.01**2, 1.0, 0.04, 0.04])
+    const = np.repeat(base[None], 50, axis=0)
+    assert not pose_covariance_grows(const, ts)
+    walk = const.copy()
+    walk[:, 3, 3] = 0.01 + 0.2 * ts  # the heading's variance grows, never shrinks
+    walk[:, 0, 0] = 1e-4 * (1.0 + ts + 5.0 * np.sin(ts) ** 2)  # the position's may shrink
+    assert pose_covariance_grows(walk, ts)
+    assert pose_covariance_grows(walk[::-1], ts[::-1])  # time order, not list order
+    slam = const.copy()
+    slam[:, 3, 3] = 0.5 + 4.0 * (ts % 10)  # grows, then a loop closure brings it back
+    slam[:, 0, 0] = 1e-4 * (1.0 + ts % 10)
+    assert not pose_covariance_grows(slam, ts)

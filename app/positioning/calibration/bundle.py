@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 from app.positioning.calibration.blocktri import BlockTridiagonal
 from app.positioning.geometry import FloatArray
 
-__all__ = ["BundleResult", "adjust_bundle", "rotations_wc"]
+__all__ = ["BundleResult", "adjust_bundle", "pose_covariance_grows", "rotations_wc"]
 
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
@@ -204,16 +204,26 @@ def _sum_by(idx: IntArray, vals: FloatArray, n: int) -> FloatArray:
     return np.asarray(out.reshape((n, *tail)), dtype=np.float64)
 
 
+def _bmv(mat: FloatArray, x: FloatArray) -> FloatArray:
+    """Batched ``mat[k] @ x[k]`` for (n, 3, 3) ``mat`` and (n, 3) or (n, 3, r) ``x``."""
+    if x.ndim == 2:
+        return np.asarray(np.einsum("kij,kj->ki", mat, x), dtype=np.float64)
+    return np.asarray(np.einsum("kij,kjr->kir", mat, x), dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class _PosePrior:
     """The reported poses as a prior. Per sample ``s``: the white part ``delta_s - el_s u_s ~
-    N(0, W_s)`` (``winfo`` = ``W_s^-1``, (S, 6, 6)), where ``u_s`` (3,) is the drift in units of
-    its stationary sigma and ``el_s`` (S, 6, 3) maps it into the pose correction (a square root
-    of the drift covariance, in the rows x, y, yaw). The drift chain, in time order
-    (``order``; ``rank`` is each sample's place in it): ``u_k = a_k u_(k-1) + q_k``, ``q_k ~
-    N(0, v_k I)``, ``a`` / ``v`` (S,) with ``a[0] = 0``, ``v[0] = 1``. ``drift`` False: no drift
-    unknowns (no sample times), the whole ``pose_cov`` white. ``wchol_t`` (S, 6, 6): ``L^T`` with
-    ``L L^T = winfo``, to whiten the white residuals."""
+    N(0, W_s)`` (``winfo`` = ``W_s^-1``, (S, 6, 6)), where ``u_s`` (3,) is the drift and
+    ``el_s`` (S, 6, 3) maps it into the pose correction (rows x, y, yaw): for the Gauss-Markov
+    model ``u`` is in units of its stationary sigma, ``el_s`` a square root of the drift
+    covariance; for the random walk ``u`` is the drift itself (m, m, deg), ``el_s`` the
+    identity in those rows. The drift chain, in time order (``order``; ``rank`` is each
+    sample's place in it): ``u_k = A_k u_(k-1) + q_k``, ``q_k ~ N(0, V_k)``, with ``amat``
+    (S, 3, 3) the ``A_k`` (``A_0 = 0``) and ``bmat`` (S, 3, 3) whitening matrices, ``B_k^T B_k
+    = V_k^-1``, both in time order. ``drift`` False: no drift unknowns (no sample times), the
+    whole ``pose_cov`` white. ``wchol_t`` (S, 6, 6): ``L^T`` with ``L L^T = winfo``, to whiten
+    the white residuals. ``model``: ``"gauss_markov"`` or ``"random_walk"``."""
 
     winfo: FloatArray
     wchol_t: FloatArray
@@ -221,37 +231,63 @@ class _PosePrior:
     drift: bool
     order: IntArray
     rank: IntArray
-    a: FloatArray
-    v: FloatArray
+    amat: FloatArray
+    bmat: FloatArray
+    model: str = "gauss_markov"
 
     def innovations(self, x: FloatArray) -> FloatArray:
-        """Whitened chain innovations ``(x_k - a_k x_(k-1)) / sqrt(v_k)`` in time order, for
-        ``x`` (S, ...) in sample order."""
+        """Whitened chain innovations ``B_k (x_k - A_k x_(k-1))`` in time order, for ``x``
+        (S, 3) or (S, 3, r) in sample order."""
         xt = x[self.order]
-        shape = (-1,) + (1,) * (x.ndim - 1)
         q = xt.copy()
-        q[1:] -= self.a[1:].reshape(shape) * xt[:-1]
-        return np.asarray(q / np.sqrt(self.v).reshape(shape), dtype=np.float64)
+        q[1:] -= _bmv(self.amat[1:], xt[:-1])
+        return _bmv(self.bmat, q)
 
     def chain(self, u: FloatArray) -> FloatArray:
         """``Lambda u`` (S, 3) in sample order, ``Lambda`` the chain's precision."""
-        q = self.innovations(u) / np.sqrt(self.v)[:, None]
+        q = _bmv(np.swapaxes(self.bmat, 1, 2), self.innovations(u))
         out = q.copy()
-        out[:-1] -= self.a[1:, None] * q[1:]
+        out[:-1] -= _bmv(np.swapaxes(self.amat[1:], 1, 2), q[1:])
         res = np.empty_like(out)
         res[self.order] = out
         return res
 
     def chain_blocks(self) -> tuple[FloatArray, FloatArray]:
-        """``Lambda``'s diagonal (S,) in sample order and its sub-diagonal (S,) in time order
-        (``[k] = Lambda[k, k - 1]``, 0 at 0)."""
-        diag_t = 1.0 / self.v
-        diag_t[:-1] += self.a[1:] ** 2 / self.v[1:]
-        low = -self.a / self.v
+        """``Lambda``'s diagonal blocks (S, 3, 3) in sample order and its sub-diagonal blocks
+        (S, 3, 3) in time order (``[k] = Lambda[k, k - 1]``, 0 at 0)."""
+        prec = np.swapaxes(self.bmat, 1, 2) @ self.bmat
+        diag_t = prec.copy()
+        diag_t[:-1] += np.swapaxes(self.amat[1:], 1, 2) @ prec[1:] @ self.amat[1:]
+        low = -(prec @ self.amat)
         low[0] = 0.0
         diag = np.empty_like(diag_t)
         diag[self.order] = diag_t
         return diag, np.asarray(low, dtype=np.float64)
+
+
+def pose_covariance_grows(pose_cov6: FloatArray, ts: FloatArray) -> bool:
+    """Whether the reported pose covariance grows over the survey as dead reckoning's does
+    (odometry with no external reference): the yaw variance, or the x, y one, in time order
+    never shrinks (at most 2 % of the steps, rounding) and ends at least 4 times where it
+    started. (The yaw's is the telling one: the position's may shrink for a step where the
+    heading error's effect reverses, on a lane driven back.)"""
+    pcov = np.asarray(pose_cov6, dtype=np.float64).reshape(-1, 6, 6)
+    if len(pcov) < 3:
+        return False
+    order = np.argsort(np.asarray(ts, dtype=np.float64)[: len(pcov)], kind="stable")
+    for var in (pcov[order, 3, 3], pcov[order, 0, 0] + pcov[order, 1, 1]):
+        shrinks = np.diff(var) < -1e-6 * np.maximum(var[1:], 1e-300) - 1e-18
+        if var[-1] >= 4.0 * max(float(var[0]), 1e-12) and np.mean(shrinks) <= 0.02:
+            return True
+    return False
+
+
+def _psd(c: FloatArray) -> FloatArray:
+    """The positive semi-definite part of symmetric (n, 3, 3) matrices."""
+    vals, vecs = np.linalg.eigh(0.5 * (c + np.swapaxes(c, 1, 2)))
+    return np.asarray(
+        (vecs * np.clip(vals, 0.0, None)[:, None, :]) @ np.swapaxes(vecs, 1, 2), dtype=np.float64
+    )
 
 
 def _pose_prior(
@@ -260,22 +296,38 @@ def _pose_prior(
     tau: float,
     jitter_share: float,
     extra: FloatArray | None = None,
+    model: str = "gauss_markov",
+    xy: FloatArray | None = None,
 ) -> _PosePrior:
     """Each sample's ``pose_cov6`` (S, 6, 6) as the drift (its x, y, yaw covariance given the
-    others, correlated over time as ``exp(-|dt| / tau)``) and a white rest (z, pitch, roll),
-    with a white jitter on top, ``jitter_share`` of the drift's covariance; without times the
-    whole of ``pose_cov6`` is white. ``extra`` (S, 6, 6): more white covariance on top (the
-    synchronisation error while moving)."""
+    others) and a white rest (z, pitch, roll); without times the whole of ``pose_cov6`` is
+    white. ``extra`` (S, 6, 6): more white covariance on top (the synchronisation error while
+    moving).
+
+    ``model`` ``"gauss_markov"``: the drift is stationary, correlated over time as ``exp(-|dt|
+    / tau)``, with a white jitter on top, ``jitter_share`` of its covariance.
+    ``"random_walk"`` (dead reckoning): the drift starts with the first sample's covariance and
+    is carried from sample to sample as odometry carries its error, ``d_k = F_k d_(k-1) +
+    q_k``: ``F_k`` turns a heading error into a position error along the step the robot made
+    (``xy`` (S, 2), the reported positions; none given: no coupling), ``q_k`` what the reported
+    covariance gains beyond that, ``P_k - F_k P_(k-1) F_k^T`` (its positive part; where the
+    reported covariance does not grow over the survey, :func:`pose_covariance_grows`, ``2 dt /
+    tau`` of it, the Gauss-Markov drift's short-term rate without its pull back); the first
+    sample's covariance is also the white per-frame part on top (the odometry's error before
+    it moved)."""
     n_s = len(pcov)
     # added to the white part: a floor (a pose_cov may be singular) and the extra
     more = np.eye(6)[None] * 1e-12 + (0.0 if extra is None else extra)
     order = np.arange(n_s, dtype=np.int64)
-    ones, zeros = np.ones(n_s), np.zeros(n_s)
+    eye3 = np.eye(3)
     if ts is None or n_s == 0:
         winfo = np.asarray(np.linalg.inv(pcov + more), dtype=np.float64)
         winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
         wchol_t = np.swapaxes(np.linalg.cholesky(winfo), 1, 2)
-        return _PosePrior(winfo, wchol_t, np.zeros((n_s, 6, 3)), False, order, order, zeros, ones)
+        z3 = np.zeros((n_s, 3, 3))
+        return _PosePrior(winfo, wchol_t, np.zeros((n_s, 6, 3)), False, order, order, z3, z3)
+    if model not in ("gauss_markov", "random_walk"):
+        raise ValueError(f"pose model must be 'gauss_markov' or 'random_walk', got {model!r}")
     cols, rest = [0, 1, 3], [2, 4, 5]
     c3 = pcov[:, cols][:, :, cols]
     x = pcov[:, cols][:, :, rest]
@@ -286,17 +338,44 @@ def _pose_prior(
     vals, vecs = np.linalg.eigh(cond)
     el = np.zeros((n_s, 6, 3))
     el[:, cols, :] = vecs * np.sqrt(np.clip(vals, 0.0, None))[:, None, :]
-    more = more + jitter_share * (el @ np.swapaxes(el, 1, 2))
-    winfo = np.asarray(np.linalg.inv(pcov - el @ np.swapaxes(el, 1, 2) + more), dtype=np.float64)
-    winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
     t = np.asarray(ts, dtype=np.float64)[:n_s]
     order = np.argsort(t, kind="stable").astype(np.int64)
     rank = np.empty(n_s, dtype=np.int64)
     rank[order] = np.arange(n_s)
-    a = np.zeros(n_s)
-    a[1:] = np.exp(-np.maximum(np.diff(t[order]), 0.0) / max(tau, 1e-9))
-    v = np.maximum(1.0 - a**2, 1e-6)
-    v[0] = 1.0
+    dt = np.maximum(np.diff(t[order]), 0.0)
+    if model == "gauss_markov":
+        more = more + jitter_share * (el @ np.swapaxes(el, 1, 2))
+        white = pcov - el @ np.swapaxes(el, 1, 2) + more
+        a = np.zeros(n_s)
+        a[1:] = np.exp(-dt / max(tau, 1e-9))
+        v = np.maximum(1.0 - a**2, 1e-6)
+        v[0] = 1.0
+        amat = a[:, None, None] * eye3[None]
+        bmat = eye3[None] / np.sqrt(v)[:, None, None]
+    else:
+        ct = _psd(cond[order])  # the accumulated drift covariance, time order
+        first = np.zeros((6, 6))
+        first[np.ix_(cols, cols)] = ct[0]
+        white = pcov - el @ np.swapaxes(el, 1, 2) + first[None] + more
+        el = np.zeros((n_s, 6, 3))
+        el[:, cols, :] = eye3[None]
+        amat = np.broadcast_to(eye3, (n_s, 3, 3)).copy()
+        amat[0] = 0.0
+        if xy is not None:
+            step = np.diff(np.asarray(xy, dtype=np.float64).reshape(-1, 2)[order], axis=0)
+            amat[1:, 0, 2] = -step[:, 1] * DEG  # yaw in degrees
+            amat[1:, 1, 2] = step[:, 0] * DEG
+        if pose_covariance_grows(pcov, t):
+            f = amat[1:]
+            gain = _psd(ct[1:] - f @ ct[:-1] @ np.swapaxes(f, 1, 2))
+        else:
+            gain = (2.0 * dt / max(tau, 1e-9))[:, None, None] * ct[1:]
+        # a floor per axis (m^2, m^2, deg^2), relative: a step without any growth is not rigid
+        floor = 1e-6 * np.einsum("kii->ki", ct)[:, :, None] * eye3[None] + 1e-14 * eye3[None]
+        var = np.concatenate([ct[:1], gain]) + floor
+        bmat = np.linalg.inv(np.linalg.cholesky(var))
+    winfo = np.asarray(np.linalg.inv(white), dtype=np.float64)
+    winfo = 0.5 * (winfo + np.swapaxes(winfo, 1, 2))
     return _PosePrior(
         winfo,
         np.swapaxes(np.linalg.cholesky(winfo), 1, 2),
@@ -304,8 +383,9 @@ def _pose_prior(
         True,
         order,
         rank,
-        a,
-        v,
+        np.asarray(amat, dtype=np.float64),
+        np.asarray(bmat, dtype=np.float64),
+        model,
     )
 
 
@@ -367,6 +447,7 @@ def adjust_bundle(
     jitter_share: float = 0.1,
     velocity: FloatArray | None = None,
     sync_s: float = 0.0,
+    pose_model: str = "gauss_markov",
 ) -> BundleResult:
     """Lamps (K, 3), pose corrections and the pose drift from M detections.
 
@@ -383,6 +464,9 @@ def adjust_bundle(
     is its own (``pose_cov6``, white).
     ``velocity`` (S, 2) m/s and ``sync_s``: a pose/image synchronisation error of ``sync_s``
     (1-sigma, s) adds a white error along the velocity, ``sync_s * velocity``, to the pose.
+    ``pose_model``: ``"gauss_markov"`` (the drift above) or ``"random_walk"`` (dead-reckoned
+    poses: the reported covariance is the accumulated error and its growth between samples the
+    walk's step; :func:`_pose_prior`).
     """
     if not 0.0 < jitter_share <= 1.0:
         raise ValueError(f"jitter_share must be in (0, 1], got {jitter_share!r}")
@@ -408,7 +492,9 @@ def adjust_bundle(
     if velocity is not None and sync_s > 0.0:
         vel = np.asarray(velocity, dtype=np.float64).reshape(-1, 2)[:n_s]
         sync[:, :2, :2] = sync_s**2 * vel[:, :, None] * vel[:, None, :]
-    prior = _pose_prior(pcov, ts, correlation_s, jitter_share, sync)
+    sample_xy = np.zeros((n_s, 2))
+    sample_xy[s] = prob.centres[:, :2]
+    prior = _pose_prior(pcov, ts, correlation_s, jitter_share, sync, pose_model, sample_xy)
     winfo, el = prior.winfo, prior.el
     el_t = np.swapaxes(el, 1, 2)
     lam_diag, lam_low = prior.chain_blocks()
@@ -459,7 +545,7 @@ def adjust_bundle(
         haa = winfo + _sum_by(s, wjp_t @ jp, n_s)
         ga = we + _sum_by(s, (wjp_t @ res[:, :, None])[:, :, 0], n_s)
         hac = -(winfo @ el)
-        hcc = el_t @ winfo @ el + lam_diag[:, None, None] * eye3[None]
+        hcc = el_t @ winfo @ el + lam_diag
         gc = -(el_t @ we[:, :, None])[:, :, 0]
         if prior.drift:
             gc += prior.chain(u)
@@ -503,8 +589,7 @@ def adjust_bundle(
             cells = _sum_by(sk, -(hca[s] @ a), n_s * k_lamps).reshape(n_s, k_lamps, 3, 3)
             cpl = np.swapaxes(cells, 1, 2).reshape(n_s, 3, nk)[prior.order]
             g_c = (nm.gc - (hca @ hinv_g[:, :, None])[:, :, 0])[prior.order]
-            lower = lam_low[:, None, None] * eye3[None]
-            chain = BlockTridiagonal(tdiag[prior.order], lower)
+            chain = BlockTridiagonal(tdiag[prior.order], lam_low)
             # eliminating the drift: C^T T^-1 C off the lamps, C^T T^-1 g onto their rhs
             quad = chain.quadratic(np.concatenate([cpl, g_c[:, :, None]], axis=2))
             schur -= quad[:nk, :nk]
@@ -752,8 +837,9 @@ def _posterior(
         sd_t, sl_t = rd.chain.inverse_blocks()
         lam_diag, lam_low = prior.chain_blocks()
         sd = sd_t[prior.rank]
-        tr_drift += float(np.sum(lam_diag * np.einsum("sii->s", sd)))
-        tr_drift += 2.0 * float(np.sum(lam_low * np.einsum("sii->s", sl_t)))
+        # tr(Lambda_kk S_kk) + 2 tr(Lambda_k,k-1 S_k-1,k), the blocks symmetric / transposed
+        tr_drift += float(np.sum(lam_diag * sd))
+        tr_drift += 2.0 * float(np.sum(lam_low * sl_t))
         n_pose += 3 * n_s
     # P^-1's blocks of (delta - el u) per sample: haa^-1 + (k_ac + el) T^-1_ss (k_ac + el)^T
     ke = rd.k_ac + el

@@ -44,12 +44,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from app.positioning.calibration.bundle import adjust_bundle, rotations_wc
+from app.positioning.calibration.bundle import adjust_bundle, pose_covariance_grows, rotations_wc
 from app.positioning.camera import CameraModel
 from app.positioning.geometry import FloatArray
 
@@ -184,6 +184,13 @@ class CalibrationConfig:
     mismatch between a frame's time and its pose's while the robot moves (it shifts the pose
     along the velocity; the velocity is taken from the reported poses); 0 for a camera
     triggered from the pose clock.
+    ``pose_model``: how the reported poses err. ``"gauss_markov"``: the drift above (a SLAM
+    or any pose source with an external reference: its error stays bounded);
+    ``"random_walk"``: dead reckoning (odometry only), whose error accumulates: the reported
+    ``pose_cov`` is taken as the accumulated covariance and its growth between samples as the
+    walk's step (where it does not grow, ``2 dt / pose_correlation_s`` of it);
+    ``"auto"`` (default): the random walk where the reported covariance grows over the survey
+    as dead reckoning's does, else the Gauss-Markov drift (``stats.pose_model`` says which).
     ``min_detect_ratio``: a lamp must be detected in at least this fraction of the frames that
     had it in view (a cluster of stray blobs is not).
     """
@@ -207,6 +214,7 @@ class CalibrationConfig:
     pose_correlation_s: float = 10.0
     pose_jitter_share: float = 0.1
     pose_sync_s: float = 0.03
+    pose_model: Literal["auto", "gauss_markov", "random_walk"] = "auto"
     refine: bool = True
     refine_gate: float = 4.0
     max_iterations: int = 30
@@ -250,6 +258,11 @@ class CalibrationConfig:
         if not (_finite(self.pose_jitter_share) and 0.0 < self.pose_jitter_share <= 1.0):
             raise ValueError(
                 f"config pose_jitter_share must be in (0, 1], got {self.pose_jitter_share!r}"
+            )
+        if self.pose_model not in ("auto", "gauss_markov", "random_walk"):
+            raise ValueError(
+                "config pose_model must be 'auto', 'gauss_markov' or 'random_walk', "
+                f"got {self.pose_model!r}"
             )
         if not 0.0 < self.frequency_valley_ratio < 1.0:
             raise ValueError("config frequency_valley_ratio must be in (0, 1)")
@@ -319,6 +332,7 @@ class SurveyStats:
     spacing_m: float = math.nan
     group_radius_m: float = math.nan
     height_spread_m: float = math.nan
+    pose_model: str = ""
 
 
 @dataclass(frozen=True)
@@ -1062,6 +1076,10 @@ def calibrate_survey(
     pose_cov6 = np.zeros((len(samp_ids), 6, 6))
     pose_cov6[samp_idx] = obs.pose_cov6[used]
     ts_all = np.array([float(smp.ts) for smp in samples])
+    pose_model = cfg.pose_model
+    if pose_model == "auto":
+        grows = pose_covariance_grows(pose_cov6, ts_all[samp_ids])
+        pose_model = "random_walk" if grows else "gauss_markov"
     br = None
     if cfg.refine:
         br = adjust_bundle(
@@ -1083,6 +1101,7 @@ def calibrate_survey(
             jitter_share=cfg.pose_jitter_share,
             velocity=pose_velocities(ts_all, poses4[:, :2])[samp_ids],
             sync_s=cfg.pose_sync_s,
+            pose_model=pose_model,
         )
         positions, covs, inl = br.lamps, br.covs.copy(), br.inliers
         if not br.converged:
@@ -1193,6 +1212,7 @@ def calibrate_survey(
         spacing_m=float(spacing),
         group_radius_m=float(radius),
         height_spread_m=height_spread,
+        pose_model=pose_model,
     )
     return SurveyResult(lamps, dropped, stats, warnings)
 

@@ -268,7 +268,15 @@ class SurveyNoise:
     blur ``blur_px_per_mps``. Detections: ``pixel_sigma``, ``frequency_sigma_hz``, detection
     probability ``detect_prob``, wrong identity ``misdetect_prob``, ``spurious_per_frame``
     (Poisson mean), border margin ``edge_margin_px``, ``max_range_m`` (None: unlimited).
-    ``report_cov``: samples carry the drift covariance (else None)."""
+    ``report_cov``: samples carry the drift covariance (else None).
+
+    Dead reckoning (``odometry_m_per_sqrt_m`` set): the reported poses integrate noisy odometry
+    from the true start instead of the drift above: between consecutive samples the body-frame
+    displacement gets white noise of variance ``odometry_m_per_sqrt_m^2 * distance`` per axis,
+    the heading ``odometry_yaw_deg_per_sqrt_m^2 * distance + turn_yaw_deg_per_sqrt_deg^2 *
+    |turn| + gyro_yaw_deg_per_sqrt_s^2 * dt``, so the error is a random walk growing with the
+    distance and the time; ``report_cov`` then gives each sample the covariance of (x, y, yaw)
+    propagated as an odometry node does (growing), plus the jitter's and the height's."""
 
     pose_sigma_m: float = 0.02
     yaw_sigma_deg: float = 1.0
@@ -287,6 +295,10 @@ class SurveyNoise:
     edge_margin_px: float = 40.0
     max_range_m: float | None = None
     report_cov: bool = True
+    odometry_m_per_sqrt_m: float | None = None
+    odometry_yaw_deg_per_sqrt_m: float = 0.5
+    turn_yaw_deg_per_sqrt_deg: float = 0.05
+    gyro_yaw_deg_per_sqrt_s: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -320,6 +332,54 @@ def _ou(t: FloatArray, sigma: float, tau: float, rng: np.random.Generator) -> Fl
     return out
 
 
+def _dead_reckoning(
+    route: Route, nz: SurveyNoise, gen: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """Error (N, 3) of dead-reckoned poses (x, y in m, yaw in deg; reported minus true) and the
+    propagated covariance (N, 3, 3) of (x, y, yaw_deg)."""
+    n = len(route)
+    k_d = float(nz.odometry_m_per_sqrt_m or 0.0)
+    k_y, k_t, k_g = (
+        math.radians(nz.odometry_yaw_deg_per_sqrt_m),
+        math.radians(nz.turn_yaw_deg_per_sqrt_deg) / math.sqrt(math.radians(1.0)),
+        math.radians(nz.gyro_yaw_deg_per_sqrt_s),
+    )
+    err = np.zeros((n, 3))
+    cov = np.zeros((n, 3, 3))
+    xy = route.xy[0].astype(np.float64).copy()
+    yaw = math.radians(float(route.yaw_deg[0]))
+    p = np.zeros((3, 3))  # x, y, yaw (rad)
+    for k in range(1, n):
+        d_world = route.xy[k] - route.xy[k - 1]
+        th0 = math.radians(float(route.yaw_deg[k - 1]))
+        turn = math.radians(
+            (float(route.yaw_deg[k] - route.yaw_deg[k - 1]) + 180.0) % 360.0 - 180.0
+        )
+        dt = max(0.0, float(route.t[k] - route.t[k - 1]))
+        c0, s0 = math.cos(th0), math.sin(th0)
+        d_body = np.array([c0 * d_world[0] + s0 * d_world[1], -s0 * d_world[0] + c0 * d_world[1]])
+        dist = float(np.hypot(*d_world))
+        var_d = k_d**2 * dist
+        var_y = k_y**2 * dist + k_t**2 * abs(turn) + k_g**2 * dt
+        d_meas = d_body + gen.normal(0.0, math.sqrt(var_d), 2)
+        c, sn = math.cos(yaw), math.sin(yaw)
+        step = np.array([c * d_meas[0] - sn * d_meas[1], sn * d_meas[0] + c * d_meas[1]])
+        f = np.eye(3)
+        f[0, 2], f[1, 2] = -step[1], step[0]
+        g = np.zeros((3, 2))
+        g[:2, :2] = [[c, -sn], [sn, c]]
+        p = f @ p @ f.T + var_d * (g @ g.T)
+        xy = xy + step
+        yaw += turn + float(gen.normal(0.0, math.sqrt(var_y)))
+        p[2, 2] += var_y
+        true_yaw = math.radians(float(route.yaw_deg[k]))
+        err[k, :2] = xy - route.xy[k]
+        err[k, 2] = math.degrees((yaw - true_yaw + math.pi) % (2 * math.pi) - math.pi)
+        cov[k] = p
+    to_deg = np.diag([1.0, 1.0, math.degrees(1.0)])
+    return err, np.asarray(to_deg @ cov @ to_deg, dtype=np.float64)
+
+
 def simulate_survey(
     lamps: Sequence[SimLamp],
     camera: CameraModel,
@@ -341,13 +401,17 @@ def simulate_survey(
     n = len(route)
     t = route.t
     ax_sigma = nz.pose_sigma_m / math.sqrt(2.0)
-    err = np.column_stack(
-        [
-            _ou(t, ax_sigma, nz.drift_tau_s, gen),
-            _ou(t, ax_sigma, nz.drift_tau_s, gen),
-            _ou(t, nz.yaw_sigma_deg, nz.drift_tau_s, gen),
-        ]
-    )
+    dr_cov: FloatArray | None = None
+    if nz.odometry_m_per_sqrt_m is not None:
+        err, dr_cov = _dead_reckoning(route, nz, gen)
+    else:
+        err = np.column_stack(
+            [
+                _ou(t, ax_sigma, nz.drift_tau_s, gen),
+                _ou(t, ax_sigma, nz.drift_tau_s, gen),
+                _ou(t, nz.yaw_sigma_deg, nz.drift_tau_s, gen),
+            ]
+        )
     err[:, :2] += gen.normal(0.0, nz.jitter_m, (n, 2))
     err[:, 2] += gen.normal(0.0, nz.jitter_yaw_deg, n)
     speed = np.linalg.norm(route.vel, axis=1)
@@ -363,11 +427,25 @@ def simulate_survey(
     rep_xy = rep_xy_world @ r_mw.T + np.array([dx, dy])
     rep_yaw = (route.yaw_deg + err[:, 2] + dyaw + 180.0) % 360.0 - 180.0
     cov: FloatArray | None = None
-    if nz.report_cov:
+    covs: list[FloatArray | None] = [None] * n
+    if nz.report_cov and dr_cov is not None:
+        for k in range(n):
+            c4 = np.diag(
+                [nz.jitter_m**2, nz.jitter_m**2, nz.height_sigma_m**2, nz.jitter_yaw_deg**2]
+            )
+            rw = dr_cov[k]
+            c4[np.ix_([0, 1, 3], [0, 1, 3])] += 0.5 * (rw + rw.T)
+            if any(map_from_world):
+                r4 = np.eye(4)
+                r4[:2, :2] = r_mw
+                c4 = r4 @ c4 @ r4.T
+            covs[k] = c4
+    elif nz.report_cov:
         var_xy = ax_sigma**2 + nz.jitter_m**2
         cov = np.diag(
             [var_xy, var_xy, nz.height_sigma_m**2, nz.yaw_sigma_deg**2 + nz.jitter_yaw_deg**2]
         )
+        covs = [cov] * n
 
     n_itf = sum(lamp.uid is not None for lamp in lamps)
     samples: list[SurveySample] = []
@@ -425,7 +503,7 @@ def simulate_survey(
             SurveySample(
                 ts=float(t[k]),
                 pose=(float(rep_xy[k, 0]), float(rep_xy[k, 1]), float(z_rep[k]), float(rep_yaw[k])),
-                pose_cov=cov,
+                pose_cov=covs[k],
                 detections=dets,
             )
         )
