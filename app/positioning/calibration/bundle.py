@@ -21,6 +21,12 @@ not each reported pose on its own: this is the generalised least-squares solutio
 correlated pose errors, whose precision is sparse (a chain), where independent per-sample
 priors would count a pass's shared drift as many independent measurements.
 
+Dead-reckoned poses (odometry only, ``pose_model="random_walk"``) have no bounded drift: their
+error is a random walk, carried from sample to sample as odometry carries it, ``d_k = F_k
+d_(k-1) + q_k``, ``F_k`` the heading error's effect on the position along the reported step and
+``q_k ~ N(0, P_k - F_k P_(k-1) F_k^T)`` what the reported covariance ``P`` gains beyond that: a
+chain again, with 3 x 3 blocks.
+
 Levenberg-Marquardt on the normal equations. Each sample's six corrections are eliminated first
 (independent 6 x 6 blocks once the drift and the lamps are given), then the drift (block
 tridiagonal in time: :class:`~app.positioning.calibration.blocktri.BlockTridiagonal`, cyclic

@@ -20,8 +20,9 @@ many lamps there are:
 4. *Beyond that paper*: a joint refinement of the lamps and the robot's poses
    (:func:`~app.positioning.calibration.bundle.adjust_bundle`) from the reprojection error of all
    detections, the reported poses a prior whose error is a slowly varying drift (a Gauss-Markov
-   process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_jitter_share``); a
-   per-lamp covariance and ``spread_m``.
+   process over time, ``pose_correlation_s``) plus per-frame jitter (``pose_jitter_share``), or,
+   for dead-reckoned poses, a random walk (``pose_model``); a per-lamp covariance and
+   ``spread_m``.
 
 The map in the site frame (anchor lamps) and the frame-free metric:
 :mod:`app.positioning.calibration.align`.
