@@ -470,3 +470,26 @@ def test_solve_settings_the_pipeline_refuses_are_422(client: TestClient) -> None
     assert r.status_code == 422 and "lamp_height_m" in r.text
     survey = client.get(f"/api/v1/surveys/{survey_id}", headers=H).json()
     assert survey["status"] == "open" and survey["config"]["lamp_height_m"] is None
+
+
+def test_dead_reckoned_survey_is_solved_as_a_random_walk(client: TestClient) -> None:
+    """Poses from odometry only, their covariance growing as an odometry node reports it: the
+    defaults take the random walk (stats.pose_model), every lamp within 2 cm; asked for, the
+    Gauss-Markov drift is used instead."""
+    bed = rpi_bed_lamps()
+    noise = SurveyNoise(pixel_sigma=0.5, odometry_m_per_sqrt_m=0.01)
+    route = stops_route(np.array([lp.position[:2] for lp in bed]))
+    sim = simulate_survey(bed, CAM, route, camera_height_m=0.15, noise=noise, rng=301)
+    agent_id, headers = create_agent(client, "odometry-robot", camera=CAMERA)
+    survey_id = _post_samples(client, sim, headers, agent_id=agent_id)
+    r = client.post(f"/api/v1/surveys/{survey_id}/solve", headers=H)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["stats"]["pose_model"] == "random_walk" and len(out["lamps"]) == 9
+    truth = {lp.uid: lp.position for lp in sim.lamps_map}
+    for lamp in out["lamps"]:
+        assert abs(lamp["z"] - truth[lamp["uid"]][2]) < 0.02
+    r = client.post(
+        f"/api/v1/surveys/{survey_id}/solve", json={"pose_model": "gauss_markov"}, headers=H
+    )
+    assert r.status_code == 200 and r.json()["stats"]["pose_model"] == "gauss_markov"
