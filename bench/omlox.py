@@ -8,13 +8,14 @@ Starts a real server (``python -m app.cli serve``, throw-away SQLite) with the M
 Mosquitto of its own (``/usr/sbin/mosquitto``, free port; skipped without it), registers the
 agents and one fence (a safety zone, x 2..5 m), opens ``--subscribers`` omlox WebSockets
 (``location_updates``), one more on ``fence_events`` and one MQTT subscriber
-(``vlp/+/+/pose``), then posts ``--rate`` external (UWB) fixes per second with ``PUT
-/omlox/v2/providers/locations`` for ``--duration`` seconds: ``--senders`` concurrent providers,
-each for its share of the agents, one batch every 50 ms (each agent's fixes in order; the
-providers' batches spread evenly over the 50 ms, or with ``--phase burst`` all sent at the
-same instant, a worst case that no set of independent providers keeps up). Every
-agent swings along x between 0.5 and 3.5 m (4 s period, phases spread), so it enters the fence
-every 4 s.
+(``vlp/+/+/pose``), each kind in a process of its own (``--in-process``: all in the senders'
+process, as this bench first did), then posts ``--rate`` external (UWB) fixes per second with
+``PUT /omlox/v2/providers/locations`` for ``--duration`` seconds: ``--senders`` concurrent
+providers, each for its share of the agents, one batch every 50 ms (each agent's fixes in
+order; the providers' batches spread evenly over the 50 ms, or with ``--phase burst`` all sent
+at the same instant, a worst case that no set of independent providers keeps up). Every agent
+swings along x between 0.5 and 3.5 m (4 s period, phases spread), so it enters the fence every
+4 s.
 
 Latency: from each fix's ``timestamp_generated`` (stamped just before its batch is sent) to its
 arrival at each subscriber (same machine, wall clock); for a fence entry, from the entry's
@@ -132,6 +133,93 @@ async def _subscriber(
                     lat.append(now - ts)
 
 
+def _ws_listener_main(url: str, n: int, conn: Any) -> None:
+    """A process of its own for the omlox WebSocket subscribers (``n`` on
+    ``location_updates``, one on ``fence_events``): ``ready`` once all are subscribed, then
+    every latency list and this process's CPU seconds sent back on ``stop``."""
+
+    async def main() -> None:
+        lat: list[list[float]] = [[] for _ in range(n + 1)]
+        stop = asyncio.Event()
+        readies = [asyncio.Event() for _ in range(n + 1)]
+        tasks = [
+            asyncio.create_task(
+                _subscriber(url, "location_updates", _location_ts, lat[i], readies[i], stop)
+            )
+            for i in range(n)
+        ]
+        tasks.append(
+            asyncio.create_task(
+                _subscriber(url, "fence_events", _entry_ts, lat[n], readies[n], stop)
+            )
+        )
+        await asyncio.wait_for(asyncio.gather(*(e.wait() for e in readies)), 30)
+        conn.send("ready")
+        while not conn.poll():
+            await asyncio.sleep(0.2)
+        stop.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        conn.send((lat, _own_cpu()))
+
+    asyncio.run(main())
+
+
+def _mqtt_listener_main(port: int, conn: Any) -> None:
+    """A process of its own for the MQTT subscriber: as :func:`_ws_listener_main`."""
+    lat: list[float] = []
+    client = _mqtt_listener(port, lat)
+    time.sleep(0.5)  # subscribed
+    conn.send("ready")
+    conn.recv()
+    time.sleep(0.2)
+    client.loop_stop()
+    conn.send(([lat], _own_cpu()))
+
+
+class _Listeners:
+    """The subscribers in processes of their own (``spawn``: this one runs an event loop):
+    the applications that subscribe are not the providers that post, and sharing one
+    interpreter with the senders would add their GIL and event-loop waits to every latency."""
+
+    def __init__(self, url: str, n: int, mqtt_port: int | None) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self.pipes = []
+        self.procs = []
+        targets: list[tuple[Any, tuple[Any, ...]]] = [(_ws_listener_main, (url, n))]
+        if mqtt_port is not None:
+            targets.append((_mqtt_listener_main, (mqtt_port,)))
+        for target, targs in targets:
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=target, args=(*targs, theirs), daemon=True)
+            proc.start()
+            self.pipes.append(mine)
+            self.procs.append(proc)
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        for pipe in self.pipes:
+            if not pipe.poll(timeout) or pipe.recv() != "ready":
+                raise RuntimeError("a subscriber process did not come up")
+
+    def stop(self) -> tuple[list[list[list[float]]], float]:
+        """Each process's latency lists, and their CPU seconds together."""
+        for pipe in self.pipes:
+            pipe.send("stop")
+        out, cpu = [], 0.0
+        for pipe, proc in zip(self.pipes, self.procs, strict=True):
+            lists, used = pipe.recv()
+            out.append(lists)
+            cpu += used
+            proc.join(10)
+        return out, cpu
+
+    def kill(self) -> None:
+        for proc in self.procs:
+            if proc.is_alive():
+                proc.kill()
+
+
 def _own_cpu() -> float:
     """CPU seconds of this process (the subscribers, the senders, the MQTT listener)."""
     import resource
@@ -208,6 +296,7 @@ async def run(args: argparse.Namespace) -> str:
         command = ("bench.omlox", "--serve-profiled", str(Path(args.profile).resolve()))
     server = ServerProcess(env, workdir / "server.log", command=command)
     mqtt_client = None
+    listeners: _Listeners | None = None
     try:
         server.wait_ready()
         headers = {"Authorization": f"Bearer {ADMIN}"}
@@ -235,23 +324,32 @@ async def run(args: argparse.Namespace) -> str:
             ws_lat: list[list[float]] = [[] for _ in range(args.subscribers)]
             fence_lat: list[float] = []
             mqtt_lat: list[float] = []
-            if broker is not None:
-                mqtt_client = _mqtt_listener(mqtt_port, mqtt_lat)
             stop = asyncio.Event()
-            readies = [asyncio.Event() for _ in range(args.subscribers + 1)]
             url = f"{server.ws_url}/omlox/v2/ws/socket?token={ADMIN}"
-            subs = [
-                asyncio.create_task(
-                    _subscriber(url, "location_updates", _location_ts, ws_lat[i], readies[i], stop)
+            subs: list[asyncio.Task[None]] = []
+            if args.in_process:
+                if broker is not None:
+                    mqtt_client = _mqtt_listener(mqtt_port, mqtt_lat)
+                readies = [asyncio.Event() for _ in range(args.subscribers + 1)]
+                subs = [
+                    asyncio.create_task(
+                        _subscriber(
+                            url, "location_updates", _location_ts, ws_lat[i], readies[i], stop
+                        )
+                    )
+                    for i in range(args.subscribers)
+                ]
+                subs.append(
+                    asyncio.create_task(
+                        _subscriber(url, "fence_events", _entry_ts, fence_lat, readies[-1], stop)
+                    )
                 )
-                for i in range(args.subscribers)
-            ]
-            subs.append(
-                asyncio.create_task(
-                    _subscriber(url, "fence_events", _entry_ts, fence_lat, readies[-1], stop)
+                await asyncio.wait_for(asyncio.gather(*(e.wait() for e in readies)), 30)
+            else:
+                listeners = _Listeners(
+                    url, args.subscribers, mqtt_port if broker is not None else None
                 )
-            )
-            await asyncio.wait_for(asyncio.gather(*(e.wait() for e in readies)), 30)
+                await asyncio.to_thread(listeners.wait_ready)
             period = 0.05
             senders = max(1, min(args.senders, len(agents)))
             share = args.rate * period / senders
@@ -282,7 +380,14 @@ async def run(args: argparse.Namespace) -> str:
             await asyncio.sleep(2.0)
             stop.set()
             await asyncio.gather(*subs, return_exceptions=True)
+            if listeners is not None:
+                got, listener_cpu = await asyncio.to_thread(listeners.stop)
+                own_s += listener_cpu
+                ws_lat, fence_lat = got[0][: args.subscribers], got[0][args.subscribers]
+                mqtt_lat = got[1][0] if len(got) > 1 else []
     finally:
+        if listeners is not None:
+            listeners.kill()
         if mqtt_client is not None:
             mqtt_client.loop_stop()
         server.stop()
@@ -304,7 +409,8 @@ async def run(args: argparse.Namespace) -> str:
         f"{senders} senders x {share:.1f} per PUT ({args.phase}); "
         f"PUT p50 {np.percentile(put_ms, 50):.1f} ms, "
         f"p99 {np.percentile(put_ms, 99):.1f} ms; server CPU {cpu_s / elapsed:.2f} cores, "
-        f"bench client {own_s / elapsed:.2f}; "
+        f"bench clients {own_s / elapsed:.2f}"
+        f" ({'one process' if args.in_process else 'subscribers in processes of their own'}); "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
         "",
         "| subscriber | received | p50 ms | p99 ms | max ms |",
@@ -352,6 +458,12 @@ def main() -> None:
     parser.add_argument("--subscribers", type=int, default=10)
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--senders", type=int, default=4, help="concurrent providers")
+    parser.add_argument(
+        "--in-process",
+        action="store_true",
+        help="the subscribers in the senders' process (as before; their GIL and event-loop "
+        "waits then count in every latency)",
+    )
     parser.add_argument(
         "--phase",
         choices=("spread", "burst"),
