@@ -147,20 +147,19 @@ def all_templates(bins_per_tau: int) -> Complex64Array:
     return out
 
 
-@functools.lru_cache(maxsize=32)
-def _kernel_spectra(
-    n_freqs: int, exposure_tau: float, scales: tuple[float, ...] = (1.0,)
+@functools.lru_cache(maxsize=8)
+def _kernel_shapes(
+    n_freqs: int, scales: tuple[float, ...]
 ) -> tuple[FloatArray, list[tuple[str, float]]]:
-    """Real spectra (J, F) of the kernel family at ``k / 55`` cycles per tau (k < n_freqs),
-    each times the exposure box, every size times each of ``scales``; labels
-    ``(kind, size_tau)``."""
+    """The kernel family's spectra without the exposure box (J, F), and their labels: they do
+    not depend on the exposure, which differs from camera to camera (the disc sums cost 36 ms
+    a family, paid again for every new exposure when they were made with it)."""
     freqs = np.arange(n_freqs) / FRAME_TAU
     specs: list[FloatArray] = []
     labels: list[tuple[str, float]] = []
-    expo = np.sinc(freqs * exposure_tau)
     for w0 in BOX_WIDTHS_TAU:
         for sc in scales if w0 > 0 else (1.0,):
-            specs.append(np.sinc(freqs * w0 * sc) * expo)
+            specs.append(np.sinc(freqs * w0 * sc))
             labels.append(("box", w0 * sc))
     y = np.linspace(-1.0, 1.0, 801)
     weight = np.sqrt(np.clip(1.0 - y * y, 0.0, None))
@@ -168,10 +167,25 @@ def _kernel_spectra(
     for r0 in DISC_RADII_TAU:
         for sc in scales:
             r = r0 * sc
-            spec = (weight[None, :] * np.cos(2.0 * np.pi * freqs[:, None] * r * y[None, :])).sum(1)
-            specs.append(spec * expo)
+            specs.append(
+                (weight[None, :] * np.cos(2.0 * np.pi * freqs[:, None] * r * y[None, :])).sum(1)
+            )
             labels.append(("disc", r))
-    return np.asarray(specs, dtype=np.float64), labels
+    out = np.asarray(specs, dtype=np.float64)
+    out.setflags(write=False)
+    return out, labels
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_spectra(
+    n_freqs: int, exposure_tau: float, scales: tuple[float, ...] = (1.0,)
+) -> tuple[FloatArray, list[tuple[str, float]]]:
+    """Real spectra (J, F) of the kernel family at ``k / 55`` cycles per tau (k < n_freqs),
+    each times the exposure box, every size times each of ``scales``; labels
+    ``(kind, size_tau)``."""
+    shapes, labels = _kernel_shapes(n_freqs, scales)
+    expo = np.sinc(np.arange(n_freqs) / FRAME_TAU * exposure_tau)
+    return shapes * expo[None, :], list(labels)
 
 
 #: Step (cycles) of the disc kernel's tabulated spectrum: linear interpolation in it is
