@@ -160,7 +160,8 @@ class LocalDecoder:
     ``decode_unreliable`` False (local and survey modes, which send only lamps whose centre
     can be positioned from), a lamp cut by the image border is not decoded at all, only
     followed. ``predict`` False and ``max_retry_skip`` 0 give the plain tracker, as
-    ``bench.agent`` compares."""
+    ``bench.agent`` compares. ``accumulate``: a lamp seen only in partial views gets a firm
+    UID once its views' combined evidence decides (``LampTracker(accumulate=True)``)."""
 
     def __init__(
         self,
@@ -170,6 +171,7 @@ class LocalDecoder:
         decode_unreliable: bool = True,
         predict: bool = True,
         max_retry_skip: int = MAX_RETRY_SKIP,
+        accumulate: bool = True,
     ) -> None:
         self.camera = camera
         self.tracker = LampTracker(
@@ -177,6 +179,7 @@ class LocalDecoder:
             decode_unreliable=decode_unreliable,
             predict=predict,
             max_retry_skip=max_retry_skip,
+            accumulate=accumulate,
         )
         self._ctx = DecodeContext(row_time_us=camera.row_time_us, exposure_us=camera.exposure_us)
         self._chain: list[Decoder] = [ITFDecoder()]
@@ -199,7 +202,8 @@ class LocalDecoder:
         chain: list[Decoder] = [ITFDecoder()]
         if uids:
             # partial views answered flagged (Seen.ambiguous), for the server to confirm
-            chain.append(RegistryDecoder(tentative_partial=True))
+            chain.append(RegistryDecoder(tentative_partial=True,
+                                         partial_evidence=self.tracker.accumulate))  # fmt: skip
         if freqs:
             chain.append(FDMADecoder())
         self._chain = chain
@@ -263,11 +267,16 @@ class LocalDecoder:
         return out
 
     def _first(self, image: np.ndarray, reg: LampRegion) -> LampDecode | None:
+        evidence_only: LampDecode | None = None
         for dec in self._chain:
             res = dec.decode(image, reg, self._ctx)
-            if res is not None:
-                return res
-        return None
+            if res is None:
+                continue
+            if res.uid is None and res.frequency_hz is None and res.evidence is not None:
+                evidence_only = evidence_only or res  # a partial view's evidence: go on
+                continue
+            return res
+        return evidence_only
 
     @staticmethod
     def _seen(lamp: TrackedLamp) -> Seen:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import cv2
@@ -77,6 +77,9 @@ class LampDecode:
     measured_frequency_hz: float | None = None
     votes: int = 1
     ambiguous: bool = False  # read from less than a code frame: unique only within the registry
+    # a partial view's evidence for the lamp tracker to combine with its other views
+    # (:class:`app.positioning.decoding.partial.PartialView`; RegistryDecoder.partial_evidence)
+    evidence: Any = field(default=None, compare=False, repr=False)
 
 
 def itf_decode(

@@ -90,7 +90,9 @@ def installed_cnn_decoder() -> Decoder | None:
     return dec
 
 
-def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
+def image_decoders(
+    *, registry: bool, thorough: bool = False, evidence: bool = False
+) -> list[Decoder]:
     """The default chain of :func:`decode_image`, in the order tried: classical ITF, then with
     a registry the registry-constrained decoder (stronger under blur and ~1 ms), then the CNN
     (if installed; blind, or a UID of the registry) with every proposal confirmed by the
@@ -99,12 +101,13 @@ def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
     The CNN never decides alone: at its own threshold it still misreads about 1 heavy-blur
     crop in 50. With ``thorough`` and no registry, the blind matched filter over all 10,000
     UIDs (``RegistryDecoder(blind_all=True)``, ~200 ms a lamp: for offline tools, not for the
-    service) comes last."""
+    service) comes last. ``evidence``: partial views also carry their evidence for a lamp
+    tracker that accumulates them (``RegistryDecoder.partial_evidence``)."""
     chain: list[Decoder] = [ITFDecoder()]
     if registry:
         # partial views answered flagged ambiguous (DecodedLamp.ambiguous), for the pose
         # solver to confirm or leave out
-        chain.append(RegistryDecoder(tentative_partial=True))
+        chain.append(RegistryDecoder(tentative_partial=True, partial_evidence=evidence))
     if installed_cnn_decoder() is not None:
         chain.extend(verified_decoders())
     chain.append(FDMADecoder())
@@ -189,7 +192,11 @@ def decode_image(
     chain = (
         list(decoders)
         if decoders is not None
-        else image_decoders(registry=use_reg, thorough=thorough)
+        else image_decoders(
+            registry=use_reg,
+            thorough=thorough,
+            evidence=tracker is not None and tracker.accumulate,
+        )
     )
     order = sorted(regions, key=lambda r: -(r.bbox[2] * r.bbox[3]))[: max(int(max_lamps), 0)]
     if tracker is not None:

@@ -60,6 +60,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.positioning.decoding.base import DecodeContext, ImageArray, LampDecode, stripe_profile
+from app.positioning.decoding.partial import PartialView
 from app.positioning.decoding.roi import LampRegion, StripeAxis
 from app.positioning.itf import DIGIT_PATTERNS, FRAME_ELEMENTS, FRAME_TAU, validate_uid
 
@@ -633,6 +634,12 @@ class RegistryDecoder:
     partial_open_set: bool = True
     tentative_partial: bool = False
     partial_lookalikes_max: int = 16
+    # partial views' evidence for the tracker to combine (partial_view)
+    partial_evidence: bool = False
+    evidence_scored: int = 384
+    evidence_outsiders: int = 128
+    evidence_lookalikes: int = 64
+    evidence_refit: int = 4
     # stripe axis (decode)
     axis_retry: bool = True
     axis_retry_energy: float = 0.25
@@ -1469,6 +1476,7 @@ class RegistryDecoder:
             return other[0]
 
         res = None
+        res_gamma = self.gamma
         for gamma in self.gammas or (self.gamma,):
             dec = self if gamma == self.gamma else replace(self, gamma=gamma)
             got = dec._decode_values(prof.values, other_axis, cands, context)
@@ -1476,10 +1484,19 @@ class RegistryDecoder:
                 continue
             if res is None or not got.ambiguous:
                 res = got  # an ambiguous first answer is kept unless a later gamma is unique
+                res_gamma = gamma
             if not got.ambiguous:
                 break
+        view = None
+        if self.partial_evidence and (res is None or res.uid is None or res.ambiguous):
+            view = self.view_evidence(prof.values, cands, context, first_gamma=res_gamma)
         if res is None or res.uid is None:
-            return None
+            if view is None:
+                return None
+            # no identity, only the view's evidence (flagged ambiguous: not an answer)
+            return LampDecode(kind="itf", uid=None, frequency_hz=None, confidence=0.0,
+                              decoder=self.name, tau_lines=view.tau_lines,
+                              ambiguous=True, evidence=view)  # fmt: skip
         unit_us = res.tau_lines * context.row_time_us if context.row_time_us else None
         return LampDecode(
             kind="itf",
@@ -1491,7 +1508,146 @@ class RegistryDecoder:
             tau_lines=res.tau_lines,
             unit_us=unit_us,
             ambiguous=res.ambiguous,
+            evidence=view,
         )
+
+    def view_evidence(
+        self,
+        values: FloatArray,
+        cands: tuple[str, ...],
+        context: DecodeContext,
+        *,
+        first_gamma: float | None = None,
+    ) -> PartialView | None:
+        """:meth:`partial_view` of a profile through ``first_gamma`` (default ``gamma``), then
+        the other ``gammas`` in turn until one gives a view whose best fit reaches
+        ``min_rho``; None if none does (or the profile shows a whole period)."""
+        order = [first_gamma if first_gamma is not None else self.gamma]
+        order += [g for g in self.gammas if g not in order]
+        for gamma in order:
+            dec = self if gamma == self.gamma else replace(self, gamma=gamma)
+            view = dec.partial_view(values, cands, context)
+            if view is not None and float(view.rho[view.best]) >= self.min_rho:
+                return view
+        return None
+
+    def partial_view(
+        self, values: FloatArray, cands: tuple[str, ...], context: DecodeContext
+    ) -> PartialView | None:
+        """The evidence of one partial view (a profile spanning less than a code period) for
+        :func:`app.positioning.decoding.partial.combine_views`: every candidate's best rho at
+        the view's two best (kernel, direction) pairs (the best few candidates at their
+        refined kernels), and the ``evidence_outsiders`` UIDs outside ``cands`` that fit best
+        at the best candidate's kernel (the ``evidence_refit`` best of them refitted over the
+        whole kernel family), with the fit every other outsider stays below. The profile is
+        pass 1's (``edge_trim`` dropped at either end). None for a whole period in view, a
+        profile too short or flat, or no row time (the tau must be known)."""
+        if not cands or context.row_time_us is None:
+            return None
+        found = self._pass1(values, cands, context)
+        if found is None or not found.results:
+            return None
+        best = found.results[0]
+        tau = best[5]
+        fold = found.folds.get(tau)
+        if fold is None or fold.full:
+            return None
+        idx = [i for i, t in enumerate(self.tau_for(cands, context, values) or []) if
+               round(float(t), 6) == tau]  # fmt: skip
+        if not idx:
+            return None
+        g, _, _ = _registry_tables(cands, self.bins_per_tau)
+        n_f = g.shape[1]
+        expo = round(float(found.exposure_tau), 3)
+        combos: list[tuple[tuple[str, float], int]] = []
+        for r in found.results:
+            key = (r[3], int(r[2]))
+            if key not in combos:
+                combos.append(key)
+            if len(combos) >= 2:
+                break
+        specs = [kernel_one(k[0], round(float(k[1]), 4), n_f, expo) for k, _ in combos]
+        u = np.asarray(idx, dtype=np.intp)
+        rows = np.concatenate([g[u] * s for s in specs])
+        dirs = np.concatenate([np.full(u.size, d, dtype=np.intp) for _, d in combos])
+        rho_all, _ = self._score(fold, rows, dirs)
+        rho = np.full(len(cands), -1.0)
+        rho[u] = rho_all.reshape(len(combos), u.size).max(axis=0)
+        for r in found.results:  # the refined fits of the best few
+            rho[r[1]] = max(rho[r[1]], r[0])
+        top: list[tuple[float, int]] = []
+        # the outsiders with the best phase-free ordering, ``evidence_scored`` of them (a
+        # partial fold's search scores ``open_max``: 20 ms a view)
+        searcher = self if self.open_max == self.evidence_scored else replace(
+            self, open_max=self.evidence_scored)  # fmt: skip
+        searcher._outsider_search(fold, frozenset(cands), found.exposure_tau, best[3], -1.0,
+                                  collect=top, n_collect=self.evidence_outsiders)  # fmt: skip
+        floor = top[-1][0] if len(top) >= self.evidence_outsiders else -1.0
+        if not top:
+            floor = 1.0  # nothing scored: every outsider may fit
+        # the outsiders whose code matches the best candidate's over the tau seen, exactly
+        # (what a lamp missing from the registry most likely is), scored too
+        like = partial_lookalikes(int(cands[best[1]]), best[4], best[2], fold.n_lines / tau)
+        have = {u for _, u in top}
+        inside = _inside_mask(frozenset(cands))
+        extra = [int(x) for x in (like if like is not None else [])[: self.evidence_lookalikes]
+                 if not inside[int(x)] and int(x) not in have]  # fmt: skip
+        if extra:
+            ke = kernel_one(best[3][0], round(float(best[3][1]), 4), n_f, expo)
+            ge = templates(np.asarray(extra + extra, dtype=np.intp), self.bins_per_tau) * ke
+            re, _ = self._score(fold, ge, np.repeat(np.array([0, 1], dtype=np.intp), len(extra)))
+            re2 = np.maximum(re[: len(extra)], re[len(extra) :])
+            top += [(float(r), u) for r, u in zip(re2.tolist(), extra, strict=True)]
+            top.sort(key=lambda t: -t[0])
+        out_u = np.array([t[1] for t in top], dtype=np.int64)
+        out_r = np.array([t[0] for t in top], dtype=np.float64)
+        n_refit = min(self.evidence_refit, out_u.size)
+        if n_refit:
+            out_r[:n_refit] = np.maximum(
+                out_r[:n_refit], self.refit_each(fold, out_u[:n_refit].tolist(), found.exposure_tau)
+            )
+        srt = np.argsort(-out_r)
+        return PartialView(
+            cands=cands,
+            rho=rho.astype(np.float32),
+            out_uids=out_u[srt].astype(np.int16),
+            out_rho=out_r[srt].astype(np.float32),
+            floor=floor,
+            seen_tau=fold.n_lines / tau,
+            best=int(best[1]),
+            reversed_=bool(best[2]),
+            tau_lines=float(tau),
+            rescore=functools.partial(self.fit_at, fold, best[3], found.exposure_tau),
+        )
+
+    def fit_at(
+        self, fold: _Fold, kernel: tuple[str, float], exposure_tau: float, uids: NDArray[np.int64]
+    ) -> FloatArray:
+        """The best rho (len(uids),) of each UID (indices) on a fold at ``kernel``, over
+        phases and both directions."""
+        if len(uids) == 0:
+            return np.zeros(0)
+        g = templates(np.asarray(uids, dtype=np.intp), self.bins_per_tau)
+        k = kernel_one(kernel[0], round(float(kernel[1]), 4), g.shape[1],
+                       round(float(exposure_tau), 3))  # fmt: skip
+        n = g.shape[0]
+        rho, _ = self._score(fold, np.concatenate([g * k, g * k]),
+                             np.repeat(np.array([0, 1], dtype=np.intp), n))  # fmt: skip
+        return np.asarray(np.maximum(rho[:n], rho[n:]), dtype=np.float64)
+
+    def refit_each(self, fold: _Fold, uids: list[int], exposure_tau: float) -> FloatArray:
+        """Each of the UIDs ``uids``' (indices) best rho (len(uids),) over the whole kernel
+        family, both directions (:meth:`_refit_rho` gives only their maximum)."""
+        if not uids:
+            return np.zeros(0)
+        g = templates(np.asarray(uids, dtype=np.intp), self.bins_per_tau)
+        kspec = _kernel_tables(g.shape[1], round(float(exposure_tau), 3))[0]
+        n_k = kspec.shape[0]
+        u = np.repeat(np.arange(len(uids)), 2 * n_k)
+        j = np.tile(np.repeat(np.arange(n_k), 2), len(uids))
+        d = np.tile(np.array([0, 1], dtype=np.intp), n_k * len(uids))
+        rho, _ = self._score(fold, g[u] * kspec[j], d)
+        return np.asarray(rho.reshape(len(uids), 2 * n_k).max(axis=1), dtype=np.float64)
 
     def _decode_values(
         self,

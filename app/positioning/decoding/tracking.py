@@ -15,6 +15,16 @@ reliable (cut by the border) is not decoded at all, only followed. ``predict`` F
 An FDMA lamp (identified by the frequency its decoder measured, no UID) is followed with its
 decoder's answer the same way.
 
+With ``accumulate``, a lamp seen only in partial views (less than a code period in any one
+frame: the decoder answers at most a tentative identity, with the view's evidence,
+``LampDecode.evidence``) is decoded again in each frame and its views' evidence combined
+(:func:`app.positioning.decoding.partial.combine_views`, at most ``rule.max_views`` views a
+lamp, the latest kept): once the combined evidence decides, the lamp's identity is firm
+(``method`` ``views``) and it is followed as any identified lamp; until then it keeps its
+tentative identity (the combined best candidate). A lamp whose ``rule.max_views`` views still
+do not decide waits between tries as a failing one does. A re-verification's partial view is
+added to the lamp's views; the identity stays firm while they still decide it.
+
 Pure: the caller passes the regions and a ``decode`` function for one region; frames are
 taken in order (the caller keeps one tracker per camera and resets it when frames stop
 following each other: a gap in time, another registry).
@@ -23,11 +33,12 @@ following each other: a gap in time, another registry).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from app.positioning.decoding.base import LampDecode
+from app.positioning.decoding.partial import PartialView, ViewRule, Views, combine_views
 from app.positioning.decoding.roi import LampRegion, centre_reliable
 
 #: Frames a lamp that keeps failing waits between tries, at most.
@@ -60,6 +71,7 @@ class _Track:
     skip: int = 0
     ambiguous: bool = False
     decode: LampDecode | None = None
+    views: Views | None = None
 
     @property
     def known(self) -> bool:
@@ -81,8 +93,12 @@ class LampTracker:
         decode_unreliable: bool = True,
         predict: bool = True,
         max_retry_skip: int = MAX_RETRY_SKIP,
+        accumulate: bool = False,
+        rule: ViewRule | None = None,
     ) -> None:
         self.reverify_frames = reverify_frames
+        self.accumulate = accumulate
+        self.rule = rule if rule is not None else ViewRule()
         self.decode_unreliable = decode_unreliable
         self.predict = predict
         self.max_retry_skip = max_retry_skip
@@ -138,11 +154,20 @@ class LampTracker:
         """The region answered without decoding it (its track's identity, a lamp at the
         border only followed, a failing one waiting), else None."""
         if match is not None and match.known and match.age < self.reverify_frames:
-            tracks.append(
-                _Track(match.uid, reg.center, size, match.age + 1, vel,
-                       ambiguous=match.ambiguous, decode=match.decode)
-            )  # fmt: skip
-            return TrackedLamp(reg, match.uid, "tracked", reliable, match.ambiguous, match.decode)
+            gathering = (
+                self.accumulate
+                and match.ambiguous
+                and match.skip == 0
+                and (reliable or self.decode_unreliable)
+            )
+            if not gathering:  # (a tentative lamp gathering views is decoded again)
+                tracks.append(
+                    _Track(match.uid, reg.center, size, match.age + 1, vel,
+                           ambiguous=match.ambiguous, decode=match.decode, views=match.views,
+                           skip=max(match.skip - 1, 0), fails=match.fails)
+                )  # fmt: skip
+                return TrackedLamp(reg, match.uid, "tracked", reliable, match.ambiguous,
+                                   match.decode)  # fmt: skip
         if not reliable and not self.decode_unreliable:
             uid = match.uid if match is not None else None
             age = match.age + 1 if match is not None else 0
@@ -152,7 +177,16 @@ class LampTracker:
             return TrackedLamp(reg, uid, "at-border", reliable, amb, last)
         if match is not None and not match.known and match.skip > 0:
             tracks.append(
-                _Track(None, reg.center, size, 0, vel, fails=match.fails, skip=match.skip - 1)
+                _Track(
+                    None,
+                    reg.center,
+                    size,
+                    0,
+                    vel,
+                    fails=match.fails,
+                    skip=match.skip - 1,
+                    views=match.views,
+                )
             )
             return TrackedLamp(reg, None, "undecoded", reliable)
         return None
@@ -170,6 +204,12 @@ class LampTracker:
     ) -> TrackedLamp:
         self.decodes += 1
         res = decode(reg)
+        if self.accumulate:
+            view = res.evidence if res is not None else None
+            if res is not None and isinstance(view, PartialView):
+                return self._gathered(match, reg, size, vel, reliable, res, view, uids, tracks)
+            if res is not None and res.uid is None and not _is_fdma(res):
+                res = None  # (an answer without identity nor evidence)
         uid = None if res is None else (res.uid or None)
         if uid is not None and uids is not None and uid not in uids:
             uid = None
@@ -188,6 +228,62 @@ class LampTracker:
             tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip))
         method = res.decoder if res is not None else "undecoded"
         return TrackedLamp(reg, uid, method, reliable, uid is not None and amb, answer)
+
+    def _gathered(
+        self,
+        match: _Track | None,
+        reg: LampRegion,
+        size: float,
+        vel: tuple[float, float] | None,
+        reliable: bool,
+        res: LampDecode,
+        view: PartialView,
+        uids: frozenset[str] | None,
+        tracks: list[_Track],
+    ) -> TrackedLamp:
+        """A partial view's evidence added to its lamp's (``accumulate``), and the decision
+        on them all."""
+        if (
+            match is not None
+            and match.uid is not None
+            and not match.ambiguous
+            and match.views is None
+            and view.cands[view.best] == match.uid
+        ):  # a lamp identified from one whole view, re-verified by a partial one that agrees
+            tracks.append(_Track(match.uid, reg.center, size, 0, vel, decode=match.decode,
+                                 views=Views().add(view, self.rule)))  # fmt: skip
+            return TrackedLamp(reg, match.uid, "tracked", reliable, False, match.decode)
+        views = Views()
+        if (
+            match is not None
+            and match.views is not None
+            and (match.views.views or match.ambiguous or match.uid is None)
+        ):
+            views = match.views  # (a lamp identified firmly from one view starts afresh)
+        views = views.add(view, self.rule)
+        dec = combine_views(views, self.rule)
+        uid = dec.uid if dec.uid is not None and (uids is None or dec.uid in uids) else None
+        if uid is not None:
+            firm = replace(res, uid=uid, ambiguous=False, confidence=dec.confidence,
+                           decoder=f"{res.decoder}+views", evidence=None)  # fmt: skip
+            tracks.append(_Track(uid, reg.center, size, 0, vel, decode=firm, views=views))
+            return TrackedLamp(reg, uid, "views", reliable, False, firm)
+        # not decided: the lamp keeps a tentative identity (the combined best candidate, or
+        # this view's answer), and tries again in the next frame until it holds max_views
+        best = dec.best_uid if dec.best_uid is not None else res.uid
+        if best is not None and uids is not None and best not in uids:
+            best = None
+        fails = (match.fails if match is not None else 0) + 1
+        skip = min(fails, self.max_retry_skip) if len(views.views) >= self.rule.max_views else 0
+        tent = replace(res, uid=best, ambiguous=True, evidence=None)
+        tracks.append(
+            _Track(best, reg.center, size, 0, vel, fails=fails, skip=skip,
+                   ambiguous=best is not None, decode=tent if best is not None else None,
+                   views=views)
+        )  # fmt: skip
+        if best is None:
+            return TrackedLamp(reg, None, res.decoder, reliable, False, None)
+        return TrackedLamp(reg, best, res.decoder, reliable, True, tent)
 
     def _predicted(self) -> list[tuple[float, float]]:
         """Each track's expected centre in the next frame."""
