@@ -24,8 +24,11 @@ from app.positioning.decoding.tracking import LampTracker
 
 @dataclass
 class _Entry:
-    # lamps whose centre the pose cannot use (cut by the border) only followed, not decoded
-    tracker: LampTracker = field(default_factory=lambda: LampTracker(decode_unreliable=False))
+    # lamps whose centre the pose cannot use (cut by the border) only followed, not decoded;
+    # a lamp seen only in partial views firmed up once their combined evidence decides
+    tracker: LampTracker = field(
+        default_factory=lambda: LampTracker(decode_unreliable=False, accumulate=True)
+    )
     lock: threading.Lock = field(default_factory=threading.Lock)
     last_ts: float | None = None
     registry: Any = None

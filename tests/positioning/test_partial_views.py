@@ -130,7 +130,7 @@ def test_rendered_partial_lamp_gets_its_firm_uid_and_its_absence_no_lookalike(se
     uid = REGISTRY[seed * 7]
     frames = drive(uid, seed)
     got = run(frames, REGISTRY)
-    assert got[0] == (uid, True), got  # the first view alone: only tentative
+    assert got[0][0] is None or got[0][1], got  # the first view alone: not firm
     firm = [u for u, amb in got if u is not None and not amb]
     assert firm and all(u == uid for u in firm), got
     assert got[-1] == (uid, False), got

@@ -20,10 +20,13 @@ frame: the decoder answers at most a tentative identity, with the view's evidenc
 ``LampDecode.evidence``) is decoded again in each frame and its views' evidence combined
 (:func:`app.positioning.decoding.partial.combine_views`, at most ``rule.max_views`` views a
 lamp, the latest kept): once the combined evidence decides, the lamp's identity is firm
-(``method`` ``views``) and it is followed as any identified lamp; until then it keeps its
-tentative identity (the combined best candidate). A lamp whose ``rule.max_views`` views still
-do not decide waits between tries as a failing one does. A re-verification's partial view is
-added to the lamp's views; the identity stays firm while they still decide it.
+(``method`` ``views``) and it is followed as any identified lamp; until then it keeps the
+tentative identity of its latest view (if that gave one). A lamp whose ``rule.max_views``
+views still do not decide waits between tries as a failing one does. A re-verification's
+partial view is added to the lamp's views; the identity stays firm while they still decide it.
+
+One lamp cannot be in two places: a tentative identity that another lamp of the same frame
+holds firmly is not given (the server refuses an observation that names a lamp twice).
 
 Pure: the caller passes the regions and a ``decode`` function for one region; frames are
 taken in order (the caller keeps one tracker per camera and resets it when frames stop
@@ -140,7 +143,13 @@ class LampTracker:
                 continue
             out.append(self._decoded(match, reg, size, vel, reliable, decode, uids, tracks))
         self._tracks = tracks
-        return out
+        # one lamp cannot be in two places: a tentative identity that another lamp of the
+        # frame holds firmly is not given (the lamp keeps it in its track, for its views)
+        firm = {t.uid for t in out if t.uid is not None and not t.ambiguous}
+        return [
+            replace(t, uid=None, ambiguous=False) if t.ambiguous and t.uid in firm else t
+            for t in out
+        ]
 
     def _kept(
         self,
@@ -268,9 +277,11 @@ class LampTracker:
                            decoder=f"{res.decoder}+views", evidence=None)  # fmt: skip
             tracks.append(_Track(uid, reg.center, size, 0, vel, decode=firm, views=views))
             return TrackedLamp(reg, uid, "views", reliable, False, firm)
-        # not decided: the lamp keeps a tentative identity (the combined best candidate, or
-        # this view's answer), and tries again in the next frame until it holds max_views
-        best = dec.best_uid if dec.best_uid is not None else res.uid
+        # not decided: the lamp keeps this view's tentative identity, if it gave one (the
+        # combined best candidate is not one: a lamp missing from the registry would be named
+        # as its lookalike more often), and tries again in the next frame until it holds
+        # max_views
+        best = res.uid
         if best is not None and uids is not None and best not in uids:
             best = None
         fails = (match.fails if match is not None else 0) + 1
