@@ -5,8 +5,9 @@ position error, lamps identified and wrong identities.
 Each drive is one camera (its imaging settings drawn once from the randomised domain, as a
 real camera keeps them) over seed A's 3 x 3 bed: 10 Hz frames, the robot at 0.3 m/s turning
 2 degrees a frame, its camera's tilt wandering 0.3 degrees a frame (up to 3), motion blur up
-to 6 px, gravity given. Both decoders see the same frames, in
-one run, frame after frame alternating (the machine is shared).
+to 6 px, gravity given. All three (every frame decoded; tracked as the service ran it;
+tracked with partial views accumulated, ``LampTracker(accumulate=True)``, as it runs it now)
+see the same frames, in one run, frame after frame alternating (the machine is shared).
 
     python -m bench.frame_tracking            # 12 drives x 20 frames
     python -m bench.frame_tracking --drives 4 --frames 10
@@ -135,17 +136,21 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.drives < 1 or args.frames < 2:
         ap.error("--drives >= 1 and --frames >= 2")
-    plain, tracked = Tally(), Tally()
+    plain, tracked, accum = Tally(), Tally(), Tally()
     t0 = time.perf_counter()
     for dr in range(args.drives):
         maps, frames = _drive(args.seed + dr, args.frames)
-        tracker = LampTracker(decode_unreliable=False)  # as the service runs it
+        tracker = LampTracker(decode_unreliable=False)  # as the service ran it
+        # as it runs it now: partial views accumulated over frames
+        acc_tracker = LampTracker(decode_unreliable=False, accumulate=True)
         # one warm-up decode of the drive's camera for both (its tables), outside the timings
         locate_image(frames[0][0].image, frames[0][0].camera, maps)  # type: ignore[attr-defined]
         for render, _pose in frames:
             _locate(render, maps, None, plain)
             _locate(render, maps, tracker, tracked)
+            _locate(render, maps, acc_tracker, accum)
         tracked.decodes += tracker.decodes
+        accum.decodes += acc_tracker.decodes
         print(f"  drive {dr + 1}/{args.drives} ({time.perf_counter() - t0:.0f} s)", flush=True)
     lines = [
         f"# Lamp tracking over whole frames ({args.drives} drives x {args.frames} frames, "
@@ -155,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         "wrong identities |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name, t in (("every frame decoded", plain), ("tracked (LampTracker)", tracked)):
+    for name, t in (("every frame decoded", plain), ("tracked (LampTracker)", tracked),
+                    ("tracked, partial views accumulated", accum)):  # fmt: skip
         e = t.err_cm
         lines.append(
             f"| {name} | {_q(t.cpu_ms, 50)} | {_q(t.cpu_ms, 90)} | {max(t.cpu_ms):.1f} | "
@@ -164,16 +170,17 @@ def main(argv: list[str] | None = None) -> int:
         )
     lines.append("")
     lines.append(
-        f"tracked: {tracked.decodes} decoder runs for {tracked.frames} frames; ratio of median "
+        f"tracked: {tracked.decodes} decoder runs for {tracked.frames} frames (accumulating: "
+        f"{accum.decodes}); ratio of median "
         f"CPU {np.median(tracked.cpu_ms) / np.median(plain.cpu_ms):.2f}; load "
         f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}"
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    top = float(np.percentile(plain.cpu_ms + tracked.cpu_ms, 95))
+    top = float(np.percentile(plain.cpu_ms + tracked.cpu_ms + accum.cpu_ms, 95))
     ks = [round(top * i / 20, 1) for i in range(21)]
     cdf = {
         name: [100.0 * float(np.mean(np.asarray(t.cpu_ms) <= k)) for k in ks]
-        for name, t in (("every frame", plain), ("tracked", tracked))
+        for name, t in (("every frame", plain), ("tracked", tracked), ("accumulating", accum))
     }
     plot_path = args.out / "frame_tracking_cpu.png"
     plot(plot_path, "frames decoded within a CPU time", ks, cdf, xlabel="CPU ms per frame",

@@ -15,11 +15,13 @@ UID is then wrong: a lookalike firmed up). Every frame goes through what the ser
 :func:`app.positioning.decoding.image.decode_image` with the drive's tracker.
 
 Per lamp-frame: firm right, firm wrong, tentative (right / wrong), none; per drive: whether
-the lamp was firm and right at its last frame, the frames it took. CPU ms a frame (ROI +
-decoding + tracking, the crop holds one lamp).
+the lamp was firm and right at its last frame (also by the lamp's extent), the frames it
+took. CPU ms a frame (ROI + decoding + tracking, the crop holds one lamp).
 
     python -m bench.partial_views                    # 60 drives x 8 frames
-    python -m bench.partial_views --drives 12 --frames 6
+    python -m bench.partial_views --drives 240 --frames 8
+    python -m bench.partial_views --only accumulated --absent 1 --drives 300   # all missing
+    python -m bench.partial_views --rule floor_check=0    # and a variant of the rule
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from app.positioning.decoding.image import RegistryLamp, decode_image
+from app.positioning.decoding.partial import ViewRule
 from app.positioning.decoding.tracking import LampTracker
 from app.positioning.synth.domain import Blur, DomainRender, Range, domain_crop, draw_imaging
 
@@ -56,6 +59,8 @@ class Tally:
     absent_drives: int = 0
     absent_wrong: int = 0  # the unregistered lamp firmed up as a lookalike
     frames_to_firm: list[int] = field(default_factory=list)
+    # registered drives by the lamp's extent (periods, first frame): (drives, right at the end)
+    by_extent: dict[str, list[int]] = field(default_factory=dict)
     cpu_ms: list[float] = field(default_factory=list)
     decodes: int = 0
 
@@ -157,6 +162,12 @@ def close_drive(drive: Drive, t: Tally, state: dict[str, object], tracker: LampT
         t.absent_wrong += int(bool(state.get("wrong")))
     t.drives_wrong += int(bool(state.get("wrong")))
     t.drives_right += int(bool(state.get("last_right")))
+    if drive.registered:
+        lo = min(int(drive.periods[0] * 5) * 20, 80)  # 40-59, 60-79, 80-100 %
+        key = f"{lo}-{lo + 19 if lo < 80 else 100} %"
+        cell = t.by_extent.setdefault(key, [0, 0])
+        cell[0] += 1
+        cell[1] += int(bool(state.get("last_right")))
     if "firm_at" in state:
         t.frames_to_firm.append(int(state["firm_at"]))  # type: ignore[call-overload]
 
@@ -175,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
                     "is not in the registry (0: never)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", choices=("today", "accumulated"), default=None)
+    ap.add_argument("--rule", default="", help="also a variant of the views' decision rule: "
+                    "ViewRule fields, e.g. floor_check=0,pool_new=128")  # fmt: skip
     ap.add_argument("--out", type=Path, default=Path("var/bench"))
     args = ap.parse_args(argv)
     if args.drives < 1 or args.frames < 1:
@@ -182,9 +195,13 @@ def main(argv: list[str] | None = None) -> int:
     gen = np.random.default_rng([args.seed, 19])
     registry = sorted(f"{int(x):04d}" for x in gen.choice(10000, 100, replace=False))
     reg_lamps = [RegistryLamp(u, unit_us=UNIT_US) for u in registry]
-    modes: dict[str, dict[str, bool]] = {"today": {}, "accumulated": {"accumulate": True}}
+    modes: dict[str, dict[str, object]] = {"today": {}, "accumulated": {"accumulate": True}}
+    if args.rule:  # a variant of the decision rule, e.g. "floor_check=0,pool_new=128"
+        fields = {k: type(getattr(ViewRule(), k))(float(v)) for k, v in
+                  (kv.split("=") for kv in args.rule.split(","))}  # fmt: skip
+        modes[f"accumulated {args.rule}"] = {"accumulate": True, "rule": ViewRule(**fields)}
     if args.only:
-        modes = {args.only: modes[args.only]}
+        modes = {m: kw for m, kw in modes.items() if m.startswith(args.only)}
     tallies = {m: Tally() for m in modes}
     t0 = time.perf_counter()
     periods: list[float] = []
@@ -228,6 +245,18 @@ def main(argv: list[str] | None = None) -> int:
             f"{t.absent_drives} | {np.median(t.cpu_ms):.1f} | {np.percentile(t.cpu_ms, 90):.1f} | "
             f"{max(t.cpu_ms):.1f} | {t.decodes} |"
         )
+    keys = sorted({k for t in tallies.values() for k in t.by_extent})
+    lines += [
+        "",
+        "registered drives right at the last frame, by the lamp's extent (of a period):",
+        "",
+        "| tracker | " + " | ".join(keys) + " |",
+        "|---" * (len(keys) + 1) + "|",
+    ]
+    for m, t in tallies.items():
+        cells = [t.by_extent.get(k, [0, 0]) for k in keys]
+        lines.append(f"| {m} | " + " | ".join(f"{_pct(c[1], c[0])} ({c[1]}/{c[0]})" for c in cells)
+                     + " |")  # fmt: skip
     lines.append("")
     lines.append(f"load {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     args.out.mkdir(parents=True, exist_ok=True)

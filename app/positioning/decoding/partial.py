@@ -70,6 +70,7 @@ class ViewRule:
     max_views: int = 6
     pool_new: int = 64  # outsiders a view adds to the lamp's pool (its best)
     pool_max: int = 128
+    floor_check: bool = True  # an outsider in no pool counts as fitting like the last one in
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,7 @@ def combine_views(
         k = min(rule.pool_new, v.out_rho.size) - 1
         floors.append(float(v.out_rho[k]) if k >= 0 and v.out_rho.size >= rule.pool_new
                       else (v.floor if k < 0 else float(v.out_rho[k])))  # fmt: skip
-    best_out = float(_log_residual(np.array(floors)).sum())
+    best_out = float(_log_residual(np.array(floors)).sum()) if rule.floor_check else math.inf
     if views.pool.size:
         best_out = min(best_out, float(_log_residual(views.pool_rho).sum(axis=1).min()))
     open_ratio = math.exp(min(best_out - float(res[c1]), 50.0))
