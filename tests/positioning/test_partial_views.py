@@ -90,6 +90,24 @@ def test_tracker_firms_up_a_lamp_seen_only_partially() -> None:
         assert got.ambiguous
 
 
+def test_at_most_one_tentative_lamp_gathers_a_view_per_frame() -> None:
+    calls: list[float] = []
+
+    def decode(reg: LampRegion) -> LampDecode:
+        calls.append(reg.center[1])
+        ev = view([0.9, 0.89, 0.5], {5000: 0.5})  # never decides (ratio 1.1)
+        return LampDecode("itf", "0001", None, 0.3, "itf-registry", ambiguous=True, evidence=ev)
+
+    tr = LampTracker(accumulate=True)
+    lamps = [_region(400, 300), _region(400, 800)]
+    tr.step(lamps, 1600, 1200, decode)
+    assert len(calls) == 2  # new lamps: both decoded
+    for _ in range(4):
+        calls.clear()
+        tr.step(lamps, 1600, 1200, decode)
+        assert len(calls) == 1
+
+
 # ---- rendered drives -------------------------------------------------------------------------
 
 REGISTRY = sorted(f"{int(x):04d}" for x in np.random.default_rng(19).choice(10000, 100, False))

@@ -1477,9 +1477,14 @@ class RegistryDecoder:
 
         res = None
         res_gamma = self.gamma
+        searched: dict[float, _Search] = {}  # pass 1 per gamma, for the view's evidence
         for gamma in self.gammas or (self.gamma,):
             dec = self if gamma == self.gamma else replace(self, gamma=gamma)
-            got = dec._decode_values(prof.values, other_axis, cands, context)
+            kept: list[_Search] = []
+            got = dec._decode_values(prof.values, other_axis, cands, context,
+                                     kept if self.partial_evidence else None)  # fmt: skip
+            if kept:
+                searched[gamma] = kept[0]
             if got is None or got.uid is None:
                 continue
             if res is None or not got.ambiguous:
@@ -1489,7 +1494,8 @@ class RegistryDecoder:
                 break
         view = None
         if self.partial_evidence and (res is None or res.uid is None or res.ambiguous):
-            view = self.view_evidence(prof.values, cands, context, first_gamma=res_gamma)
+            view = self.view_evidence(prof.values, cands, context, first_gamma=res_gamma,
+                                      searched=searched)  # fmt: skip
         if res is None or res.uid is None:
             if view is None:
                 return None
@@ -1518,21 +1524,29 @@ class RegistryDecoder:
         context: DecodeContext,
         *,
         first_gamma: float | None = None,
+        searched: dict[float, _Search] | None = None,
     ) -> PartialView | None:
         """:meth:`partial_view` of a profile through ``first_gamma`` (default ``gamma``), then
         the other ``gammas`` in turn until one gives a view whose best fit reaches
-        ``min_rho``; None if none does (or the profile shows a whole period)."""
+        ``min_rho``; None if none does (or the profile shows a whole period). ``searched``:
+        pass 1's search of this profile per gamma, where :meth:`decode` ran it already."""
         order = [first_gamma if first_gamma is not None else self.gamma]
         order += [g for g in self.gammas if g not in order]
         for gamma in order:
             dec = self if gamma == self.gamma else replace(self, gamma=gamma)
-            view = dec.partial_view(values, cands, context)
+            found = searched.get(gamma) if searched else None
+            view = dec.partial_view(values, cands, context, found=found)
             if view is not None and float(view.rho[view.best]) >= self.min_rho:
                 return view
         return None
 
     def partial_view(
-        self, values: FloatArray, cands: tuple[str, ...], context: DecodeContext
+        self,
+        values: FloatArray,
+        cands: tuple[str, ...],
+        context: DecodeContext,
+        *,
+        found: _Search | None = None,
     ) -> PartialView | None:
         """The evidence of one partial view (a profile spanning less than a code period) for
         :func:`app.positioning.decoding.partial.combine_views`: every candidate's best rho at
@@ -1541,10 +1555,12 @@ class RegistryDecoder:
         at the best candidate's kernel (the ``evidence_refit`` best of them refitted over the
         whole kernel family), with the fit every other outsider stays below. The profile is
         pass 1's (``edge_trim`` dropped at either end). None for a whole period in view, a
-        profile too short or flat, or no row time (the tau must be known)."""
+        profile too short or flat, or no row time (the tau must be known). ``found``: pass 1's
+        search of this profile (:meth:`_pass1`), if already run."""
         if not cands or context.row_time_us is None:
             return None
-        found = self._pass1(values, cands, context)
+        if found is None or found.cands != _valid_uids(tuple(cands)):
+            found = self._pass1(values, cands, context)
         if found is None or not found.results:
             return None
         best = found.results[0]
@@ -1655,10 +1671,14 @@ class RegistryDecoder:
         other_axis: Callable[[], FloatArray],
         cands: tuple[str, ...],
         context: DecodeContext,
+        keep: list[_Search] | None = None,
     ) -> RegistryMatch | None:
         """:meth:`decode` of one profile through this decoder's ``gamma``: passes 1 and 2, and
-        the other axis's profile (``other_axis()``) where this one gives no answer."""
+        the other axis's profile (``other_axis()``) where this one gives no answer; ``keep``:
+        given, pass 1's search of ``values`` is appended to it."""
         found = self._pass1(values, cands, context)
+        if keep is not None and found is not None:
+            keep.append(found)
         res = self._pass2(values, found, cands, context) if found is not None else None
         if self.axis_retry and (res is None or res.uid is None):
             # The region's stripe axis comes from local grey-level steps, which heavy blur

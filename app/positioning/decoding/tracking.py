@@ -21,7 +21,9 @@ frame: the decoder answers at most a tentative identity, with the view's evidenc
 (:func:`app.positioning.decoding.partial.combine_views`, at most ``rule.max_views`` views a
 lamp, the latest kept): once the combined evidence decides, the lamp's identity is firm
 (``method`` ``views``) and it is followed as any identified lamp; until then it keeps the
-tentative identity of its latest view (if that gave one). A lamp whose ``rule.max_views``
+tentative identity of its latest view (if that gave one). At most ``gather_per_frame``
+tentative lamps are decoded again in one frame (the others keep their identity and wait: a
+partial view costs the decoder 15-30 ms). A lamp whose ``rule.max_views``
 views still do not decide waits between tries as a failing one does. A re-verification's
 partial view is added to the lamp's views; the identity stays firm while they still decide it.
 
@@ -98,9 +100,12 @@ class LampTracker:
         max_retry_skip: int = MAX_RETRY_SKIP,
         accumulate: bool = False,
         rule: ViewRule | None = None,
+        gather_per_frame: int = 1,
     ) -> None:
         self.reverify_frames = reverify_frames
         self.accumulate = accumulate
+        self.gather_per_frame = gather_per_frame
+        self._gathered_now = 0
         self.rule = rule if rule is not None else ViewRule()
         self.decode_unreliable = decode_unreliable
         self.predict = predict
@@ -125,6 +130,7 @@ class LampTracker:
         out: list[TrackedLamp] = []
         tracks: list[_Track] = []
         taken: set[int] = set()
+        self._gathered_now = 0
         predicted = self._predicted()
         for reg in regions:
             reliable = centre_reliable(reg, width, height)
@@ -168,8 +174,11 @@ class LampTracker:
                 and match.ambiguous
                 and match.skip == 0
                 and (reliable or self.decode_unreliable)
+                and self._gathered_now < self.gather_per_frame
             )
-            if not gathering:  # (a tentative lamp gathering views is decoded again)
+            if gathering:
+                self._gathered_now += 1
+            else:  # (a tentative lamp gathering views is decoded again)
                 tracks.append(
                     _Track(match.uid, reg.center, size, match.age + 1, vel,
                            ambiguous=match.ambiguous, decode=match.decode, views=match.views,
@@ -184,6 +193,18 @@ class LampTracker:
             last = match.decode if match is not None else None
             tracks.append(_Track(uid, reg.center, size, age, vel, ambiguous=amb, decode=last))
             return TrackedLamp(reg, uid, "at-border", reliable, amb, last)
+        if (
+            self.accumulate
+            and match is not None
+            and not match.known
+            and match.views is not None
+            and match.skip == 0
+        ):  # an unnamed lamp gathering views: within the frame's budget
+            if self._gathered_now >= self.gather_per_frame:
+                tracks.append(_Track(None, reg.center, size, 0, vel, fails=match.fails,
+                                     views=match.views))  # fmt: skip
+                return TrackedLamp(reg, None, "undecoded", reliable)
+            self._gathered_now += 1
         if match is not None and not match.known and match.skip > 0:
             tracks.append(
                 _Track(
