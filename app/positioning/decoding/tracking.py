@@ -23,9 +23,10 @@ lamp, the latest kept): once the combined evidence decides, the lamp's identity 
 (``method`` ``views``) and it is followed as any identified lamp; until then it keeps the
 tentative identity of its latest view (if that gave one). At most ``gather_per_frame``
 tentative lamps are decoded again in one frame (the others keep their identity and wait: a
-partial view costs the decoder 15-30 ms). A lamp whose ``rule.max_views``
-views still do not decide waits between tries as a failing one does. A re-verification's
-partial view is added to the lamp's views; the identity stays firm while they still decide it.
+partial view costs the decoder 15-30 ms). A lamp whose ``rule.max_views`` views still do
+not decide waits: until its re-verification if tentatively named, else as a failing one.
+A re-verification's partial view is added to the lamp's views; the identity stays firm while
+they still decide it.
 
 One lamp cannot be in two places: a tentative identity that another lamp of the same frame
 holds firmly is not given (the server refuses an observation that names a lamp twice).
@@ -306,7 +307,11 @@ class LampTracker:
         if best is not None and uids is not None and best not in uids:
             best = None
         fails = (match.fails if match is not None else 0) + 1
-        skip = min(fails, self.max_retry_skip) if len(views.views) >= self.rule.max_views else 0
+        skip = 0
+        if len(views.views) >= self.rule.max_views:  # the views do not decide: wait, a named
+            # lamp until its re-verification (as without accumulation), an unnamed one as a
+            # failing lamp does
+            skip = self.reverify_frames if best is not None else min(fails, self.max_retry_skip)
         tent = replace(res, uid=best, ambiguous=True, evidence=None)
         tracks.append(
             _Track(best, reg.center, size, 0, vel, fails=fails, skip=skip,
