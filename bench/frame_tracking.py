@@ -50,6 +50,8 @@ class Tally:
     frames: int = 0
     positioned: int = 0
     wrong: int = 0
+    firm: int = 0  # lamps identified firmly and right (not tentative)
+    tentative: int = 0
     decodes: int = 0
 
 
@@ -106,6 +108,7 @@ def _locate(render: object, maps: list[MapLamp], tracker: LampTracker | None, t:
     truths = {tr.uid: tr for tr in r.truths if tr.visible}  # type: ignore[attr-defined]
     for d in res.decoded.lamps:
         if d.uid is None or d.ambiguous:
+            t.tentative += int(d.uid is not None)
             continue
         tr = truths.get(d.uid)
         if (
@@ -114,6 +117,8 @@ def _locate(render: object, maps: list[MapLamp], tracker: LampTracker | None, t:
             > 0.5 * tr.diameter_px
         ):
             t.wrong += 1
+        else:
+            t.firm += 1
     sol = res.solution
     if sol.ok and sol.position is not None:
         t.positioned += 1
@@ -157,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         f"seed {args.seed})",
         "",
         "| decoding | CPU ms / frame median | p90 | max | positioned | error cm mean | max | "
-        "wrong identities |",
-        "|---|---|---|---|---|---|---|---|",
+        "wrong identities | firm right / tentative (lamp-frames) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, t in (("every frame decoded", plain), ("tracked (LampTracker)", tracked),
                     ("tracked, partial views accumulated", accum)):  # fmt: skip
@@ -166,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(
             f"| {name} | {_q(t.cpu_ms, 50)} | {_q(t.cpu_ms, 90)} | {max(t.cpu_ms):.1f} | "
             f"{100 * t.positioned / t.frames:.1f} % | {np.mean(e) if e else float('nan'):.2f} | "
-            f"{max(e) if e else float('nan'):.2f} | {t.wrong} |"
+            f"{max(e) if e else float('nan'):.2f} | {t.wrong} | {t.firm} / {t.tentative} |"
         )
     lines.append("")
     lines.append(

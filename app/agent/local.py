@@ -259,8 +259,17 @@ class LocalDecoder:
         if regions is None:
             regions = detect_regions(image)
         h, w = image.shape[:2]
+        gatherer = next((d for d in self._chain if isinstance(d, RegistryDecoder)
+                         and d.partial_evidence), None)  # fmt: skip
+        gather = None
+        if gatherer is not None:
+
+            def gather(reg: LampRegion) -> LampDecode | None:
+                res = gatherer.gather(image, reg, self._ctx)
+                return res if res is not None else self._first(image, reg)
+
         lamps = self.tracker.step(
-            regions, w, h, lambda reg: self._first(image, reg), self._ctx.uids
+            regions, w, h, lambda reg: self._first(image, reg), self._ctx.uids, gather=gather
         )
         out = [self._seen(lamp) for lamp in lamps]
         self.last_ms = (time.perf_counter() - t0) * 1e3

@@ -200,9 +200,18 @@ def decode_image(
     )
     order = sorted(regions, key=lambda r: -(r.bbox[2] * r.bbox[3]))[: max(int(max_lamps), 0)]
     if tracker is not None:
+        gatherer = next((d for d in chain if isinstance(d, RegistryDecoder)
+                         and d.partial_evidence), None)  # fmt: skip
+        gather = None
+        if gatherer is not None:
+
+            def gather(reg: LampRegion) -> LampDecode | None:
+                res = gatherer.gather(img, reg, ctx)
+                return res if res is not None else first_firm(chain, img, reg, ctx)
+
         tracked = tracker.step(
             order, img.shape[1], img.shape[0], lambda reg: first_firm(chain, img, reg, ctx),
-            ctx.uids,
+            ctx.uids, gather=gather,
         )  # fmt: skip
         lamps = [_tracked_lamp(t, row_time_us) for t in tracked]
     else:

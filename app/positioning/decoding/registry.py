@@ -1517,6 +1517,24 @@ class RegistryDecoder:
             evidence=view,
         )
 
+    def gather(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext
+    ) -> LampDecode | None:
+        """A partial view's evidence alone (no single-view decision: ``uid`` None, flagged
+        ambiguous), for a lamp tracker that gathers the views of a lamp it already follows
+        (:class:`app.positioning.decoding.tracking.LampTracker`, ``gather``); where the view
+        is not partial (or gives no evidence), :meth:`decode`."""
+        cands = self.candidates(context)
+        if not cands:
+            return None
+        prof = stripe_profile(image, region, chord_fraction=self.chord_fraction, margin=1.0)
+        view = self.view_evidence(prof.values, cands, context)
+        if view is None:
+            return self.decode(image, region, context)
+        return LampDecode(kind="itf", uid=None, frequency_hz=None, confidence=0.0,
+                          decoder=self.name, tau_lines=view.tau_lines, ambiguous=True,
+                          evidence=view)  # fmt: skip
+
     def view_evidence(
         self,
         values: FloatArray,

@@ -125,9 +125,13 @@ class LampTracker:
         height: int,
         decode: Callable[[LampRegion], LampDecode | None],
         uids: frozenset[str] | None = None,
+        gather: Callable[[LampRegion], LampDecode | None] | None = None,
     ) -> list[TrackedLamp]:
         """One frame (``width`` x ``height``): every region, identified from the tracks or by
-        ``decode``; a decoded UID outside ``uids`` (where given) is not taken."""
+        ``decode``; a decoded UID outside ``uids`` (where given) is not taken. ``gather``
+        (with ``accumulate``): what a lamp gathering partial views is decoded with instead of
+        ``decode``, the view's evidence alone (cheaper; it falls back to ``decode`` itself where
+        the view is no longer partial)."""
         out: list[TrackedLamp] = []
         tracks: list[_Track] = []
         taken: set[int] = set()
@@ -148,7 +152,15 @@ class LampTracker:
             if kept is not None:
                 out.append(kept)
                 continue
-            out.append(self._decoded(match, reg, size, vel, reliable, decode, uids, tracks))
+            gathering = (
+                gather is not None
+                and self.accumulate
+                and match is not None
+                and match.views is not None
+                and (match.ambiguous or match.uid is None)
+            )
+            dec = gather if gathering and gather is not None else decode
+            out.append(self._decoded(match, reg, size, vel, reliable, dec, uids, tracks))
         self._tracks = tracks
         # one lamp cannot be in two places: a tentative identity that another lamp of the
         # frame holds firmly is not given (the lamp keeps it in its track, for its views)
@@ -304,6 +316,8 @@ class LampTracker:
         # as its lookalike more often), and tries again in the next frame until it holds
         # max_views
         best = res.uid
+        if best is None and match is not None and match.ambiguous:
+            best = match.uid  # (a view that names nothing keeps the lamp's tentative name)
         if best is not None and uids is not None and best not in uids:
             best = None
         fails = (match.fails if match is not None else 0) + 1
