@@ -57,6 +57,10 @@ class PartialView:
     #: (the decoder's scoring bound to the view), for :func:`combine_views` to score the
     #: outsiders that other views kept
     rescore: Callable[[NDArray[np.int64]], NDArray[np.float64]] | None = None
+    #: the UIDs (indices) whose code matches a UID's over the tau this view sees, at that
+    #: UID's best phase here (:func:`app.positioning.decoding.registry.partial_lookalikes`;
+    #: None: the view sees no whole tau)
+    lookalikes: Callable[[int], NDArray[np.intp] | None] | None = None
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,7 @@ class ViewRule:
     pool_new: int = 64  # outsiders a view adds to the lamp's pool (its best)
     pool_max: int = 128
     floor_check: bool = True  # an outsider in no pool counts as fitting like the last one in
+    lookalikes_max: int = 256  # outsiders matching the best candidate over every view
 
 
 @dataclass(frozen=True)
@@ -143,6 +148,29 @@ def _fit(view: PartialView, uids: NDArray[np.int64]) -> NDArray[np.float64]:
     return np.asarray(view.rescore(uids), dtype=np.float64)
 
 
+def _lookalikes_of_all(
+    views: Sequence[PartialView], uid: int, cands: tuple[str, ...], rule: ViewRule
+) -> NDArray[np.int64] | None:
+    """The UIDs outside ``cands`` that match ``uid``'s code over every view (their
+    intersection); None if more than ``rule.lookalikes_max`` (or a view sees no whole tau)."""
+    inter: NDArray[np.int64] | None = None
+    for v in views:
+        if v.lookalikes is None:
+            continue
+        got = v.lookalikes(uid)
+        if got is None:
+            return None
+        g = np.asarray(got, dtype=np.int64)
+        inter = g if inter is None else np.intersect1d(inter, g, assume_unique=True)
+        if inter.size == 0:
+            return inter
+    if inter is None:
+        return np.zeros(0, dtype=np.int64)
+    inside = np.fromiter((int(c) for c in cands), dtype=np.int64, count=len(cands))
+    out = np.setdiff1d(inter, np.append(inside, uid), assume_unique=False)
+    return out if out.size <= rule.lookalikes_max else None
+
+
 def combine_views(
     views: Sequence[PartialView] | Views, rule: ViewRule = ViewRule()
 ) -> ViewsDecision:
@@ -179,6 +207,19 @@ def combine_views(
         best_out = min(best_out, float(_log_residual(views.pool_rho).sum(axis=1).min()))
     open_ratio = math.exp(min(best_out - float(res[c1]), 50.0))
     reasons: list[str] = []
+    if ratio >= rule.min_ratio and open_ratio >= rule.open_ratio and n >= rule.min_views:
+        # the outsiders whose code matches the best candidate's over what every view sees
+        # (at its phase there): none of the views can tell them from it, whatever the pool
+        # and the floors say (a lamp missing from the registry is one of them)
+        same = _lookalikes_of_all(vs, int(cands[c1]), cands, rule)
+        if same is None:
+            reasons.append("lookalikes over every view: too many")
+        elif same.size:
+            fits = np.zeros(same.size)
+            for v in vs:
+                fits += _log_residual(_fit(v, same))
+            best_out = min(best_out, float(fits.min()))
+            open_ratio = math.exp(min(best_out - float(res[c1]), 50.0))
     if n < rule.min_views:
         reasons.append(f"{n} view(s) < {rule.min_views}")
     if ratio < rule.min_ratio:

@@ -1652,7 +1652,27 @@ class RegistryDecoder:
             reversed_=bool(best[2]),
             tau_lines=float(tau),
             rescore=functools.partial(self.fit_at, fold, best[3], found.exposure_tau),
+            lookalikes=functools.partial(
+                self.view_lookalikes, fold, best[3], found.exposure_tau, fold.n_lines / tau
+            ),  # fmt: skip
         )
+
+    def view_lookalikes(
+        self,
+        fold: _Fold,
+        kernel: tuple[str, float],
+        exposure_tau: float,
+        seen_tau: float,
+        uid: int,
+    ) -> NDArray[np.intp] | None:
+        """:func:`partial_lookalikes` of ``uid`` (an index) on a partial view, at ``uid``'s
+        best phase and direction there (at ``kernel``); None if the view sees no whole tau."""
+        g = templates(np.array([uid, uid], dtype=np.intp), self.bins_per_tau)
+        k = kernel_one(kernel[0], round(float(kernel[1]), 4), g.shape[1],
+                       round(float(exposure_tau), 3))  # fmt: skip
+        rho, ph = self._score(fold, g * k, np.array([0, 1], dtype=np.intp))
+        d = int(np.argmax(rho))
+        return partial_lookalikes(uid, float(ph[d]) / self.bins_per_tau, bool(d), seen_tau)
 
     def fit_at(
         self, fold: _Fold, kernel: tuple[str, float], exposure_tau: float, uids: NDArray[np.int64]
