@@ -55,6 +55,26 @@ def test_a_missing_lamp_that_fits_every_view_blocks_its_lookalike() -> None:
     assert dec.uid is None and dec.best_uid == "0001" and dec.open_ratio < 1.5
 
 
+def test_an_outsider_matching_every_view_blocks_even_unkept() -> None:
+    # 7777 matches the best candidate's code over what both views see (their lookalikes), but
+    # neither view's outsider search kept it: it is scored all the same
+    fits = {7777: 0.97}
+
+    def with_like(v: PartialView, like: list[int]) -> PartialView:
+        return PartialView(v.cands, v.rho, v.out_uids, v.out_rho, v.floor, v.seen_tau, v.best,
+                           v.reversed_, v.tau_lines,
+                           lambda q: np.array([fits.get(int(u), 0.3) for u in q]),
+                           lambda uid: np.array(like, dtype=np.intp))  # fmt: skip
+
+    a = with_like(view([0.97, 0.5, 0.5], {5000: 0.5}), [1, 7777, 8000])
+    b = with_like(view([0.97, 0.5, 0.5], {5001: 0.5}), [7777, 9000])
+    dec = combine_views([a, b])
+    assert dec.uid is None and dec.open_ratio == pytest.approx(1.0, abs=1e-4), dec
+    # without it among the lookalikes of one view, the views decide
+    c = with_like(view([0.97, 0.5, 0.5], {5001: 0.5}), [9000])
+    assert combine_views([a, c]).uid == "0001"
+
+
 def test_views_and_outsider_pool_stay_bounded() -> None:
     rule = ViewRule(max_views=3, pool_new=4, pool_max=6)
     acc = Views()
