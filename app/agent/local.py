@@ -265,8 +265,7 @@ class LocalDecoder:
         if gatherer is not None:
 
             def gather(reg: LampRegion) -> LampDecode | None:
-                res = gatherer.gather(image, reg, self._ctx)
-                return res if res is not None else self._first(image, reg)
+                return gatherer.gather(image, reg, self._ctx)
 
         lamps = self.tracker.step(
             regions, w, h, lambda reg: self._first(image, reg), self._ctx.uids, gather=gather

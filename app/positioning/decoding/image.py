@@ -206,8 +206,7 @@ def decode_image(
         if gatherer is not None:
 
             def gather(reg: LampRegion) -> LampDecode | None:
-                res = gatherer.gather(img, reg, ctx)
-                return res if res is not None else first_firm(chain, img, reg, ctx)
+                return gatherer.gather(img, reg, ctx)
 
         tracked = tracker.step(
             order, img.shape[1], img.shape[0], lambda reg: first_firm(chain, img, reg, ctx),

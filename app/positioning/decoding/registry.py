@@ -1523,13 +1523,16 @@ class RegistryDecoder:
         """A partial view's evidence alone (no single-view decision: ``uid`` None, flagged
         ambiguous), for a lamp tracker that gathers the views of a lamp it already follows
         (:class:`app.positioning.decoding.tracking.LampTracker`, ``gather``); where the view
-        is not partial (or gives no evidence), :meth:`decode`."""
+        is not partial, :meth:`decode`; None for a partial view without evidence."""
         cands = self.candidates(context)
         if not cands:
             return None
         prof = stripe_profile(image, region, chord_fraction=self.chord_fraction, margin=1.0)
         view = self.view_evidence(prof.values, cands, context)
         if view is None:
+            taus = self.tau_for(cands, context, prof.values)
+            if taus and prof.values.size < FRAME_TAU * tau_median(taus):
+                return None  # still a partial view, but one that says nothing
             return self.decode(image, region, context)
         return LampDecode(kind="itf", uid=None, frequency_hz=None, confidence=0.0,
                           decoder=self.name, tau_lines=view.tau_lines, ambiguous=True,

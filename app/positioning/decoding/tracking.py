@@ -263,12 +263,19 @@ class LampTracker:
         elif match is not None and match.known:
             # re-verification failed: keep the lamp one more frame
             uid, amb = match.uid, match.ambiguous
-            tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=match.decode))
+            fails = skip = 0
+            if self.accumulate and amb:  # a tentative lamp's view said nothing: wait a little
+                fails = match.fails + 1
+                skip = min(fails, self.max_retry_skip)
+            tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=match.decode,
+                                 views=match.views, fails=fails, skip=skip))  # fmt: skip
             answer = res if res is not None else match.decode
         else:
             fails = (match.fails if match is not None else 0) + 1
             skip = min(fails, self.max_retry_skip)
-            tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip))
+            views = match.views if match is not None else None
+            tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip,
+                                 views=views))  # fmt: skip
         method = res.decoder if res is not None else "undecoded"
         return TrackedLamp(reg, uid, method, reliable, uid is not None and amb, answer)
 
