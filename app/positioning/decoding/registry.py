@@ -1493,7 +1493,9 @@ class RegistryDecoder:
             if not got.ambiguous:
                 break
         view = None
-        if self.partial_evidence and (res is None or res.uid is None or res.ambiguous):
+        # (a firm answer from less than a period too: the tracker has its views confirm it)
+        partial = res is None or prof.values.size < FRAME_TAU * res.tau_lines
+        if self.partial_evidence and (res is None or res.uid is None or res.ambiguous or partial):
             view = self.view_evidence(prof.values, cands, context, first_gamma=res_gamma,
                                       searched=searched)  # fmt: skip
         if res is None or res.uid is None:

@@ -28,6 +28,10 @@ not decide waits: until its re-verification if tentatively named, else as a fail
 A re-verification's partial view is added to the lamp's views; the identity stays firm while
 they still decide it.
 
+A firm answer from a single partial view (the decoder's own partial-view decision) is taken
+as that view's tentative identity: it becomes firm once the views decide it (on issue 19's
+domain one lamp missing from the registry in 300 was firmed up as a lookalike by one view).
+
 One lamp cannot be in two places: a tentative identity that another lamp of the same frame
 holds firmly is not given (the server refuses an observation that names a lamp twice).
 
@@ -250,6 +254,7 @@ class LampTracker:
         if self.accumulate:
             view = res.evidence if res is not None else None
             if res is not None and isinstance(view, PartialView):
+                # (a firm answer from one partial view, too: its views must confirm it)
                 return self._gathered(match, reg, size, vel, reliable, res, view, uids, tracks)
             if res is not None and res.uid is None and not _is_fdma(res):
                 res = None  # (an answer without identity nor evidence)
