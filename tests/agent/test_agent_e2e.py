@@ -301,7 +301,9 @@ def test_a_lamp_added_and_moved_through_the_api_reaches_the_agent_over_ingest(
             before[name] = max(before.get(name, 0), rec["lamps_seen"])
     assert len(before) == 10, before
     between = [r for r in records if added < r["ts"] < moved_at]
-    more = [r for r in between if r["lamps_seen"] == before[r["source"][-6:]] + 1]
+    # (at least one more: with the new lamp registered, a lamp seen only in partial views may
+    # also be told from it, and firmed up from its views, where it could not before)
+    more = [r for r in between if r["lamps_seen"] >= before[r["source"][-6:]] + 1]
     assert more and more[0]["ts"] < added + 1.0, "the next frames decode the new lamp"
     assert len(more) >= 0.8 * len(between), (len(more), len(between))
     assert all(r["lamps_used"] == r["lamps_seen"] for r in more)  # and their fixes use it

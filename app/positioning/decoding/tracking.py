@@ -110,7 +110,7 @@ class LampTracker:
         self.reverify_frames = reverify_frames
         self.accumulate = accumulate
         self.gather_per_frame = gather_per_frame
-        self._gathered_now = 0
+        self._may_gather: set[int] = set()
         self.rule = rule if rule is not None else ViewRule()
         self.decode_unreliable = decode_unreliable
         self.predict = predict
@@ -139,18 +139,24 @@ class LampTracker:
         out: list[TrackedLamp] = []
         tracks: list[_Track] = []
         taken: set[int] = set()
-        self._gathered_now = 0
         predicted = self._predicted()
+        matched: list[tuple[LampRegion, bool, float, _Track | None]] = []
         for reg in regions:
             reliable = centre_reliable(reg, width, height)
+            size = float(max(reg.bbox[2], reg.bbox[3]))
+            match = None
+            if not reg.too_small:
+                match = self._match(reg.center, size, taken, predicted)
+                if match is not None:
+                    taken.add(id(match))
+            matched.append((reg, reliable, size, match))
+        self._may_gather = self._gatherers(matched)
+        for reg, reliable, size, match in matched:
             if reg.too_small:
                 out.append(TrackedLamp(reg, None, "too-small", reliable))
                 continue
-            size = float(max(reg.bbox[2], reg.bbox[3]))
-            match = self._match(reg.center, size, taken, predicted)
             vel = None
             if match is not None:
-                taken.add(id(match))
                 vel = (reg.center[0] - match.center[0], reg.center[1] - match.center[1])
             kept = self._kept(match, reg, size, vel, reliable, tracks)
             if kept is not None:
@@ -174,6 +180,24 @@ class LampTracker:
             for t in out
         ]
 
+    def _gatherers(self, matched: list[tuple[LampRegion, bool, float, _Track | None]]) -> set[int]:
+        """The tracks (ids) that gather a partial view in this frame: of those that may (a
+        tentative or unnamed lamp with views, not waiting), the ``gather_per_frame`` with the
+        fewest views (a lamp that never decides does not hold the others back)."""
+        if not self.accumulate:
+            return set()
+        ready: list[tuple[int, int, int]] = []
+        for k, (_, reliable, _, m) in enumerate(matched):
+            if m is None or m.skip != 0 or not (reliable or self.decode_unreliable):
+                continue
+            tentative = m.known and m.ambiguous and m.age < self.reverify_frames
+            unnamed = not m.known and m.views is not None
+            if tentative or unnamed:
+                n = len(m.views.views) if m.views is not None else 0
+                ready.append((n, k, id(m)))
+        ready.sort()
+        return {t for _, _, t in ready[: self.gather_per_frame]}
+
     def _kept(
         self,
         match: _Track | None,
@@ -186,16 +210,7 @@ class LampTracker:
         """The region answered without decoding it (its track's identity, a lamp at the
         border only followed, a failing one waiting), else None."""
         if match is not None and match.known and match.age < self.reverify_frames:
-            gathering = (
-                self.accumulate
-                and match.ambiguous
-                and match.skip == 0
-                and (reliable or self.decode_unreliable)
-                and self._gathered_now < self.gather_per_frame
-            )
-            if gathering:
-                self._gathered_now += 1
-            else:  # (a tentative lamp gathering views is decoded again)
+            if id(match) not in self._may_gather:  # (a lamp gathering views is decoded again)
                 tracks.append(
                     _Track(match.uid, reg.center, size, match.age + 1, vel,
                            ambiguous=match.ambiguous, decode=match.decode, views=match.views,
@@ -217,11 +232,10 @@ class LampTracker:
             and match.views is not None
             and match.skip == 0
         ):  # an unnamed lamp gathering views: within the frame's budget
-            if self._gathered_now >= self.gather_per_frame:
+            if id(match) not in self._may_gather:
                 tracks.append(_Track(None, reg.center, size, 0, vel, fails=match.fails,
                                      views=match.views))  # fmt: skip
                 return TrackedLamp(reg, None, "undecoded", reliable)
-            self._gathered_now += 1
         if match is not None and not match.known and match.skip > 0:
             tracks.append(
                 _Track(
