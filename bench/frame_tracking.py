@@ -5,8 +5,9 @@ position error, lamps identified and wrong identities.
 Each drive is one camera (its imaging settings drawn once from the randomised domain, as a
 real camera keeps them) over seed A's 3 x 3 bed: 10 Hz frames, the robot at 0.3 m/s turning
 2 degrees a frame, its camera's tilt wandering 0.3 degrees a frame (up to 3), motion blur up
-to 6 px, gravity given. Both decoders see the same frames, in
-one run, frame after frame alternating (the machine is shared).
+to 6 px, gravity given. All three (every frame decoded; tracked as the service ran it;
+tracked with partial views accumulated, ``LampTracker(accumulate=True)``, as it runs it now)
+see the same frames, in one run, frame after frame alternating (the machine is shared).
 
     python -m bench.frame_tracking            # 12 drives x 20 frames
     python -m bench.frame_tracking --drives 4 --frames 10
@@ -49,6 +50,8 @@ class Tally:
     frames: int = 0
     positioned: int = 0
     wrong: int = 0
+    firm: int = 0  # lamps identified firmly and right (not tentative)
+    tentative: int = 0
     decodes: int = 0
 
 
@@ -105,6 +108,7 @@ def _locate(render: object, maps: list[MapLamp], tracker: LampTracker | None, t:
     truths = {tr.uid: tr for tr in r.truths if tr.visible}  # type: ignore[attr-defined]
     for d in res.decoded.lamps:
         if d.uid is None or d.ambiguous:
+            t.tentative += int(d.uid is not None)
             continue
         tr = truths.get(d.uid)
         if (
@@ -113,6 +117,8 @@ def _locate(render: object, maps: list[MapLamp], tracker: LampTracker | None, t:
             > 0.5 * tr.diameter_px
         ):
             t.wrong += 1
+        else:
+            t.firm += 1
     sol = res.solution
     if sol.ok and sol.position is not None:
         t.positioned += 1
@@ -135,45 +141,51 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.drives < 1 or args.frames < 2:
         ap.error("--drives >= 1 and --frames >= 2")
-    plain, tracked = Tally(), Tally()
+    plain, tracked, accum = Tally(), Tally(), Tally()
     t0 = time.perf_counter()
     for dr in range(args.drives):
         maps, frames = _drive(args.seed + dr, args.frames)
-        tracker = LampTracker(decode_unreliable=False)  # as the service runs it
+        tracker = LampTracker(decode_unreliable=False)  # as the service ran it
+        # as it runs it now: partial views accumulated over frames
+        acc_tracker = LampTracker(decode_unreliable=False, accumulate=True)
         # one warm-up decode of the drive's camera for both (its tables), outside the timings
         locate_image(frames[0][0].image, frames[0][0].camera, maps)  # type: ignore[attr-defined]
         for render, _pose in frames:
             _locate(render, maps, None, plain)
             _locate(render, maps, tracker, tracked)
+            _locate(render, maps, acc_tracker, accum)
         tracked.decodes += tracker.decodes
+        accum.decodes += acc_tracker.decodes
         print(f"  drive {dr + 1}/{args.drives} ({time.perf_counter() - t0:.0f} s)", flush=True)
     lines = [
         f"# Lamp tracking over whole frames ({args.drives} drives x {args.frames} frames, "
         f"seed {args.seed})",
         "",
         "| decoding | CPU ms / frame median | p90 | max | positioned | error cm mean | max | "
-        "wrong identities |",
-        "|---|---|---|---|---|---|---|---|",
+        "wrong identities | firm right / tentative (lamp-frames) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, t in (("every frame decoded", plain), ("tracked (LampTracker)", tracked)):
+    for name, t in (("every frame decoded", plain), ("tracked (LampTracker)", tracked),
+                    ("tracked, partial views accumulated", accum)):  # fmt: skip
         e = t.err_cm
         lines.append(
             f"| {name} | {_q(t.cpu_ms, 50)} | {_q(t.cpu_ms, 90)} | {max(t.cpu_ms):.1f} | "
             f"{100 * t.positioned / t.frames:.1f} % | {np.mean(e) if e else float('nan'):.2f} | "
-            f"{max(e) if e else float('nan'):.2f} | {t.wrong} |"
+            f"{max(e) if e else float('nan'):.2f} | {t.wrong} | {t.firm} / {t.tentative} |"
         )
     lines.append("")
     lines.append(
-        f"tracked: {tracked.decodes} decoder runs for {tracked.frames} frames; ratio of median "
+        f"tracked: {tracked.decodes} decoder runs for {tracked.frames} frames (accumulating: "
+        f"{accum.decodes}); ratio of median "
         f"CPU {np.median(tracked.cpu_ms) / np.median(plain.cpu_ms):.2f}; load "
         f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}"
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    top = float(np.percentile(plain.cpu_ms + tracked.cpu_ms, 95))
+    top = float(np.percentile(plain.cpu_ms + tracked.cpu_ms + accum.cpu_ms, 95))
     ks = [round(top * i / 20, 1) for i in range(21)]
     cdf = {
         name: [100.0 * float(np.mean(np.asarray(t.cpu_ms) <= k)) for k in ks]
-        for name, t in (("every frame", plain), ("tracked", tracked))
+        for name, t in (("every frame", plain), ("tracked", tracked), ("accumulating", accum))
     }
     plot_path = args.out / "frame_tracking_cpu.png"
     plot(plot_path, "frames decoded within a CPU time", ks, cdf, xlabel="CPU ms per frame",

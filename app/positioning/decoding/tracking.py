@@ -15,6 +15,26 @@ reliable (cut by the border) is not decoded at all, only followed. ``predict`` F
 An FDMA lamp (identified by the frequency its decoder measured, no UID) is followed with its
 decoder's answer the same way.
 
+With ``accumulate``, a lamp seen only in partial views (less than a code period in any one
+frame: the decoder answers at most a tentative identity, with the view's evidence,
+``LampDecode.evidence``) is decoded again in each frame and its views' evidence combined
+(:func:`app.positioning.decoding.partial.combine_views`, at most ``rule.max_views`` views a
+lamp, the latest kept): once the combined evidence decides, the lamp's identity is firm
+(``method`` ``views``) and it is followed as any identified lamp; until then it keeps the
+tentative identity of its latest view (if that gave one). At most ``gather_per_frame``
+tentative lamps are decoded again in one frame (the others keep their identity and wait: a
+partial view costs the decoder 15-30 ms). A lamp whose ``rule.max_views`` views still do
+not decide waits: until its re-verification if tentatively named, else as a failing one.
+A re-verification's partial view is added to the lamp's views; the identity stays firm while
+they still decide it.
+
+A firm answer from a single partial view (the decoder's own partial-view decision) is taken
+as that view's tentative identity: it becomes firm once the views decide it (on issue 19's
+domain one lamp missing from the registry in 300 was firmed up as a lookalike by one view).
+
+One lamp cannot be in two places: a tentative identity that another lamp of the same frame
+holds firmly is not given (the server refuses an observation that names a lamp twice).
+
 Pure: the caller passes the regions and a ``decode`` function for one region; frames are
 taken in order (the caller keeps one tracker per camera and resets it when frames stop
 following each other: a gap in time, another registry).
@@ -23,11 +43,12 @@ following each other: a gap in time, another registry).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from app.positioning.decoding.base import LampDecode
+from app.positioning.decoding.partial import PartialView, ViewRule, Views, combine_views
 from app.positioning.decoding.roi import LampRegion, centre_reliable
 
 #: Frames a lamp that keeps failing waits between tries, at most.
@@ -60,6 +81,7 @@ class _Track:
     skip: int = 0
     ambiguous: bool = False
     decode: LampDecode | None = None
+    views: Views | None = None
 
     @property
     def known(self) -> bool:
@@ -81,8 +103,15 @@ class LampTracker:
         decode_unreliable: bool = True,
         predict: bool = True,
         max_retry_skip: int = MAX_RETRY_SKIP,
+        accumulate: bool = False,
+        rule: ViewRule | None = None,
+        gather_per_frame: int = 1,
     ) -> None:
         self.reverify_frames = reverify_frames
+        self.accumulate = accumulate
+        self.gather_per_frame = gather_per_frame
+        self._may_gather: set[int] = set()
+        self.rule = rule if rule is not None else ViewRule()
         self.decode_unreliable = decode_unreliable
         self.predict = predict
         self.max_retry_skip = max_retry_skip
@@ -100,31 +129,74 @@ class LampTracker:
         height: int,
         decode: Callable[[LampRegion], LampDecode | None],
         uids: frozenset[str] | None = None,
+        gather: Callable[[LampRegion], LampDecode | None] | None = None,
     ) -> list[TrackedLamp]:
         """One frame (``width`` x ``height``): every region, identified from the tracks or by
-        ``decode``; a decoded UID outside ``uids`` (where given) is not taken."""
+        ``decode``; a decoded UID outside ``uids`` (where given) is not taken. ``gather``
+        (with ``accumulate``): what a lamp gathering partial views is decoded with instead of
+        ``decode``, the view's evidence alone (cheaper; it falls back to ``decode`` itself where
+        the view is no longer partial)."""
         out: list[TrackedLamp] = []
         tracks: list[_Track] = []
         taken: set[int] = set()
         predicted = self._predicted()
+        matched: list[tuple[LampRegion, bool, float, _Track | None]] = []
         for reg in regions:
             reliable = centre_reliable(reg, width, height)
+            size = float(max(reg.bbox[2], reg.bbox[3]))
+            match = None
+            if not reg.too_small:
+                match = self._match(reg.center, size, taken, predicted)
+                if match is not None:
+                    taken.add(id(match))
+            matched.append((reg, reliable, size, match))
+        self._may_gather = self._gatherers(matched)
+        for reg, reliable, size, match in matched:
             if reg.too_small:
                 out.append(TrackedLamp(reg, None, "too-small", reliable))
                 continue
-            size = float(max(reg.bbox[2], reg.bbox[3]))
-            match = self._match(reg.center, size, taken, predicted)
             vel = None
             if match is not None:
-                taken.add(id(match))
                 vel = (reg.center[0] - match.center[0], reg.center[1] - match.center[1])
             kept = self._kept(match, reg, size, vel, reliable, tracks)
             if kept is not None:
                 out.append(kept)
                 continue
-            out.append(self._decoded(match, reg, size, vel, reliable, decode, uids, tracks))
+            gathering = (
+                gather is not None
+                and self.accumulate
+                and match is not None
+                and match.views is not None
+                and (match.ambiguous or match.uid is None)
+            )
+            dec = gather if gathering and gather is not None else decode
+            out.append(self._decoded(match, reg, size, vel, reliable, dec, uids, tracks))
         self._tracks = tracks
-        return out
+        # one lamp cannot be in two places: a tentative identity that another lamp of the
+        # frame holds firmly is not given (the lamp keeps it in its track, for its views)
+        firm = {t.uid for t in out if t.uid is not None and not t.ambiguous}
+        return [
+            replace(t, uid=None, ambiguous=False) if t.ambiguous and t.uid in firm else t
+            for t in out
+        ]
+
+    def _gatherers(self, matched: list[tuple[LampRegion, bool, float, _Track | None]]) -> set[int]:
+        """The tracks (ids) that gather a partial view in this frame: of those that may (a
+        tentative or unnamed lamp with views, not waiting), the ``gather_per_frame`` with the
+        fewest views (a lamp that never decides does not hold the others back)."""
+        if not self.accumulate:
+            return set()
+        ready: list[tuple[int, int, int]] = []
+        for k, (_, reliable, _, m) in enumerate(matched):
+            if m is None or m.skip != 0 or not (reliable or self.decode_unreliable):
+                continue
+            tentative = m.known and m.ambiguous and m.age < self.reverify_frames
+            unnamed = not m.known and m.views is not None
+            if tentative or unnamed:
+                n = len(m.views.views) if m.views is not None else 0
+                ready.append((n, k, id(m)))
+        ready.sort()
+        return {t for _, _, t in ready[: self.gather_per_frame]}
 
     def _kept(
         self,
@@ -138,11 +210,14 @@ class LampTracker:
         """The region answered without decoding it (its track's identity, a lamp at the
         border only followed, a failing one waiting), else None."""
         if match is not None and match.known and match.age < self.reverify_frames:
-            tracks.append(
-                _Track(match.uid, reg.center, size, match.age + 1, vel,
-                       ambiguous=match.ambiguous, decode=match.decode)
-            )  # fmt: skip
-            return TrackedLamp(reg, match.uid, "tracked", reliable, match.ambiguous, match.decode)
+            if id(match) not in self._may_gather:  # (a lamp gathering views is decoded again)
+                tracks.append(
+                    _Track(match.uid, reg.center, size, match.age + 1, vel,
+                           ambiguous=match.ambiguous, decode=match.decode, views=match.views,
+                           skip=max(match.skip - 1, 0), fails=match.fails)
+                )  # fmt: skip
+                return TrackedLamp(reg, match.uid, "tracked", reliable, match.ambiguous,
+                                   match.decode)  # fmt: skip
         if not reliable and not self.decode_unreliable:
             uid = match.uid if match is not None else None
             age = match.age + 1 if match is not None else 0
@@ -150,9 +225,29 @@ class LampTracker:
             last = match.decode if match is not None else None
             tracks.append(_Track(uid, reg.center, size, age, vel, ambiguous=amb, decode=last))
             return TrackedLamp(reg, uid, "at-border", reliable, amb, last)
+        if (
+            self.accumulate
+            and match is not None
+            and not match.known
+            and match.views is not None
+            and match.skip == 0
+        ):  # an unnamed lamp gathering views: within the frame's budget
+            if id(match) not in self._may_gather:
+                tracks.append(_Track(None, reg.center, size, 0, vel, fails=match.fails,
+                                     views=match.views))  # fmt: skip
+                return TrackedLamp(reg, None, "undecoded", reliable)
         if match is not None and not match.known and match.skip > 0:
             tracks.append(
-                _Track(None, reg.center, size, 0, vel, fails=match.fails, skip=match.skip - 1)
+                _Track(
+                    None,
+                    reg.center,
+                    size,
+                    0,
+                    vel,
+                    fails=match.fails,
+                    skip=match.skip - 1,
+                    views=match.views,
+                )
             )
             return TrackedLamp(reg, None, "undecoded", reliable)
         return None
@@ -170,6 +265,13 @@ class LampTracker:
     ) -> TrackedLamp:
         self.decodes += 1
         res = decode(reg)
+        if self.accumulate:
+            view = res.evidence if res is not None else None
+            if res is not None and isinstance(view, PartialView):
+                # (a firm answer from one partial view, too: its views must confirm it)
+                return self._gathered(match, reg, size, vel, reliable, res, view, uids, tracks)
+            if res is not None and res.uid is None and not _is_fdma(res):
+                res = None  # (an answer without identity nor evidence)
         uid = None if res is None else (res.uid or None)
         if uid is not None and uids is not None and uid not in uids:
             uid = None
@@ -180,14 +282,85 @@ class LampTracker:
         elif match is not None and match.known:
             # re-verification failed: keep the lamp one more frame
             uid, amb = match.uid, match.ambiguous
-            tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=match.decode))
+            fails = skip = 0
+            if self.accumulate and amb:  # a tentative lamp's view said nothing: wait a little
+                fails = match.fails + 1
+                skip = min(fails, self.max_retry_skip)
+            tracks.append(_Track(uid, reg.center, size, 0, vel, ambiguous=amb, decode=match.decode,
+                                 views=match.views, fails=fails, skip=skip))  # fmt: skip
             answer = res if res is not None else match.decode
         else:
             fails = (match.fails if match is not None else 0) + 1
             skip = min(fails, self.max_retry_skip)
-            tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip))
+            views = match.views if match is not None else None
+            tracks.append(_Track(None, reg.center, size, 0, vel, fails=fails, skip=skip,
+                                 views=views))  # fmt: skip
         method = res.decoder if res is not None else "undecoded"
         return TrackedLamp(reg, uid, method, reliable, uid is not None and amb, answer)
+
+    def _gathered(
+        self,
+        match: _Track | None,
+        reg: LampRegion,
+        size: float,
+        vel: tuple[float, float] | None,
+        reliable: bool,
+        res: LampDecode,
+        view: PartialView,
+        uids: frozenset[str] | None,
+        tracks: list[_Track],
+    ) -> TrackedLamp:
+        """A partial view's evidence added to its lamp's (``accumulate``), and the decision
+        on them all."""
+        if (
+            match is not None
+            and match.uid is not None
+            and not match.ambiguous
+            and match.views is None
+            and view.cands[view.best] == match.uid
+        ):  # a lamp identified from one whole view, re-verified by a partial one that agrees
+            tracks.append(_Track(match.uid, reg.center, size, 0, vel, decode=match.decode,
+                                 views=Views().add(view, self.rule)))  # fmt: skip
+            return TrackedLamp(reg, match.uid, "tracked", reliable, False, match.decode)
+        views = Views()
+        if (
+            match is not None
+            and match.views is not None
+            and (match.views.views or match.ambiguous or match.uid is None)
+        ):
+            views = match.views  # (a lamp identified firmly from one view starts afresh)
+        views = views.add(view, self.rule)
+        dec = combine_views(views, self.rule)
+        uid = dec.uid if dec.uid is not None and (uids is None or dec.uid in uids) else None
+        if uid is not None:
+            firm = replace(res, uid=uid, ambiguous=False, confidence=dec.confidence,
+                           decoder=f"{res.decoder}+views", evidence=None)  # fmt: skip
+            tracks.append(_Track(uid, reg.center, size, 0, vel, decode=firm, views=views))
+            return TrackedLamp(reg, uid, "views", reliable, False, firm)
+        # not decided: the lamp keeps this view's tentative identity, if it gave one (the
+        # combined best candidate is not one: a lamp missing from the registry would be named
+        # as its lookalike more often), and tries again in the next frame until it holds
+        # max_views
+        best = res.uid
+        if best is None and match is not None and match.ambiguous:
+            best = match.uid  # (a view that names nothing keeps the lamp's tentative name)
+        if best is not None and uids is not None and best not in uids:
+            best = None
+        fails = (match.fails if match is not None else 0) + 1
+        skip = 0
+        if len(views.views) >= self.rule.max_views:  # the views do not decide: wait, a named
+            # lamp until its re-verification (as without accumulation), an unnamed one as a
+            # failing lamp does
+            skip = self.reverify_frames if best is not None else min(fails, self.max_retry_skip)
+        tent = replace(res, uid=best, ambiguous=True, evidence=None)
+        tracks.append(
+            _Track(best, reg.center, size, 0, vel, fails=fails, skip=skip,
+                   ambiguous=best is not None, decode=tent if best is not None else None,
+                   views=views)
+        )  # fmt: skip
+        if best is None:
+            return TrackedLamp(reg, None, res.decoder, reliable, False, None)
+        return TrackedLamp(reg, best, res.decoder, reliable, True, tent)
 
     def _predicted(self) -> list[tuple[float, float]]:
         """Each track's expected centre in the next frame."""
