@@ -33,9 +33,17 @@ from tests.agent.scene import agent_cmd, render_drive, setup_server
 
 TRACKERS = {
     # the tracker as it was: last centre, failures retried every frame, border lamps decoded
-    "before": {"predict": False, "max_retry_skip": 0, "decode_unreliable": True},
+    "before": {
+        "predict": False,
+        "max_retry_skip": 0,
+        "decode_unreliable": True,
+        "accumulate": False,
+    },
     # motion-predicted matches, failures retried after 1-3 frames, border lamps only followed
+    # (the agent's default)
     "after": {},
+    # ... and partial views accumulated over frames (vlp agent --partial-views)
+    "views": {"accumulate": True},
 }
 
 

@@ -106,6 +106,16 @@ def agent(
     status: Annotated[
         bool | None, typer.Option("--status/--no-status", help="Live status line on a terminal")
     ] = None,
+    partial_views: Annotated[
+        bool | None,
+        typer.Option(
+            "--partial-views/--no-partial-views",
+            help="A lamp seen only in partial views (small, far: less than one code period) "
+            "gets a firm UID once its views over several frames decide it, instead of a "
+            "tentative one the server confirms from the pose. Off by default: it costs the "
+            "robot 13-15 ms a frame while such a lamp is in view (toml: partial_views)",
+        ),
+    ] = None,
     ros_image_topic: Annotated[
         str | None,
         typer.Option(
@@ -264,6 +274,7 @@ def agent(
                 "frame_timeout_s": frame_timeout,
                 "cache_dir": cache_dir,
                 "status": status,
+                "partial_views": partial_views,
                 "ros_image_topic": ros_image_topic,
                 "ros_imu_topic": ros_imu_topic,
                 "ros_odom_topic": ros_odom_topic,

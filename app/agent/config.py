@@ -43,6 +43,8 @@ class AgentConfig:
     status: bool = True
     gravity_cam: list[float] | None = None
     jpeg_quality: int = 0  # crops: 0 = PNG (lossless), else JPEG quality
+    # partial views accumulated over frames (LampTracker(accumulate=True)): off, for its CPU
+    partial_views: bool = False
     # ROS sources (a bag, rosbridge): topics (a bag finds each by type when not named)
     ros_image_topic: str | None = None
     ros_imu_topic: str | None = None

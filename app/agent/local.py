@@ -161,7 +161,9 @@ class LocalDecoder:
     can be positioned from), a lamp cut by the image border is not decoded at all, only
     followed. ``predict`` False and ``max_retry_skip`` 0 give the plain tracker, as
     ``bench.agent`` compares. ``accumulate``: a lamp seen only in partial views gets a firm
-    UID once its views' combined evidence decides (``LampTracker(accumulate=True)``)."""
+    UID once its views' combined evidence decides (``LampTracker(accumulate=True)``); off by
+    default (``vlp agent --partial-views``): it took the bench's tracked frame from 5 to
+    21 ms median, the cold one from 41 to 83 (the views' evidence of every partial lamp)."""
 
     def __init__(
         self,
@@ -171,7 +173,7 @@ class LocalDecoder:
         decode_unreliable: bool = True,
         predict: bool = True,
         max_retry_skip: int = MAX_RETRY_SKIP,
-        accumulate: bool = True,
+        accumulate: bool = False,
     ) -> None:
         self.camera = camera
         self.tracker = LampTracker(

@@ -87,7 +87,9 @@ class Agent:
         self.camera = load_camera(cfg.camera)
         self.outputs: list[Output] = [open_output(s) for s in cfg.output]
         # local and survey send only lamps whose centre positions: border lamps are not decoded
-        self.decoder = LocalDecoder(self.camera, decode_unreliable=cfg.decode == "auto")
+        self.decoder = LocalDecoder(
+            self.camera, decode_unreliable=cfg.decode == "auto", accumulate=cfg.partial_views
+        )
         self.sensors = SensorBuffer()
         if cfg.survey_start is not None:
             x, y, yaw, *z = cfg.survey_start

@@ -326,3 +326,33 @@ def test_a_failed_registry_check_is_retried_soon() -> None:
     assert len(calls) == 3, calls  # at once, after 1 s, after 2 s; then the 30 s period
     gaps = [b - a for a, b in zip(calls, calls[1:], strict=False)]
     assert 0.9 < gaps[0] < 1.6 and 1.9 < gaps[1] < 2.8, gaps
+
+
+def test_partial_views_are_off_unless_asked(tmp_path: Path) -> None:
+    """``--partial-views`` (toml ``partial_views``) turns the tracker's accumulation on; the
+    default keeps the robot's CPU a frame (bench.agent: 5 ms tracked, 21 with it)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from app.agent.config import build_config
+    from app.agent.local import LocalDecoder
+    from app.cli import cli
+
+    base = {"server": "http://127.0.0.1:1", "agent_id": 1, "token": "t", "camera": "c.json",
+            "source": "folder"}  # fmt: skip
+    assert build_config(None, base).partial_views is False
+    assert build_config(None, base | {"partial_views": True}).partial_views is True
+    toml = tmp_path / "agent.toml"
+    toml.write_text("partial_views = true\n")
+    assert build_config(toml, base).partial_views is True
+    assert build_config(toml, base | {"partial_views": False}).partial_views is False  # flag wins
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 32,
+                               "cy": 24}))  # fmt: skip
+    from app.agent.config import load_camera
+
+    assert LocalDecoder(load_camera(cam)).tracker.accumulate is False
+    assert LocalDecoder(load_camera(cam), accumulate=True).tracker.accumulate is True
+    help_text = CliRunner().invoke(cli, ["agent", "--help"], terminal_width=200).output
+    assert "--partial-views" in help_text
