@@ -42,6 +42,8 @@ TRACKERS = {
     # motion-predicted matches, failures retried after 1-3 frames, border lamps only followed
     # (the agent's default)
     "after": {},
+    # ... once 4 lamps of a frame are firm, one new lamp decoded a frame (the others wait)
+    "budget 1": {"cold_budget": 1},
     # ... and partial views accumulated over frames (vlp agent --partial-views)
     "views": {"accumulate": True},
 }

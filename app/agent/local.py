@@ -163,7 +163,12 @@ class LocalDecoder:
     ``bench.agent`` compares. ``accumulate``: a lamp seen only in partial views gets a firm
     UID once its views' combined evidence decides (``LampTracker(accumulate=True)``); off by
     default (``vlp agent --partial-views``): it took the bench's tracked frame from 5 to
-    21 ms median, the cold one from 41 to 83 (the views' evidence of every partial lamp)."""
+    21 ms median, the cold one from 41 to 83 (the views' evidence of every partial lamp).
+    ``cold_budget``: once 4 lamps of a frame are firm, at most this many lamps without an
+    identity are decoded in it (the largest first; the others in the next frames), so that
+    the first frame, and one where many lamps come into view, is answered sooner. Off (None:
+    all at once): on the bench's drive 1 took the first frame from 67-78 to 59-61 ms, but each
+    registry change (which decodes every lamp again) then gives fewer lamps for a few frames."""
 
     def __init__(
         self,
@@ -174,6 +179,7 @@ class LocalDecoder:
         predict: bool = True,
         max_retry_skip: int = MAX_RETRY_SKIP,
         accumulate: bool = False,
+        cold_budget: int | None = None,
     ) -> None:
         self.camera = camera
         self.tracker = LampTracker(
@@ -182,6 +188,7 @@ class LocalDecoder:
             predict=predict,
             max_retry_skip=max_retry_skip,
             accumulate=accumulate,
+            cold_budget=cold_budget,
         )
         self._ctx = DecodeContext(row_time_us=camera.row_time_us, exposure_us=camera.exposure_us)
         self._chain: list[Decoder] = [ITFDecoder()]

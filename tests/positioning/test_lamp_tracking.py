@@ -103,3 +103,45 @@ def test_cut_lamps_only_followed_when_asked() -> None:
     tr = LampTracker(decode_unreliable=False)
     lamps = tr.step([region(20, 600, cut=True)], W, H, dec)
     assert lamps[0].method == "at-border" and dec.calls == []
+
+
+def test_a_cold_budget_answers_the_first_frame_with_the_largest_lamps() -> None:
+    """Seven new lamps: with ``cold_budget`` 1 the four largest are decoded (a pose needs
+    them), the others one a frame after; the output keeps the regions' order."""
+    rows = [100, 200, 300, 400, 500, 600, 700]
+    uids = {v: itf(f"{1000 + v}") for v in rows}
+    sizes = [60, 140, 80, 150, 130, 70, 120]  # the four largest: rows 400, 200, 500, 700
+    regions = [region(400 + 30 * k, v, s) for k, (v, s) in enumerate(zip(rows, sizes, strict=True))]
+
+    dec = Decoder(uids)
+    tr = LampTracker(cold_budget=1)
+    first = tr.step(regions, W, H, dec)
+    assert sorted(dec.calls) == [200, 400, 500, 700]
+    assert [lp.uid is not None for lp in first] == [False, True, False, True, True, False, True]
+    assert [lp.method for lp in first if lp.uid is None] == ["deferred"] * 3
+    assert [lp.region.center[1] for lp in first] == rows  # the regions' order
+    for frame in range(1, 4):
+        dec.calls.clear()
+        lamps = tr.step(regions, W, H, dec)
+        assert len(dec.calls) == 1, frame  # one new lamp a frame, the largest waiting first
+        assert sum(lp.uid is not None for lp in lamps) == 4 + frame
+    assert dec.calls == [100]  # the smallest, last
+
+    dec2 = Decoder(uids)  # without a budget: all seven at once
+    assert all(lp.uid for lp in LampTracker().step(regions, W, H, dec2))
+    assert len(dec2.calls) == 7
+
+
+def test_a_cold_budget_keeps_decoding_until_four_are_firm() -> None:
+    """Lamps that fail or answer tentatively do not count: decoding goes on until four are
+    firm (then the budget applies)."""
+    rows = [100, 200, 300, 400, 500, 600, 700]
+    answers: dict[int, LampDecode | None] = {v: itf(f"{1000 + v}") for v in rows}
+    answers[700] = None  # the largest fails
+    answers[600] = itf("1600", ambiguous=True)  # the next one is only tentative
+    sizes = [60, 70, 80, 90, 100, 110, 120]
+    regions = [region(400 + 30 * k, v, s) for k, (v, s) in enumerate(zip(rows, sizes, strict=True))]
+    dec = Decoder(answers)
+    lamps = LampTracker(cold_budget=1).step(regions, W, H, dec)
+    assert dec.calls == [700, 600, 500, 400, 300, 200]  # largest first, until four are firm
+    assert sum(lp.uid is not None and not lp.ambiguous for lp in lamps) == 4

@@ -106,8 +106,12 @@ class LampTracker:
         accumulate: bool = False,
         rule: ViewRule | None = None,
         gather_per_frame: int = 1,
+        cold_budget: int | None = None,
+        firm_enough: int = 4,
     ) -> None:
         self.reverify_frames = reverify_frames
+        self.cold_budget = cold_budget
+        self.firm_enough = firm_enough
         self.accumulate = accumulate
         self.gather_per_frame = gather_per_frame
         self._may_gather: set[int] = set()
@@ -151,34 +155,72 @@ class LampTracker:
                     taken.add(id(match))
             matched.append((reg, reliable, size, match))
         self._may_gather = self._gatherers(matched)
-        for reg, reliable, size, match in matched:
+        results: list[TrackedLamp | None] = [None] * len(matched)
+        firm = cold = 0
+        for k in self._decode_order(matched):
+            reg, reliable, size, match = matched[k]
             if reg.too_small:
-                out.append(TrackedLamp(reg, None, "too-small", reliable))
+                results[k] = TrackedLamp(reg, None, "too-small", reliable)
                 continue
             vel = None
             if match is not None:
                 vel = (reg.center[0] - match.center[0], reg.center[1] - match.center[1])
             kept = self._kept(match, reg, size, vel, reliable, tracks)
-            if kept is not None:
-                out.append(kept)
-                continue
-            gathering = (
-                gather is not None
-                and self.accumulate
-                and match is not None
-                and match.views is not None
-                and (match.ambiguous or match.uid is None)
-            )
-            dec = gather if gathering and gather is not None else decode
-            out.append(self._decoded(match, reg, size, vel, reliable, dec, uids, tracks))
+            if (
+                kept is None
+                and (match is None or not match.known)
+                and self._over_budget(firm, cold)
+            ):  # enough lamps are firm: this one is decoded in a later frame
+                tracks.append(_Track(None, reg.center, size, 0, vel, fails=match.fails if
+                                     match is not None else 0, views=match.views if match
+                                     is not None else None))  # fmt: skip
+                kept = TrackedLamp(reg, None, "deferred", reliable)
+            if kept is None:
+                gathering = (
+                    gather is not None
+                    and self.accumulate
+                    and match is not None
+                    and match.views is not None
+                    and (match.ambiguous or match.uid is None)
+                )
+                cold += match is None or not match.known
+                dec = gather if gathering and gather is not None else decode
+                kept = self._decoded(match, reg, size, vel, reliable, dec, uids, tracks)
+            firm += kept.uid is not None and not kept.ambiguous and kept.reliable
+            results[k] = kept
+        out = [r for r in results if r is not None]
         self._tracks = tracks
         # one lamp cannot be in two places: a tentative identity that another lamp of the
         # frame holds firmly is not given (the lamp keeps it in its track, for its views)
-        firm = {t.uid for t in out if t.uid is not None and not t.ambiguous}
+        held = {t.uid for t in out if t.uid is not None and not t.ambiguous}
         return [
-            replace(t, uid=None, ambiguous=False) if t.ambiguous and t.uid in firm else t
+            replace(t, uid=None, ambiguous=False) if t.ambiguous and t.uid in held else t
             for t in out
         ]
+
+    def _decode_order(
+        self, matched: list[tuple[LampRegion, bool, float, _Track | None]]
+    ) -> list[int]:
+        """The order the frame's regions are taken in: with a ``cold_budget``, the lamps
+        already known first, then the largest (whole, central lamps: the likeliest to decode
+        firmly, so that the budget goes to the ones a pose rests on); else as given."""
+        if self.cold_budget is None:
+            return list(range(len(matched)))
+
+        def rank(k: int) -> tuple[bool, float]:
+            track = matched[k][3]
+            return (track is None or not track.known, -matched[k][2])
+
+        return sorted(range(len(matched)), key=rank)
+
+    def _over_budget(self, firm: int, cold: int) -> bool:
+        """Whether a lamp without identity waits for a later frame: once ``firm_enough`` lamps
+        of this frame are firm (a pose of them), at most ``cold_budget`` such lamps are
+        decoded a frame (a frame where many lamps come into view, the first one above all, is
+        answered sooner; the rest follow one by one)."""
+        return (
+            self.cold_budget is not None and firm >= self.firm_enough and cold >= self.cold_budget
+        )
 
     def _gatherers(self, matched: list[tuple[LampRegion, bool, float, _Track | None]]) -> set[int]:
         """The tracks (ids) that gather a partial view in this frame: of those that may (a
