@@ -77,7 +77,7 @@ def serve(
 
     from app.core.httpguard import guarded_protocol
     from app.core.logging import configure_logging
-    from app.core.runtime import tune_gc, tune_switch_interval
+    from app.core.runtime import tune_gc
     from app.db.migrate import upgrade
     from app.main import create_app
 
@@ -97,7 +97,6 @@ def serve(
         _announce_https(site, bind, port, settings.public_url)
     app = create_app(settings)
     tune_gc(settings.gc_threshold)
-    tune_switch_interval(settings.gil_switch_ms)
     config = uvicorn.Config(
         app,
         host=bind,

@@ -17,11 +17,14 @@ at the same instant, a worst case that no set of independent providers keeps up)
 swings along x between 0.5 and 3.5 m (4 s period, phases spread), so it enters the fence every
 4 s.
 
-Latency: from each fix's ``timestamp_generated`` (stamped just before its batch is sent) to its
-arrival at each subscriber (same machine, wall clock); for a fence entry, from the entry's
-``entry_time`` (the time of the fix whose fused position crossed into the fence). Gaps: every
-subscriber must receive every fix (counted per subscriber). ``--profile``: the server runs
-under cProfile and writes its profile there. Prints one table (markdown).
+Before anything is measured, every provider posts one location (its binding stored and
+announced, its track started, the route's handler built: the start of a fleet, 150 ms for that
+first batch, printed apart). Latency: from each fix's ``timestamp_generated`` (stamped just
+before its batch is sent) to its arrival at each subscriber (same machine, wall clock); for a
+fence entry, from the entry's ``entry_time`` (the time of the fix whose fused position crossed
+into the fence). Gaps: every subscriber must receive every fix (counted per subscriber).
+``--profile``: the server runs under cProfile and writes its profile there. Prints one table
+(markdown).
 """
 
 from __future__ import annotations
@@ -233,6 +236,33 @@ def _x(agent_index: int, t: float) -> float:
     return 2.0 + 1.5 * math.sin(2 * math.pi * (t / 4.0 + agent_index / 7.0))
 
 
+async def _warm_up(http: httpx.AsyncClient, agents: list[int]) -> float:
+    """One location of every provider before anything is measured (ms it took), as
+    ``bench.load`` warms its fleet: a provider's first location binds it to its trackable
+    (stored, then announced) and starts its track, and the first request of a route builds
+    its handler; that transient (150 ms for the first batch) is the start of a fleet, not its
+    steady state, and it is reported apart."""
+    now = time.time()
+    stamp = datetime.fromtimestamp(now, UTC).isoformat()
+    body = [
+        {
+            "position": {"type": "Point", "coordinates": [_x(i, now), 1.0]},
+            "source": model.zone_id("0"),
+            "provider_type": "uwb",
+            "provider_id": f"uwb-{agent}",
+            "accuracy": 0.3,
+            "timestamp_generated": stamp,
+            "trackables": [model.trackable_id(agent)],
+        }
+        for i, agent in enumerate(agents)
+    ]
+    t0 = time.perf_counter()
+    (await http.put("/omlox/v2/providers/locations", json=body)).raise_for_status()
+    took = (time.perf_counter() - t0) * 1e3
+    await asyncio.sleep(1.0)
+    return took
+
+
 async def _sender(
     http: httpx.AsyncClient,
     agents: list[tuple[int, int]],
@@ -321,6 +351,7 @@ async def run(args: argparse.Namespace) -> str:
                 "safety_distance_m": 0.1,
             }
             (await http.post("/api/v1/zones", json=zone)).raise_for_status()
+            warm_ms = await _warm_up(http, agents)
             ws_lat: list[list[float]] = [[] for _ in range(args.subscribers)]
             fence_lat: list[float] = []
             mqtt_lat: list[float] = []
@@ -411,6 +442,7 @@ async def run(args: argparse.Namespace) -> str:
         f"p99 {np.percentile(put_ms, 99):.1f} ms; server CPU {cpu_s / elapsed:.2f} cores, "
         f"bench clients {own_s / elapsed:.2f}"
         f" ({'one process' if args.in_process else 'subscribers in processes of their own'}); "
+        f"warm-up (every provider's first location, not measured) {warm_ms:.0f} ms; "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
         "",
         "| subscriber | received | p50 ms | p99 ms | max ms |",

@@ -145,9 +145,6 @@ class Settings(BaseSettings):
     # Cyclic garbage collector thresholds of `vlp serve` (see app.core.runtime.tune_gc), as
     # "gen0,gen1,gen2"; "" keeps Python's defaults.
     gc_threshold: Annotated[tuple[int, int, int] | None, NoDecode] = (10_000, 20, 20)
-    # How long a thread that holds the GIL keeps it while another asks (ms; Python's default
-    # is 5, see app.core.runtime.tune_switch_interval).
-    gil_switch_ms: float = Field(default=5.0, gt=0, le=100)
     # A fix is acknowledged once its pose-history row is committed (group commit): at most
     # this many rows wait for the database (past that, fixes are refused with a 503 instead
     # of queueing without bound), and a fix waits at most this long for its commit (then 503).

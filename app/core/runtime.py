@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gc
-import sys
 
 
 def tune_gc(threshold: tuple[int, int, int] | None) -> None:
@@ -21,10 +20,3 @@ def tune_gc(threshold: tuple[int, int, int] | None) -> None:
     if threshold is not None:
         gc.set_threshold(*threshold)
 
-
-def tune_switch_interval(ms: float) -> None:
-    """The interpreter's thread switch interval: how long a thread holding the GIL may keep it
-    while another thread waits for it. The event loop shares the GIL with the pose-history
-    writer, the MQTT bridge's callbacks and the worker threads of ``to_thread``: while one of
-    them runs Python code, a fix that is ready to go out waits up to this long."""
-    sys.setswitchinterval(ms / 1000.0)
