@@ -27,6 +27,7 @@ from app.positioning.decoding.classical import FDMADecoder, ITFDecoder
 from app.positioning.decoding.registry import RegistryDecoder
 from app.positioning.decoding.roi import LampRegion, detect_regions
 from app.positioning.decoding.tracking import MAX_RETRY_SKIP, LampTracker, TrackedLamp
+from app.positioning.itf import FRAME_TAU
 
 log = logging.getLogger("vlp.agent")
 
@@ -219,31 +220,43 @@ class LocalDecoder:
         self.tracker.reset()  # a lamp may have been renamed: decode everything again
 
     def warm_up(self, registry: Registry) -> float:
-        """Decode one rendered lamp of the registry (straight above the camera) so the first
-        real frame does not pay for the decoders' one-time caches (about 90 ms on the bench's
-        1600 x 1200 frames); the tracks are left empty. Returns the ms it took.
+        """Decode rendered lamps of the registry (straight above the camera) so the first real
+        frame does not pay for the decoders' one-time caches and lazy imports; the tracks are
+        left empty. Returns the ms it took.
 
-        The lamp (a disc a tenth of the frame's larger side across, as it would be in a frame)
-        is rendered on a crop of the camera three discs wide, with the camera's focal length,
-        row time and exposure: what the caches depend on. A whole frame would cost the
-        renderer's full-frame float64 planes (15 MB each on 1600 x 1200), which stay with
-        the allocator as resident memory once freed."""
-        from dataclasses import replace
-
-        from app.positioning.geometry import Pose
-        from app.positioning.synth.render import RenderLamp, render_frame
-
+        Two lamps, one at a time: a disc a tenth of the frame's larger side across, as a lamp
+        would be in a frame, and one showing 60 % of a code period (where the camera's row
+        time is known), since a partial view takes its own paths (its lookalike tables, the
+        open set over all UIDs: 45 ms more on the bench's first frame when only the whole
+        lamp warmed them). Each is rendered on a crop of the camera three discs wide, with
+        the camera's focal length, row time and exposure: what the caches depend on. A whole
+        frame would cost the renderer's full-frame float64 planes (15 MB each on 1600 x
+        1200), which stay with the allocator as resident memory once freed."""
         entry = next((e for e in registry.lamps if e.uid), None)
         if entry is None:
             return 0.0
         t0 = time.perf_counter()
         cam = self.camera
-        disc_px = max(cam.width, cam.height) / 10.0
-        dist = 0.175 * cam.fx / disc_px
-        side = min(int(3 * disc_px), cam.width, cam.height)
+        sizes = [max(cam.width, cam.height) / 10.0]
+        if cam.row_time_us and entry.unit_us:
+            sizes.append(0.6 * FRAME_TAU * entry.unit_us / cam.row_time_us)
+        for disc_px in sizes:
+            self._warm_lamp(entry.uid, entry.unit_us, disc_px)
+        self.tracker.reset()
+        return (time.perf_counter() - t0) * 1e3
+
+    def _warm_lamp(self, uid: str, unit_us: float, disc_px: float) -> None:
+        from dataclasses import replace
+
+        from app.positioning.geometry import Pose
+        from app.positioning.synth.render import RenderLamp, render_frame
+
+        cam = self.camera
+        dist = 0.175 * cam.fx / max(disc_px, 8.0)
+        side = max(min(int(3 * disc_px), cam.width, cam.height), 32)
         crop = replace(cam, width=side, height=side, cx=(side - 1) / 2.0, cy=(side - 1) / 2.0,
                        dist=(0.0, 0.0, 0.0, 0.0, 0.0))  # fmt: skip
-        lamp = RenderLamp(entry.uid, (0.0, 0.0, dist), 0.175, entry.unit_us)
+        lamp = RenderLamp(uid, (0.0, 0.0, dist), 0.175, unit_us)
         try:
             image = render_frame(crop, Pose.from_ypr(0.0, 0.0, 0.0), [lamp], rng=0).image
             for reg in detect_regions(image):
@@ -252,8 +265,6 @@ class LocalDecoder:
                     log.debug("decoder warm-up: %s %s", dec.name, res and res.uid)
         except Exception as exc:  # noqa: BLE001 - a warm-up must never stop the agent
             log.debug("decoder warm-up failed: %s", exc)
-        self.tracker.reset()
-        return (time.perf_counter() - t0) * 1e3
 
     def detect(self, image: np.ndarray) -> list[LampRegion]:
         return detect_regions(image)
