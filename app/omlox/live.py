@@ -71,6 +71,11 @@ LOOKUP_TTL_S = 2.0
 LOOKUP_REFRESH_S = 0.5
 
 
+def _log_failed_read(read: asyncio.Future[Any]) -> None:
+    if not read.cancelled() and read.exception() is not None:
+        log.warning("omlox: agents and floors not read again: %s", read.exception())
+
+
 class HubReader:
     """The live hub's messages, decoded, in order. A reader the hub drops for being too slow
     subscribes again (``drops`` counts it): what it missed is gone, the rest keeps coming."""
@@ -201,6 +206,8 @@ class OmloxLive:
         self._tasks: list[asyncio.Task[None]] = []
         self._to_store: list[tuple[dict[str, Any], FenceShape]] = []
         self._lookups: tuple[float, dict[str, int], dict[str, str]] | None = None
+        self._lookup_read: asyncio.Future[tuple[dict[str, int], dict[str, str]]] | None = None
+        self._lookup_generation = 0
         self._reloads: set[asyncio.Task[None]] = set()
 
     @property
@@ -371,6 +378,7 @@ class OmloxLive:
             elif kind == "agent_removed":
                 agent_id = int(data["agent_id"])
                 self._lookups = None
+                self._lookup_generation += 1
                 self.registry.forget_agent(agent_id)
                 self.stream_current.pop(agent_id, None)
                 self.watch.forget_agent(agent_id)
@@ -406,15 +414,34 @@ class OmloxLive:
     # ------------------------------------------------------------------ ingest lookups
 
     async def lookups(self, refresh: bool = False) -> tuple[dict[str, int], dict[str, str]]:
-        """(trackable id -> agent id, zone id -> floor name), read from the database at most
-        every ``LOOKUP_TTL_S`` (with ``refresh``, the caller having missed a name: every
-        ``LOOKUP_REFRESH_S``): the
-        hot path of ``PUT /providers/locations`` does not query per request. A removed agent
-        may linger that long here; the pipeline then answers 404 for it."""
+        """(trackable id -> agent id, zone id -> floor name): the hot path of ``PUT
+        /providers/locations`` does not query per request. Maps older than ``LOOKUP_TTL_S``
+        are answered as they are while one read of the database renews them in the
+        background: a read waited on in the request took 20-45 ms beside the busy event loop
+        (the worker thread takes the GIL back at every step), and every fix behind it waited
+        too (bench.omlox's slowest 1 % came every 2 s). With ``refresh`` (the caller missed a
+        name: a new agent or floor, maybe) the read is waited for, at most every
+        ``LOOKUP_REFRESH_S``. One read at a time; a removed agent may linger that long here,
+        the pipeline then answers 404 for it."""
         cached = self._lookups
         now = time.monotonic()
-        if cached is not None and now - cached[0] < (LOOKUP_REFRESH_S if refresh else LOOKUP_TTL_S):
-            return cached[1], cached[2]
+        if cached is not None:
+            age = now - cached[0]
+            if not refresh or age < LOOKUP_REFRESH_S:
+                if age >= LOOKUP_TTL_S:
+                    self._start_lookup_read()
+                return cached[1], cached[2]
+        return await asyncio.shield(self._start_lookup_read())
+
+    def _start_lookup_read(self) -> asyncio.Future[tuple[dict[str, int], dict[str, str]]]:
+        if self._lookup_read is None:
+            read = asyncio.ensure_future(self._read_lookups())
+            # (a read nobody waits for may fail: said in the log, the maps kept)
+            read.add_done_callback(_log_failed_read)
+            self._lookup_read = read
+        return self._lookup_read
+
+    async def _read_lookups(self) -> tuple[dict[str, int], dict[str, str]]:
         assert self.state is not None
         state = self.state
 
@@ -424,9 +451,14 @@ class OmloxLive:
                 floors = {model.zone_id(f): f for f in session.scalars(select(Floor.name))}
                 return agents, floors
 
-        agents, floors = await asyncio.to_thread(read)
-        self._lookups = (now, agents, floors)
-        return agents, floors
+        try:
+            started, generation = time.monotonic(), self._lookup_generation
+            agents, floors = await asyncio.to_thread(read)
+            if generation == self._lookup_generation:  # (no agent removed meanwhile)
+                self._lookups = (started, agents, floors)
+            return agents, floors
+        finally:
+            self._lookup_read = None
 
     # ------------------------------------------------------------------ WGS84
 
