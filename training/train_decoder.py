@@ -43,6 +43,7 @@ if str(ROOT) not in sys.path:
 
 from app.positioning.decoding.cnn import (  # noqa: E402
     IN_CHANNELS,
+    INPUT_NORMS,
     OUT_CHANNELS,
     PROFILE_LENGTH,
     CnnDecoder,
@@ -52,6 +53,15 @@ from app.positioning.decoding.cnn import (  # noqa: E402
     network_input,
 )
 from app.positioning.decoding.roi import LampRegion, detect_regions  # noqa: E402
+from app.positioning.synth.domain import (  # noqa: E402
+    CHOICES,
+    RANGES,
+    Blur,
+    Range,
+    domain_crop,
+    draw_imaging,
+    tone_encode,
+)
 from app.positioning.synth.render import (  # noqa: E402
     LampSignal,
     fdma_signal,
@@ -95,9 +105,13 @@ def disc_marginal(radius: float) -> np.ndarray:
     return w / w.sum()
 
 
-def draw_params(rng: np.random.Generator, heavy: float = 0.0) -> dict[str, float | str]:
+def draw_params(
+    rng: np.random.Generator, heavy: float = 0.0, domain: float = 0.0
+) -> dict[str, float | str]:
     """Random scene parameters for one training profile; a fraction ``heavy`` of them is drawn
-    from the heavy-blur regime (across-stripe motion 25..95 lines, defocus radius 10..32 px)."""
+    from the heavy-blur regime (across-stripe motion 25..95 lines, defocus radius 10..32 px);
+    a fraction ``domain`` has its imaging drawn from issue 19's domain (:func:`draw_domain`)
+    and shows down to 1 code period (the others at least 1.17)."""
     kind = "itf"
     u = rng.random()
     if u < 0.04:
@@ -105,8 +119,13 @@ def draw_params(rng: np.random.Generator, heavy: float = 0.0) -> dict[str, float
     elif u < 0.06:
         kind = "steady"
     diameter = float(rng.uniform(300.0, 760.0))
-    max_narrow = min(10.5, 0.95 * 0.93 * diameter / 57.0)
-    narrow = float(rng.uniform(3.5, max(max_narrow, 3.6)))
+    dom = domain > 0 and bool(rng.random() < domain)  # (no draw without it: old recipes repeat)
+    if dom:
+        max_narrow = min(12.0, diameter / 55.0)
+        narrow = float(rng.uniform(2.5, max(max_narrow, 2.6)))
+    else:
+        max_narrow = min(10.5, 0.95 * 0.93 * diameter / 57.0)
+        narrow = float(rng.uniform(3.5, max(max_narrow, 3.6)))
     mode = rng.random()
     k_motion, angle, radius = 0.0, 0.0, 0.0
     if rng.random() < heavy:
@@ -143,6 +162,42 @@ def draw_params(rng: np.random.Generator, heavy: float = 0.0) -> dict[str, float
         "k_motion": k_motion,
         "angle": angle,
         "radius": radius,
+        "domain": 1.0 if dom else 0.0,
+    }
+
+
+def draw_domain(rng: np.random.Generator) -> dict[str, float | str]:
+    """The imaging of a training profile from issue 19's domain
+    (:data:`app.positioning.synth.domain.RANGES` / ``CHOICES``): read and shot noise, ambient,
+    OFF level, diffuser falloff, vignetting (a gradient and a curvature across the disc),
+    brightness to saturation, exposure 0.2-1.5 tau, tone curve (gamma 1.8-2.6, sRGB, linear;
+    the decoder still linearises with 2.2), JPEG 50-100 or none, a colour sensor (its noise
+    raised by the white balance and demosaicing; Y of YUV in video range 16..235)."""
+
+    def num(key: str) -> float:
+        return RANGES[key].draw(rng)
+
+    def choose(key: str) -> str:
+        names = list(CHOICES[key])
+        p = np.array([CHOICES[key][n] for n in names], dtype=np.float64)
+        return names[int(rng.choice(len(names), p=p / p.sum()))]
+
+    bayer = choose("sensor") == "bayer"
+    jpeg = choose("jpeg") == "jpeg"
+    return {
+        "read_noise": num("read_noise"),
+        "full_well_e": num("full_well_e"),
+        "ambient": num("ambient"),
+        "off_level": num("off_level"),
+        "radial_falloff": num("radial_falloff"),
+        "vignette_n": num("vignette_n"),
+        "brightness": num("brightness"),
+        "exposure_tau": num("exposure_tau"),
+        "tone": choose("tone"),
+        "gamma": num("gamma"),
+        "jpeg_quality": float(round(num("jpeg_quality"))) if jpeg else 0.0,
+        "noise_boost": float(rng.uniform(1.1, 1.8)) if bayer else 1.0,
+        "video_range": 1.0 if bayer and choose("colour_output") == "yuv-video" else 0.0,
     }
 
 
@@ -163,7 +218,11 @@ def simulate(
     else:
         sig = steady_signal()
     row_time = UNIT_US / narrow
-    exposure = UNIT_US * float(rng.choice([0.25, rng.uniform(0.05, 1.0)]))
+    dom = draw_domain(rng) if float(p.get("domain", 0.0)) > 0 else None
+    if dom is not None:
+        exposure = UNIT_US * float(dom["exposure_tau"])
+    else:
+        exposure = UNIT_US * float(rng.choice([0.25, rng.uniform(0.05, 1.0)]))
     phase = float(rng.uniform(0.0, sig.period_us))
     direction = 1.0 if rng.random() < 0.5 else -1.0
     # ROI estimate (the detector widens the disc across the stripes under blur).
@@ -179,18 +238,33 @@ def simulate(
     y = np.arange(l0 - pad, l1 + pad + 1, dtype=np.float64)  # lines, 0 = true disc centre
     t_line = direction * y * row_time + phase
     m = sig.mean_over(t_line, exposure)
-    off_level = float(rng.choice([0.0, rng.uniform(0.0, 0.06)]))
+    if dom is not None:
+        off_level = float(dom["off_level"])
+    else:
+        off_level = float(rng.choice([0.0, rng.uniform(0.0, 0.06)]))
     m = off_level + (1.0 - off_level) * m
     # Envelope: fraction of the chord band inside the disc x radial falloff x brightness.
     chord_true = np.sqrt(np.clip(r_true**2 - y**2, 0.0, None))
     band = 0.6 * np.sqrt(np.clip((r_est * margin) ** 2 - (y - c_est) ** 2, 1.0, None))
     inside = np.clip(chord_true / band, 0.0, 1.0)
-    falloff = float(rng.uniform(0.1, 0.4))
+    falloff = float(dom["radial_falloff"]) if dom is not None else float(rng.uniform(0.1, 0.4))
     xin = np.minimum(chord_true, band)
     env = 1.0 - falloff * (y**2 + xin**2 / 3.0) / r_true**2
     tilt = 1.0 + rng.normal(0.0, 0.05) * y / r_true
-    gain = float(rng.uniform(0.45, 1.25))
-    ambient = float(rng.uniform(0.0, 0.02))
+    if dom is not None:
+        # vignetting cos^n over the disc: a lamp off the axis sees a gradient and a curvature
+        # (half-diagonal of the field ~ 0.6 of the focal length: up to ~25 % at n = 4)
+        vig = float(dom["vignette_n"]) * 0.5 * (0.3 * r_true / 400.0) ** 2
+        tilt = (
+            tilt
+            * (1.0 + rng.normal(0.0, 1.0) * vig * 2.0 * y / r_true)
+            * (1.0 - vig * (y / r_true) ** 2)
+        )
+        gain = float(dom["brightness"])
+        ambient = float(dom["ambient"])
+    else:
+        gain = float(rng.uniform(0.45, 1.25))
+        ambient = float(rng.uniform(0.0, 0.02))
     lin = ambient + gain * inside * env * tilt * m
     blurred = np.convolve(lin, kernel, mode="same")
     blurred[:pad] = blurred[pad]
@@ -200,11 +274,27 @@ def simulate(
     # noise of the real chord band; gamma, 8 bit, optional JPEG; back to linear, mean.
     n_band = np.clip(2.0 * band[pad:-pad], 1.0, None)
     cols = 16
-    noise_px = np.sqrt(np.clip(v, 0.0, None) / 4000.0 + 0.004**2)
-    scale = np.sqrt(cols / n_band) * float(rng.uniform(0.7, 3.0))
+    if dom is not None:
+        full_well, read = float(dom["full_well_e"]), float(dom["read_noise"])
+        boost = float(dom["noise_boost"])
+    else:
+        full_well, read, boost = 4000.0, 0.004, float(rng.uniform(0.7, 3.0))
+    noise_px = np.sqrt(np.clip(v, 0.0, None) / full_well + read**2)
+    scale = np.sqrt(cols / n_band) * boost
     strip = v[:, None] + (noise_px * scale)[:, None] * rng.standard_normal((v.size, cols))
-    enc = np.round(np.clip(strip, 0.0, 1.0) ** (1.0 / 2.2) * 255.0).astype(np.uint8)
-    if rng.random() < 0.5:
+    if dom is not None:
+        tone = str(dom["tone"])
+        enc = tone_encode(strip.astype(np.float32), tone, float(dom["gamma"]))  # type: ignore[arg-type]
+        if dom["video_range"]:
+            enc = np.round(16.0 + enc.astype(np.float32) * (219.0 / 255.0)).astype(np.uint8)
+    else:
+        enc = np.round(np.clip(strip, 0.0, 1.0) ** (1.0 / 2.2) * 255.0).astype(np.uint8)
+    if dom is not None and dom["jpeg_quality"] > 0:
+        q = int(dom["jpeg_quality"])
+        ok, buf = cv2.imencode(".jpg", enc, [int(cv2.IMWRITE_JPEG_QUALITY), q])
+        if ok:
+            enc = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    elif dom is None and rng.random() < 0.5:
         q = int(rng.integers(55, 96))
         ok, buf = cv2.imencode(".jpg", enc, [int(cv2.IMWRITE_JPEG_QUALITY), q])
         if ok:
@@ -232,7 +322,7 @@ def blur_weight(p: dict[str, float | str]) -> float:
 
 
 def make_dataset(
-    n: int, seed: int, heavy: float = 0.0
+    n: int, seed: int, heavy: float = 0.0, domain: float = 0.0, norm: str = "p99"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Inputs (n, IN_CHANNELS, L) float16, ON labels (n, L) uint8, frame positions (n, L),
     loss weights (n,)."""
@@ -243,10 +333,10 @@ def make_dataset(
     ws = np.empty(n, dtype=np.float32)
     t0 = time.time()
     for i in range(n):
-        p = draw_params(rng, heavy)
+        p = draw_params(rng, heavy, domain)
         ws[i] = blur_weight(p)
         prof, lab, fpos = simulate(p, rng)
-        xs[i] = network_input(prof)
+        xs[i] = network_input(prof, norm=norm)
         ys[i] = lab > 0.5
         fs[i] = fpos
         if (i + 1) % 20000 == 0:
@@ -369,6 +459,15 @@ SWEEP: list[tuple[str, dict[str, float]]] = [
     ("defocus r=16", {"defocus_px": 16.0}),
     ("defocus r=30", {"defocus_px": 30.0}),
     ("defocus r=40", {"defocus_px": 40.0}),
+    # issue 19's domain (app.positioning.synth.domain draws, narrow 5-8 rows, as bench.domain)
+    ("dom clear", {"_dom": 0.0}),
+    ("dom diag K=15", {"_dom": 1.0, "motion_blur_px": 15.0, "motion_angle_deg": 45.0}),
+    ("dom diag K=50", {"_dom": 1.0, "motion_blur_px": 50.0, "motion_angle_deg": 45.0}),
+    ("dom diag K=100", {"_dom": 1.0, "motion_blur_px": 100.0, "motion_angle_deg": 45.0}),
+    ("dom perp K=50", {"_dom": 1.0, "motion_blur_px": 50.0, "motion_angle_deg": 90.0}),
+    ("dom defocus r=16", {"_dom": 1.0, "defocus_px": 16.0}),
+    ("dom 1-1.5 periods", {"_dom": 2.0}),
+    ("dom jpeg60 K=30-60", {"_dom": 3.0}),
     # negatives: any UID returned is wrong
     ("neg fdma", {"_fdma": 1.0}),
     ("neg steady", {"_steady": 1.0}),
@@ -385,7 +484,34 @@ def truth_region(size: int, diameter: float) -> LampRegion:
     return LampRegion(box, (c, c), False, False, "rows", (c, c, r, r, 0.0), 0.0, 0.0)
 
 
-def render_sweep(per_level: int, seed: int) -> list[dict[str, object]]:
+def domain_val_crop(
+    kw: dict[str, float], uid: str, rng: np.random.Generator
+) -> tuple[np.ndarray, LampRegion]:
+    """A validation crop of issue 19's domain (as ``bench.domain``'s cells: narrow 5-8 rows,
+    the lamp 1.6-2.4 code periods, or 1-1.5 for ``_dom`` 2; ``_dom`` 3 the JPEG 60 cell) and
+    the ground-truth region of its lamp."""
+    kind = int(kw["_dom"])
+    fixed: dict[str, object] = {"narrow_rows": Range(5.0, 8.0)}
+    if kind == 3:
+        fixed.update(jpeg_quality=60, read_noise=Range(0.01, 0.03, log=True),
+                     full_well_e=Range(2000.0, 6000.0, log=True))  # fmt: skip
+    draw = draw_imaging(rng, **fixed)  # type: ignore[arg-type]
+    if kind == 3:
+        blur = Blur(motion_px=float(rng.uniform(30, 60)), to_stripes_deg=float(rng.uniform(30, 90)))
+    else:
+        blur = Blur(
+            motion_px=kw.get("motion_blur_px", 0.0),
+            to_stripes_deg=kw.get("motion_angle_deg", 90.0),
+            defocus_px=kw.get("defocus_px", 0.0),
+        )
+    periods = float(rng.uniform(1.0, 1.5) if kind == 2 else rng.uniform(1.6, 2.4))
+    diameter = min(periods * 55.0 * draw.narrow_rows, 760.0)
+    size = max(800, int(np.ceil(diameter * 1.25 / 2)) * 2)
+    r = domain_crop(uid, draw, blur=blur, size=size, diameter_px=diameter, unit_us=UNIT_US, rng=rng)
+    return r.image, truth_region(size, diameter)
+
+
+def render_sweep(per_level: int, seed: int, norm: str = "p99") -> list[dict[str, object]]:
     """Rendered validation profiles: per level, random UIDs / phases / directions."""
     rng = np.random.default_rng(seed)
     out: list[dict[str, object]] = []
@@ -400,9 +526,20 @@ def render_sweep(per_level: int, seed: int) -> list[dict[str, object]]:
                 img = np.random.default_rng(seed).integers(0, 256, (800, 800)).astype(np.uint8)
                 reg = truth_region(800, 600.0)
                 prof = lamp_profile(img, reg)
+                x = None if prof is None else network_input(prof, norm=norm)
+                n_lines = 0 if prof is None else prof.values.size
                 out.append({"level": name, "uid": None, "reversed": False, "detected": False,
-                            "n_lines": 0 if prof is None else prof.values.size,
-                            "x": None if prof is None else network_input(prof)})  # fmt: skip
+                            "n_lines": n_lines, "x": x})  # fmt: skip
+                continue
+            if name.startswith("dom "):
+                img, truth = domain_val_crop(kw, uid, np.random.default_rng(seed))
+                regions = [r for r in detect_regions(img) if not r.too_small]
+                reg = max(regions, key=lambda q: q.bbox[2] * q.bbox[3]) if regions else truth
+                prof = lamp_profile(img, reg)
+                x = None if prof is None else network_input(prof, norm=norm)
+                n_lines = 0 if prof is None else prof.values.size
+                out.append({"level": name, "uid": uid, "reversed": False,
+                            "detected": bool(regions), "n_lines": n_lines, "x": x})  # fmt: skip
                 continue
             extra: dict[str, float] = {}
             if name == "neg fdma":
@@ -432,7 +569,7 @@ def render_sweep(per_level: int, seed: int) -> list[dict[str, object]]:
                     "reversed": rev,
                     "detected": detected,
                     "n_lines": 0 if prof is None else prof.values.size,
-                    "x": None if prof is None else network_input(prof),
+                    "x": None if prof is None else network_input(prof, norm=norm),
                 }
             )
         log(f"  rendered {name} ({time.time() - t0:.0f} s)")
@@ -531,6 +668,18 @@ def main() -> None:
         help="pickle of the rendered validation sweep (read if present, else written)",
     )
     ap.add_argument("--no-epoch-val", action="store_true", help="validate only at the end")
+    ap.add_argument(
+        "--domain",
+        type=float,
+        default=0.0,
+        help="fraction of training profiles with issue 19's imaging domain (draw_domain)",
+    )
+    ap.add_argument(
+        "--norm",
+        choices=INPUT_NORMS,
+        default="p99",
+        help="input normalisation (cnn.INPUT_NORMS; written to the metadata's input_norm)",
+    )
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -538,13 +687,13 @@ def main() -> None:
     t_start = time.time()
     n_sim = args.samples if args.eval_only is None else 0
     log(f"simulating {n_sim} training profiles")
-    xs, ys, fs, ws = make_dataset(n_sim, args.seed, args.heavy)
+    xs, ys, fs, ws = make_dataset(n_sim, args.seed, args.heavy, args.domain, args.norm)
     if args.val_cache is not None and args.val_cache.is_file():
         log(f"validation crops from {args.val_cache}")
         sweep = pickle.loads(args.val_cache.read_bytes())
     else:
         log(f"rendering validation crops ({args.val_per_level} per level)")
-        sweep = render_sweep(args.val_per_level, args.seed + 1000)
+        sweep = render_sweep(args.val_per_level, args.seed + 1000, args.norm)
         if args.val_cache is not None:
             args.val_cache.write_bytes(pickle.dumps(sweep))
 
@@ -679,6 +828,7 @@ def main() -> None:
             else "fine-tuned from the previous run's weights"
         ),
         "heavy_blur_fraction": args.heavy,
+        "domain_fraction": args.domain,
         "loss_weight": "1 + min(across-stripe blur lines + 2 x defocus radius, 80) / 40",
         "train_minutes": round(train_min, 1),
         "total_minutes": round((time.time() - t_start) / 60.0, 1),
@@ -698,6 +848,7 @@ def main() -> None:
             "(app.positioning.itf.decode_linear), so any of the 10,000 UIDs."
         ),
         "input_length": PROFILE_LENGTH,
+        "input_norm": args.norm,
         "input_channels": IN_CHANNELS,
         "input_layout": "NCHW (batch, 2, 1, input_length) float32",
         "output": "NCHW (batch, 3, 1, input_length): ON logit, cos and sin of the frame phase",

@@ -17,6 +17,7 @@ from app.positioning.decoding.cnn import (
     MODEL_PATH,
     PROFILE_LENGTH,
     CnnDecoder,
+    LampProfile,
     decode_outputs,
     lamp_profile,
     ml_decode,
@@ -197,3 +198,17 @@ def test_profile_matches_network_input_shape() -> None:
     x = network_input(prof)
     assert x.shape == (2, PROFILE_LENGTH) and x.dtype == np.float32
     assert x[1, 0] == pytest.approx(-1.0, abs=0.02) and x[1, -1] == pytest.approx(1.0, abs=0.02)
+
+
+def test_network_input_p1p99_is_offset_and_gain_invariant() -> None:
+    crop = render_crop("0427", rng=1)
+    prof = lamp_profile(crop.image, _region(crop.image))
+    assert prof is not None
+    moved = LampProfile(0.4 * prof.values + 0.07, prof.first_line, prof.center_line,
+                        prof.half_extent)  # fmt: skip
+    a, b = network_input(prof, norm="p1p99"), network_input(moved, norm="p1p99")
+    assert np.allclose(a, b, atol=1e-5)
+    # the old normalisation is gain-invariant only (the shipped models' metadata chooses)
+    assert not np.allclose(network_input(prof), network_input(moved), atol=1e-2)
+    with pytest.raises(ValueError):
+        network_input(prof, norm="p5")

@@ -9,8 +9,9 @@ adding a lamp needs no retraining:
    the mean over the central ``chord_fraction`` of the disc's chord on each sensor line
    (vectorised, through row prefix sums; the fitted ellipse, or the bbox when the fit failed).
 2. :func:`network_input`: the profile resampled to :data:`PROFILE_LENGTH` samples spanning the
-   lamp, scaled by its 99th percentile; a second channel holds the position across the disc
-   (-1 .. 1) so the net knows where the disc's edges dim the signal.
+   lamp, scaled by its 99th percentile (its 1st percentile subtracted first for models whose
+   metadata says ``"input_norm": "p1p99"``); a second channel holds the position across the
+   disc (-1 .. 1) so the net knows where the disc's edges dim the signal.
 3. The network (shipped as ONNX, run through OpenCV's DNN module; no torch at run time) is a
    fully convolutional 1-D U-Net: one logit per sample, "is the LED ON at this line's exposure
    time". It is translation-equivariant, so the code's arbitrary phase needs nothing special;
@@ -161,16 +162,33 @@ def lamp_profile(
     return LampProfile(np.asarray(values, np.float64), l0, float(ell[1]), ext)
 
 
-def network_input(profile: LampProfile, length: int = PROFILE_LENGTH) -> Float32Array:
+#: Input normalisations of :func:`network_input` (a model's metadata ``input_norm``; absent:
+#: ``p99``, the models trained before issue 19's domain). ``p99``: the profile divided by its
+#: 99th percentile (gain-invariant); ``p1p99``: its 1st percentile subtracted first, then
+#: divided by the 1st-99th percentile span (invariant to an offset too: ambient light, the
+#: lamp's OFF level, a video-range black level).
+INPUT_NORMS = ("p99", "p1p99")
+
+
+def network_input(
+    profile: LampProfile, length: int = PROFILE_LENGTH, norm: str = "p99"
+) -> Float32Array:
     """Network input (IN_CHANNELS, length) of a profile: the linear profile resampled to
-    ``length`` samples from its first line to its last, divided by its 99th percentile; and
-    the position of every sample across the disc, (line - centre) / half_extent."""
+    ``length`` samples from its first line to its last, normalised by ``norm`` (see
+    :data:`INPUT_NORMS`); and the position of every sample across the disc,
+    (line - centre) / half_extent."""
+    if norm not in INPUT_NORMS:
+        raise ValueError(f"norm must be one of {INPUT_NORMS}, not {norm!r}")
     v = profile.values
     n = v.size
     pos = np.linspace(0.0, n - 1.0, length)
     x = np.interp(pos, np.arange(n, dtype=np.float64), v)
-    scale = float(np.percentile(v, 99.0))
-    x = x / max(scale, 1e-4)
+    if norm == "p1p99":
+        lo, hi = (float(q) for q in np.percentile(v, [1.0, 99.0]))
+        x = (x - lo) / max(hi - lo, 1e-4)
+    else:
+        scale = float(np.percentile(v, 99.0))
+        x = x / max(scale, 1e-4)
     t = (profile.first_line + pos - profile.center_line) / max(profile.half_extent, 1.0)
     return np.stack([np.clip(x, 0.0, 4.0), t]).astype(np.float32)
 
@@ -461,10 +479,13 @@ class CnnDecoder:
     margin: float = 0.95
     min_confidence: float | None = None
     _threshold: float = field(default=0.0, init=False, repr=False)
+    _norm: str = field(default="p99", init=False, repr=False)
 
     def __post_init__(self) -> None:
+        meta = load_metadata(Path(self.model_path).with_suffix(".json"))
+        norm = meta.get("input_norm", "p99")
+        self._norm = norm if norm in INPUT_NORMS else "p99"
         if self.min_confidence is None:
-            meta = load_metadata(Path(self.model_path).with_suffix(".json"))
             thr = meta.get("confidence_threshold", 0.0)
             self._threshold = float(thr) if isinstance(thr, int | float) else 0.0
         else:
@@ -474,6 +495,11 @@ class CnnDecoder:
     def threshold(self) -> float:
         """The confidence below which a decode is dropped."""
         return self._threshold
+
+    @property
+    def input_norm(self) -> str:
+        """The model's input normalisation (:data:`INPUT_NORMS`, from its metadata)."""
+        return self._norm
 
     @classmethod
     def available(cls, model_path: Path = MODEL_PATH) -> bool:
@@ -511,7 +537,9 @@ class CnnDecoder:
         out: list[LampDecode | None] = [None] * len(regions)
         if not idx:
             return out
-        batch = np.stack([network_input(profiles[i]) for i in idx])  # type: ignore[arg-type]
+        batch = np.stack(
+            [network_input(profiles[i], norm=self._norm) for i in idx]  # type: ignore[arg-type]
+        )
         raw = self.infer(batch)
         for k, i in enumerate(idx):
             prof = profiles[i]
