@@ -669,6 +669,11 @@ def main() -> None:
     )
     ap.add_argument("--no-epoch-val", action="store_true", help="validate only at the end")
     ap.add_argument(
+        "--freeze-bn",
+        action="store_true",
+        help="keep the BatchNorm statistics fixed (continuing an --init-onnx run via --init)",
+    )
+    ap.add_argument(
         "--domain",
         type=float,
         default=0.0,
@@ -728,7 +733,7 @@ def main() -> None:
     stop = False
     for epoch in range(args.epochs) if args.eval_only is None else []:
         model.train()
-        if args.init_onnx is not None:
+        if args.init_onnx is not None or args.freeze_bn:
             freeze_batchnorm(model)
         order = gen.permutation(args.samples)
         run = [0.0, 0.0]

@@ -20,6 +20,7 @@ from app.positioning.decoding.cnn import (
     LampProfile,
     decode_outputs,
     lamp_profile,
+    ml_candidates,
     ml_decode,
     network_input,
 )
@@ -189,6 +190,9 @@ def test_ml_decode_on_ideal_outputs() -> None:
             assert ml.tau_samples == pytest.approx(tau_s, rel=0.01)
             res = decode_outputs(o, PROFILE_LENGTH)
             assert res is not None and res.uid == uid
+            cands = ml_candidates(o)
+            assert cands[0] == uid and 1 < len(cands) <= 27 and len(set(cands)) == len(cands)
+            assert ml_candidates(o, hypotheses=1, per_pair=1) == [uid]
 
 
 def test_profile_matches_network_input_shape() -> None:

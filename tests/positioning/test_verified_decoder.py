@@ -61,6 +61,24 @@ def test_a_wrong_proposal_is_refused() -> None:
     assert liar.decode(img, region, DecodeContext()) is None
 
 
+def test_candidates_never_admit_a_wrong_uid() -> None:
+    """With the maximum likelihood's candidates as a small registry the matched filter still
+    answers only what passes its open-set check: on heavy blur, right or nothing."""
+    rng = np.random.default_rng(11)
+    dec, alone = VerifiedCnnDecoder(candidates=27), VerifiedCnnDecoder()
+    right = right_alone = 0
+    for _ in range(6):
+        uid = f"{int(rng.integers(10000)):04d}"
+        img, region = _crop(uid, int(rng.integers(1 << 30)), motion_blur_px=90.0,
+                            motion_angle_deg=60.0)  # fmt: skip
+        got = dec.decode(img, region, DecodeContext())
+        assert got is None or got.uid == uid
+        right += got is not None
+        base = alone.decode(img, region, DecodeContext())
+        right_alone += base is not None and base.uid == uid
+    assert right > right_alone  # 3 against 2 (2026-12-22)
+
+
 def test_non_itf_lamps_give_nothing() -> None:
     img, region = _crop(None, 4, frequency_hz=2500.0)  # type: ignore[arg-type]
     assert VerifiedCnnDecoder().decode(img, region, DecodeContext()) is None

@@ -302,15 +302,24 @@ class MlDecode:
     strength: float
 
 
-def ml_decode(outputs: FloatArray) -> MlDecode | None:
-    """Maximum likelihood over all 10,000 UIDs on the ON logits, aligned by the phase head.
+@dataclass(frozen=True)
+class _MlScores:
+    """The scores of :func:`ml_decode`'s hypotheses (H of them): ``gs`` the phase slopes (H,),
+    ``zsum`` the folded logits (H, 220), ``cover`` periods seen per cell (H, 220), ``s1`` /
+    ``s2`` the 100 templates of each digit pair (H, 100), ``fixed`` the fixed part (H,),
+    ``total`` the best frame's log-likelihood (H,)."""
 
-    Hypotheses: the phase fit's (f0, g) shifted by -1.5..1.5 tau and scaled by +-2 %. For each,
-    the clipped ON logits are gathered on a quarter-tau frame grid and summed over every visible
-    period; the frame's log-likelihood is then the fixed part (start, stop, quiet) plus the
-    best of the 100 templates of each digit pair (pairs are 18 tau each whatever the digits,
-    so they separate). Exact for the 10,000 UIDs, ~1 ms.
-    """
+    gs: FloatArray
+    zsum: FloatArray
+    cover: FloatArray
+    s1: Float32Array
+    s2: Float32Array
+    fixed: Float32Array
+    total: FloatArray
+    strength: float
+
+
+def _ml_scores(outputs: FloatArray) -> _MlScores | None:
     z = np.clip(np.asarray(outputs[0], dtype=np.float64), -_LOGIT_CLIP, _LOGIT_CLIP)
     fit0 = _phase_fit(np.asarray(outputs[1], np.float64), np.asarray(outputs[2], np.float64))
     if fit0 is None:
@@ -340,6 +349,58 @@ def ml_decode(outputs: FloatArray) -> MlDecode | None:
     s2 = zs[:, 22 * _CELLS : 40 * _CELLS] @ _PAIR_SPAN.T
     fixed = zs @ _FIXED
     total = (fixed + s1.max(axis=1) + s2.max(axis=1)) / (np.abs(gs) * _CELLS)
+    return _MlScores(gs, zsum, cover, s1, s2, fixed, np.asarray(total, np.float64), strength)
+
+
+def _pair_uid(a: int, b: int) -> int:
+    return (a // 10) * 1000 + (a % 10) * 100 + (b // 10) * 10 + (b % 10)
+
+
+def ml_candidates(
+    outputs: Float32Array | FloatArray, *, hypotheses: int = 3, per_pair: int = 3
+) -> list[str]:
+    """The UIDs the maximum likelihood of :func:`ml_decode` ranks highest, best first: on each
+    of its ``hypotheses`` best alignments, every combination of the ``per_pair`` best
+    templates of the two digit pairs (at most ``hypotheses x per_pair^2`` UIDs). For a
+    verifier that decides among them (``app.positioning.decoding.verified``); empty where
+    :func:`ml_decode` finds no alignment or no whole frame."""
+    sc = _ml_scores(np.asarray(outputs, dtype=np.float64))
+    if sc is None:
+        return []
+    scored: list[tuple[float, int]] = []
+    for h in np.argsort(-sc.total)[: max(hypotheses, 1)]:
+        if sc.cover[h, 4 * _CELLS : 40 * _CELLS].min() < 1:
+            continue
+        top_a = np.argsort(-sc.s1[h])[:per_pair]
+        top_b = np.argsort(-sc.s2[h])[:per_pair]
+        norm = float(np.abs(sc.gs[h])) * _CELLS
+        for a in top_a:
+            for b in top_b:
+                total = float(sc.fixed[h] + sc.s1[h, a] + sc.s2[h, b]) / norm
+                scored.append((total, _pair_uid(int(a), int(b))))
+    out: list[str] = []
+    for _, uid in sorted(scored, key=lambda t: -t[0]):
+        u = f"{uid:04d}"
+        if u not in out:
+            out.append(u)
+    return out
+
+
+def ml_decode(outputs: FloatArray) -> MlDecode | None:
+    """Maximum likelihood over all 10,000 UIDs on the ON logits, aligned by the phase head.
+
+    Hypotheses: the phase fit's (f0, g) shifted by -1.5..1.5 tau and scaled by +-2 %. For each,
+    the clipped ON logits are gathered on a quarter-tau frame grid and summed over every visible
+    period; the frame's log-likelihood is then the fixed part (start, stop, quiet) plus the
+    best of the 100 templates of each digit pair (pairs are 18 tau each whatever the digits,
+    so they separate). Exact for the 10,000 UIDs, ~1 ms.
+    """
+    sc = _ml_scores(outputs)
+    if sc is None:
+        return None
+    gs, zsum, cover, s1, s2, total, strength = (
+        sc.gs, sc.zsum, sc.cover, sc.s1, sc.s2, sc.total, sc.strength
+    )  # fmt: skip
     best = int(np.argmax(total))
     # every cell of the pairs must have been seen (a whole frame in view)
     if cover[best, 4 * _CELLS : 40 * _CELLS].min() < 1:
@@ -358,7 +419,7 @@ def ml_decode(outputs: FloatArray) -> MlDecode | None:
     span[22 * _CELLS : 40 * _CELLS] = _PAIR_SPAN[b]
     mass = float(np.abs(zsum[best]).sum())
     fit = float((zsum[best] * span).sum() / mass) if mass > 0 else -1.0
-    uid = (a // 10) * 1000 + (a % 10) * 100 + (b // 10) * 10 + (b % 10)
+    uid = _pair_uid(a, b)
     return MlDecode(uid, bool(gs[best] < 0), tau_s, margin, fit, strength)
 
 
@@ -546,6 +607,20 @@ class CnnDecoder:
             assert prof is not None
             out[i] = self._result(raw[k], prof.values.size, context)
         return out
+
+    def propose(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext, *, top: int = 0
+    ) -> tuple[LampDecode | None, list[str]]:
+        """:meth:`decode` and, from the same network pass, the ``top`` UIDs the maximum
+        likelihood ranks highest (:func:`ml_candidates`; none when ``top`` is 0), for a
+        verifier to choose among."""
+        prof = lamp_profile(image, region, chord_fraction=self.chord_fraction, margin=self.margin)
+        if prof is None:
+            return None, []
+        raw = self.infer(network_input(prof, norm=self._norm)[None])[0]
+        res = self._result(raw, prof.values.size, context)
+        cands = ml_candidates(raw)[:top] if top > 0 else []
+        return res, cands
 
     def _result(self, raw: Float32Array, n_lines: int, context: DecodeContext) -> LampDecode | None:
         res = decode_outputs(raw, n_lines)

@@ -94,8 +94,9 @@ def image_decoders(*, registry: bool, thorough: bool = False) -> list[Decoder]:
     """The default chain of :func:`decode_image`, in the order tried: classical ITF, then with
     a registry the registry-constrained decoder (stronger under blur and ~1 ms), then the CNN
     (if installed; blind, or a UID of the registry) with every proposal confirmed by the
-    matched filter (:mod:`app.positioning.decoding.verified`: the shipped network, then the
-    heavy-blur one; 2-15 ms a lamp, reached only when the decoders before it fail), then FDMA.
+    matched filter (:mod:`app.positioning.decoding.verified`: the domain-trained network, the
+    shipped one, then the heavy-blur one, each with its maximum likelihood's best candidates;
+    2-30 ms a lamp, reached only when the decoders before it fail), then FDMA.
     The CNN never decides alone: at its own threshold it still misreads about 1 heavy-blur
     crop in 50. With ``thorough`` and no registry, the blind matched filter over all 10,000
     UIDs (``RegistryDecoder(blind_all=True)``, ~200 ms a lamp: for offline tools, not for the

@@ -26,6 +26,10 @@ from app.positioning.decoding.roi import LampRegion
 #: The heavy-blur fine-tune of the shipped network (``training/README.md``): a better proposer
 #: under heavy blur, slightly worse on light blur, so it is tried after the shipped one.
 HEAVY_MODEL_PATH = MODELS_DIR / "itf_cnn_heavy.onnx"
+#: The shipped network fine-tuned on issue 19's imaging domain (``training/README.md``; offset-
+#: and gain-invariant input, ``input_norm`` ``p1p99``): tried first. On the renderer's old
+#: defaults it is a crop or two worse than the shipped one in 120, which therefore comes next.
+DOMAIN_MODEL_PATH = MODELS_DIR / "itf_cnn_domain.onnx"
 
 
 def _proposer() -> CnnDecoder:
@@ -53,26 +57,64 @@ class VerifiedCnnDecoder:
     cost: float = 2.5
     proposer: CnnDecoder = field(default_factory=_proposer)
     verifier: RegistryDecoder = field(default_factory=_verifier)
+    #: When the proposal is not confirmed, the maximum likelihood's ``candidates`` best UIDs
+    #: (:func:`app.positioning.decoding.cnn.ml_candidates`) go to the matched filter as a
+    #: registry of that many, which answers one of them only if it also passes the open-set
+    #: check against every other UID (0: the proposal alone).
+    candidates: int = 0
 
     def decode(
         self, image: ImageArray, region: LampRegion, context: DecodeContext
     ) -> LampDecode | None:
-        proposal = self.proposer.decode(image, region, context)
-        if proposal is None or proposal.uid is None:
+        if self.candidates > 0:
+            proposal, cands = self.proposer.propose(image, region, context, top=self.candidates)
+        else:
+            proposal, cands = self.proposer.decode(image, region, context), []
+        tried: frozenset[str] = frozenset()
+        if proposal is not None and proposal.uid is not None:
+            tried = frozenset({proposal.uid})
+            check = self.verifier.decode(image, region, replace(context, uids=tried))
+            if check is not None and check.uid == proposal.uid and check.confidence > 0.0:
+                return replace(proposal, decoder=self.name, confidence=check.confidence)
+        pool = frozenset(cands)
+        if context.uids is not None:
+            pool &= context.uids
+        if not pool or pool <= tried:
             return None
-        check = self.verifier.decode(
-            image, region, replace(context, uids=frozenset({proposal.uid}))
-        )
-        if check is None or check.uid != proposal.uid or check.confidence <= 0.0:
+        check = self.verifier.decode(image, region, replace(context, uids=pool))
+        if check is None or check.uid not in pool or check.confidence <= 0.0 or check.ambiguous:
             return None
-        return replace(proposal, decoder=self.name, confidence=check.confidence)
+        return replace(check, decoder=self.name)
+
+
+#: The maximum likelihood's candidates of the chain's verified decoders (3 alignments x 3 x 3
+#: pair templates), tried as a registry of that many when the proposal is not confirmed. On
+#: ``bench.domain``'s goal cells (seed 0, 12 crops each; the domain-trained network then the
+#: heavy one) they raised blind success from 92 / 75 / 25 / 50 / 58 / 58 % to 100 / 92 / 58 /
+#: 83 / 75 / 67 % (diagonal 15 / 50 / 100 px, perpendicular 50 px, defocus 16 px, JPEG 60 +
+#: blur) with no wrong UID; over 320 fresh crops of the blurred cells and 150 negatives (FDMA,
+#: steady lamps, noise) no wrong UID either. Cost: ~10 ms more where the proposal alone fails.
+CHAIN_CANDIDATES = 27
 
 
 def verified_decoders() -> list[VerifiedCnnDecoder]:
-    """The verified decoders of the blind chain, in order: the shipped network's proposals,
-    then the heavy-blur network's (if installed)."""
-    out = [VerifiedCnnDecoder()]
+    """The verified decoders of the blind chain, in order: the domain-trained network's
+    proposals (if installed), the shipped network's, then the heavy-blur network's (if
+    installed); each with :data:`CHAIN_CANDIDATES`."""
+    out: list[VerifiedCnnDecoder] = []
+    if CnnDecoder.available(Path(DOMAIN_MODEL_PATH)):
+        domain = CnnDecoder(model_path=DOMAIN_MODEL_PATH, min_confidence=0.0)
+        out.append(
+            VerifiedCnnDecoder(
+                name="cnn-domain+mf", cost=2.4, proposer=domain, candidates=CHAIN_CANDIDATES
+            )
+        )
+    out.append(VerifiedCnnDecoder(candidates=CHAIN_CANDIDATES))
     if CnnDecoder.available(Path(HEAVY_MODEL_PATH)):
         heavy = CnnDecoder(model_path=HEAVY_MODEL_PATH, min_confidence=0.0)
-        out.append(VerifiedCnnDecoder(name="cnn-heavy+mf", cost=2.6, proposer=heavy))
+        out.append(
+            VerifiedCnnDecoder(
+                name="cnn-heavy+mf", cost=2.6, proposer=heavy, candidates=CHAIN_CANDIDATES
+            )
+        )
     return out
