@@ -99,8 +99,11 @@ CHAIN_CANDIDATES = 27
 
 def verified_decoders() -> list[VerifiedCnnDecoder]:
     """The verified decoders of the blind chain, in order: the domain-trained network's
-    proposals (if installed), the shipped network's, then the heavy-blur network's (if
-    installed); each with :data:`CHAIN_CANDIDATES`."""
+    proposals (if installed) with :data:`CHAIN_CANDIDATES`, the shipped network's, then the
+    heavy-blur network's (if installed). Only the first network hands over candidates: the
+    older two's seldom hold the true UID on the domain (5 of 53 failures) and cost 10-20 ms
+    each where every decoder fails (``bench.domain``: perpendicular 100 px 144 -> 92 ms,
+    3 rows per tau at 50 px 424 -> 226 ms a crop, the same reads)."""
     out: list[VerifiedCnnDecoder] = []
     if CnnDecoder.available(Path(DOMAIN_MODEL_PATH)):
         domain = CnnDecoder(model_path=DOMAIN_MODEL_PATH, min_confidence=0.0)
@@ -109,12 +112,8 @@ def verified_decoders() -> list[VerifiedCnnDecoder]:
                 name="cnn-domain+mf", cost=2.4, proposer=domain, candidates=CHAIN_CANDIDATES
             )
         )
-    out.append(VerifiedCnnDecoder(candidates=CHAIN_CANDIDATES))
+    out.append(VerifiedCnnDecoder(candidates=0 if out else CHAIN_CANDIDATES))
     if CnnDecoder.available(Path(HEAVY_MODEL_PATH)):
         heavy = CnnDecoder(model_path=HEAVY_MODEL_PATH, min_confidence=0.0)
-        out.append(
-            VerifiedCnnDecoder(
-                name="cnn-heavy+mf", cost=2.6, proposer=heavy, candidates=CHAIN_CANDIDATES
-            )
-        )
+        out.append(VerifiedCnnDecoder(name="cnn-heavy+mf", cost=2.6, proposer=heavy))
     return out
