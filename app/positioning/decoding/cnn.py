@@ -9,8 +9,9 @@ adding a lamp needs no retraining:
    the mean over the central ``chord_fraction`` of the disc's chord on each sensor line
    (vectorised, through row prefix sums; the fitted ellipse, or the bbox when the fit failed).
 2. :func:`network_input`: the profile resampled to :data:`PROFILE_LENGTH` samples spanning the
-   lamp, scaled by its 99th percentile; a second channel holds the position across the disc
-   (-1 .. 1) so the net knows where the disc's edges dim the signal.
+   lamp, scaled by its 99th percentile (its 1st percentile subtracted first for models whose
+   metadata says ``"input_norm": "p1p99"``); a second channel holds the position across the
+   disc (-1 .. 1) so the net knows where the disc's edges dim the signal.
 3. The network (shipped as ONNX, run through OpenCV's DNN module; no torch at run time) is a
    fully convolutional 1-D U-Net: one logit per sample, "is the LED ON at this line's exposure
    time". It is translation-equivariant, so the code's arbitrary phase needs nothing special;
@@ -161,16 +162,33 @@ def lamp_profile(
     return LampProfile(np.asarray(values, np.float64), l0, float(ell[1]), ext)
 
 
-def network_input(profile: LampProfile, length: int = PROFILE_LENGTH) -> Float32Array:
+#: Input normalisations of :func:`network_input` (a model's metadata ``input_norm``; absent:
+#: ``p99``, the models trained before issue 19's domain). ``p99``: the profile divided by its
+#: 99th percentile (gain-invariant); ``p1p99``: its 1st percentile subtracted first, then
+#: divided by the 1st-99th percentile span (invariant to an offset too: ambient light, the
+#: lamp's OFF level, a video-range black level).
+INPUT_NORMS = ("p99", "p1p99")
+
+
+def network_input(
+    profile: LampProfile, length: int = PROFILE_LENGTH, norm: str = "p99"
+) -> Float32Array:
     """Network input (IN_CHANNELS, length) of a profile: the linear profile resampled to
-    ``length`` samples from its first line to its last, divided by its 99th percentile; and
-    the position of every sample across the disc, (line - centre) / half_extent."""
+    ``length`` samples from its first line to its last, normalised by ``norm`` (see
+    :data:`INPUT_NORMS`); and the position of every sample across the disc,
+    (line - centre) / half_extent."""
+    if norm not in INPUT_NORMS:
+        raise ValueError(f"norm must be one of {INPUT_NORMS}, not {norm!r}")
     v = profile.values
     n = v.size
     pos = np.linspace(0.0, n - 1.0, length)
     x = np.interp(pos, np.arange(n, dtype=np.float64), v)
-    scale = float(np.percentile(v, 99.0))
-    x = x / max(scale, 1e-4)
+    if norm == "p1p99":
+        lo, hi = (float(q) for q in np.percentile(v, [1.0, 99.0]))
+        x = (x - lo) / max(hi - lo, 1e-4)
+    else:
+        scale = float(np.percentile(v, 99.0))
+        x = x / max(scale, 1e-4)
     t = (profile.first_line + pos - profile.center_line) / max(profile.half_extent, 1.0)
     return np.stack([np.clip(x, 0.0, 4.0), t]).astype(np.float32)
 
@@ -284,15 +302,24 @@ class MlDecode:
     strength: float
 
 
-def ml_decode(outputs: FloatArray) -> MlDecode | None:
-    """Maximum likelihood over all 10,000 UIDs on the ON logits, aligned by the phase head.
+@dataclass(frozen=True)
+class _MlScores:
+    """The scores of :func:`ml_decode`'s hypotheses (H of them): ``gs`` the phase slopes (H,),
+    ``zsum`` the folded logits (H, 220), ``cover`` periods seen per cell (H, 220), ``s1`` /
+    ``s2`` the 100 templates of each digit pair (H, 100), ``fixed`` the fixed part (H,),
+    ``total`` the best frame's log-likelihood (H,)."""
 
-    Hypotheses: the phase fit's (f0, g) shifted by -1.5..1.5 tau and scaled by +-2 %. For each,
-    the clipped ON logits are gathered on a quarter-tau frame grid and summed over every visible
-    period; the frame's log-likelihood is then the fixed part (start, stop, quiet) plus the
-    best of the 100 templates of each digit pair (pairs are 18 tau each whatever the digits,
-    so they separate). Exact for the 10,000 UIDs, ~1 ms.
-    """
+    gs: FloatArray
+    zsum: FloatArray
+    cover: FloatArray
+    s1: Float32Array
+    s2: Float32Array
+    fixed: Float32Array
+    total: FloatArray
+    strength: float
+
+
+def _ml_scores(outputs: FloatArray) -> _MlScores | None:
     z = np.clip(np.asarray(outputs[0], dtype=np.float64), -_LOGIT_CLIP, _LOGIT_CLIP)
     fit0 = _phase_fit(np.asarray(outputs[1], np.float64), np.asarray(outputs[2], np.float64))
     if fit0 is None:
@@ -322,6 +349,58 @@ def ml_decode(outputs: FloatArray) -> MlDecode | None:
     s2 = zs[:, 22 * _CELLS : 40 * _CELLS] @ _PAIR_SPAN.T
     fixed = zs @ _FIXED
     total = (fixed + s1.max(axis=1) + s2.max(axis=1)) / (np.abs(gs) * _CELLS)
+    return _MlScores(gs, zsum, cover, s1, s2, fixed, np.asarray(total, np.float64), strength)
+
+
+def _pair_uid(a: int, b: int) -> int:
+    return (a // 10) * 1000 + (a % 10) * 100 + (b // 10) * 10 + (b % 10)
+
+
+def ml_candidates(
+    outputs: Float32Array | FloatArray, *, hypotheses: int = 3, per_pair: int = 3
+) -> list[str]:
+    """The UIDs the maximum likelihood of :func:`ml_decode` ranks highest, best first: on each
+    of its ``hypotheses`` best alignments, every combination of the ``per_pair`` best
+    templates of the two digit pairs (at most ``hypotheses x per_pair^2`` UIDs). For a
+    verifier that decides among them (``app.positioning.decoding.verified``); empty where
+    :func:`ml_decode` finds no alignment or no whole frame."""
+    sc = _ml_scores(np.asarray(outputs, dtype=np.float64))
+    if sc is None:
+        return []
+    scored: list[tuple[float, int]] = []
+    for h in np.argsort(-sc.total)[: max(hypotheses, 1)]:
+        if sc.cover[h, 4 * _CELLS : 40 * _CELLS].min() < 1:
+            continue
+        top_a = np.argsort(-sc.s1[h])[:per_pair]
+        top_b = np.argsort(-sc.s2[h])[:per_pair]
+        norm = float(np.abs(sc.gs[h])) * _CELLS
+        for a in top_a:
+            for b in top_b:
+                total = float(sc.fixed[h] + sc.s1[h, a] + sc.s2[h, b]) / norm
+                scored.append((total, _pair_uid(int(a), int(b))))
+    out: list[str] = []
+    for _, uid in sorted(scored, key=lambda t: -t[0]):
+        u = f"{uid:04d}"
+        if u not in out:
+            out.append(u)
+    return out
+
+
+def ml_decode(outputs: FloatArray) -> MlDecode | None:
+    """Maximum likelihood over all 10,000 UIDs on the ON logits, aligned by the phase head.
+
+    Hypotheses: the phase fit's (f0, g) shifted by -1.5..1.5 tau and scaled by +-2 %. For each,
+    the clipped ON logits are gathered on a quarter-tau frame grid and summed over every visible
+    period; the frame's log-likelihood is then the fixed part (start, stop, quiet) plus the
+    best of the 100 templates of each digit pair (pairs are 18 tau each whatever the digits,
+    so they separate). Exact for the 10,000 UIDs, ~1 ms.
+    """
+    sc = _ml_scores(outputs)
+    if sc is None:
+        return None
+    gs, zsum, cover, s1, s2, total, strength = (
+        sc.gs, sc.zsum, sc.cover, sc.s1, sc.s2, sc.total, sc.strength
+    )  # fmt: skip
     best = int(np.argmax(total))
     # every cell of the pairs must have been seen (a whole frame in view)
     if cover[best, 4 * _CELLS : 40 * _CELLS].min() < 1:
@@ -340,7 +419,7 @@ def ml_decode(outputs: FloatArray) -> MlDecode | None:
     span[22 * _CELLS : 40 * _CELLS] = _PAIR_SPAN[b]
     mass = float(np.abs(zsum[best]).sum())
     fit = float((zsum[best] * span).sum() / mass) if mass > 0 else -1.0
-    uid = (a // 10) * 1000 + (a % 10) * 100 + (b // 10) * 10 + (b % 10)
+    uid = _pair_uid(a, b)
     return MlDecode(uid, bool(gs[best] < 0), tau_s, margin, fit, strength)
 
 
@@ -461,10 +540,13 @@ class CnnDecoder:
     margin: float = 0.95
     min_confidence: float | None = None
     _threshold: float = field(default=0.0, init=False, repr=False)
+    _norm: str = field(default="p99", init=False, repr=False)
 
     def __post_init__(self) -> None:
+        meta = load_metadata(Path(self.model_path).with_suffix(".json"))
+        norm = meta.get("input_norm", "p99")
+        self._norm = norm if norm in INPUT_NORMS else "p99"
         if self.min_confidence is None:
-            meta = load_metadata(Path(self.model_path).with_suffix(".json"))
             thr = meta.get("confidence_threshold", 0.0)
             self._threshold = float(thr) if isinstance(thr, int | float) else 0.0
         else:
@@ -474,6 +556,11 @@ class CnnDecoder:
     def threshold(self) -> float:
         """The confidence below which a decode is dropped."""
         return self._threshold
+
+    @property
+    def input_norm(self) -> str:
+        """The model's input normalisation (:data:`INPUT_NORMS`, from its metadata)."""
+        return self._norm
 
     @classmethod
     def available(cls, model_path: Path = MODEL_PATH) -> bool:
@@ -511,13 +598,29 @@ class CnnDecoder:
         out: list[LampDecode | None] = [None] * len(regions)
         if not idx:
             return out
-        batch = np.stack([network_input(profiles[i]) for i in idx])  # type: ignore[arg-type]
+        batch = np.stack(
+            [network_input(profiles[i], norm=self._norm) for i in idx]  # type: ignore[arg-type]
+        )
         raw = self.infer(batch)
         for k, i in enumerate(idx):
             prof = profiles[i]
             assert prof is not None
             out[i] = self._result(raw[k], prof.values.size, context)
         return out
+
+    def propose(
+        self, image: ImageArray, region: LampRegion, context: DecodeContext, *, top: int = 0
+    ) -> tuple[LampDecode | None, list[str]]:
+        """:meth:`decode` and, from the same network pass, the ``top`` UIDs the maximum
+        likelihood ranks highest (:func:`ml_candidates`; none when ``top`` is 0), for a
+        verifier to choose among."""
+        prof = lamp_profile(image, region, chord_fraction=self.chord_fraction, margin=self.margin)
+        if prof is None:
+            return None, []
+        raw = self.infer(network_input(prof, norm=self._norm)[None])[0]
+        res = self._result(raw, prof.values.size, context)
+        cands = ml_candidates(raw)[:top] if top > 0 else []
+        return res, cands
 
     def _result(self, raw: Float32Array, n_lines: int, context: DecodeContext) -> LampDecode | None:
         res = decode_outputs(raw, n_lines)
