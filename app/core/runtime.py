@@ -19,4 +19,3 @@ def tune_gc(threshold: tuple[int, int, int] | None) -> None:
     gc.freeze()
     if threshold is not None:
         gc.set_threshold(*threshold)
-
