@@ -236,6 +236,19 @@ def _x(agent_index: int, t: float) -> float:
     return 2.0 + 1.5 * math.sin(2 * math.pi * (t / 4.0 + agent_index / 7.0))
 
 
+def _location(index: int, agent: int, now: float, stamp: str) -> dict[str, Any]:
+    """The UWB location of agent ``agent`` (the ``index``-th) at ``now``."""
+    return {
+        "position": {"type": "Point", "coordinates": [_x(index, now), 1.0]},
+        "source": model.zone_id("0"),
+        "provider_type": "uwb",
+        "provider_id": f"uwb-{agent}",
+        "accuracy": 0.3,
+        "timestamp_generated": stamp,
+        "trackables": [model.trackable_id(agent)],
+    }
+
+
 async def _warm_up(http: httpx.AsyncClient, agents: list[int]) -> float:
     """One location of every provider before anything is measured (ms it took), as
     ``bench.load`` warms its fleet: a provider's first location binds it to its trackable
@@ -244,18 +257,7 @@ async def _warm_up(http: httpx.AsyncClient, agents: list[int]) -> float:
     steady state, and it is reported apart."""
     now = time.time()
     stamp = datetime.fromtimestamp(now, UTC).isoformat()
-    body = [
-        {
-            "position": {"type": "Point", "coordinates": [_x(i, now), 1.0]},
-            "source": model.zone_id("0"),
-            "provider_type": "uwb",
-            "provider_id": f"uwb-{agent}",
-            "accuracy": 0.3,
-            "timestamp_generated": stamp,
-            "trackables": [model.trackable_id(agent)],
-        }
-        for i, agent in enumerate(agents)
-    ]
+    body = [_location(i, agent, now, stamp) for i, agent in enumerate(agents)]
     t0 = time.perf_counter()
     (await http.put("/omlox/v2/providers/locations", json=body)).raise_for_status()
     took = (time.perf_counter() - t0) * 1e3
@@ -287,17 +289,7 @@ async def _sender(
         for _ in range(math.floor((k + 1) * share) - math.floor(k * share)):
             index, agent = agents[cursor % len(agents)]
             cursor += 1
-            body.append(
-                {
-                    "position": {"type": "Point", "coordinates": [_x(index, now), 1.0]},
-                    "source": model.zone_id("0"),
-                    "provider_type": "uwb",
-                    "provider_id": f"uwb-{agent}",
-                    "accuracy": 0.3,
-                    "timestamp_generated": stamp,
-                    "trackables": [model.trackable_id(agent)],
-                }
-            )
+            body.append(_location(index, agent, now, stamp))
         t0 = time.perf_counter()
         r = await http.put("/omlox/v2/providers/locations", json=body)
         put_ms.append((time.perf_counter() - t0) * 1e3)
