@@ -238,8 +238,9 @@ class SocketGuard:
         assert self._wake is not None
         wake = self._wake
         while any(s.token is not None for s in self._sockets):
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(wake.wait(), self._period_s)
+            with contextlib.suppress(TimeoutError):  # (not wait_for: see HubReader.get)
+                async with asyncio.timeout(self._period_s):
+                    await wake.wait()
             wake.clear()
             try:
                 await self.recheck()

@@ -231,8 +231,9 @@ class MqttBridge:
                     await asyncio.sleep(delay)
                     delay = min(2.0, delay * 2)
                     continue
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._closed.wait(), 0.5)
+            with contextlib.suppress(TimeoutError):  # (not wait_for: see HubReader.get)
+                async with asyncio.timeout(0.5):
+                    await self._closed.wait()
             if self._sock is not None:
                 self.client.loop_misc()
                 if self.connected.is_set():

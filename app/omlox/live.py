@@ -96,8 +96,12 @@ class HubReader:
             self.hub.unsubscribe(sub)
             self._sub = sub = self.hub.subscribe(lambda: [], internal=True)[0]
         if sub.queue.empty():
+            # asyncio.timeout, not wait_for: 3.11's wait_for can swallow the cancellation that
+            # stops the reader's task when a message arrives at the same moment, and the
+            # task's loop then never ends (a shutdown that waited for it hung)
             try:
-                first = await asyncio.wait_for(sub.queue.get(), timeout)
+                async with asyncio.timeout(timeout):
+                    first = await sub.queue.get()
             except TimeoutError:
                 return []
             texts = [first]
