@@ -165,17 +165,27 @@ def build_cells(quick: bool) -> list[Cell]:
 @dataclass
 class Tally:
     ok: int = 0
-    wrong: int = 0
+    wrong: int = 0  # crops with a wrong firm UID
+    tentative_wrong: int = 0  # crops whose only wrong UIDs were tentative (left to the pose)
     n: int = 0
     ms: list[float] = field(default_factory=list)  # CPU ms of each call
     wall_ms: list[float] = field(default_factory=list)
 
     def add(
-        self, uids: Sequence[str], truth: str, ms: float | None = None, wall: float | None = None
+        self,
+        uids: Sequence[str],
+        truth: str,
+        ms: float | None = None,
+        wall: float | None = None,
+        tentative: Sequence[str] = (),
     ) -> None:
+        """One crop: the UIDs it gave (``tentative``: those of them answered ambiguous, a
+        partial view only the registry decides, left to the pose to confirm)."""
         self.n += 1
         self.ok += truth in uids
-        self.wrong += any(u != truth for u in uids)
+        firm_wrong = any(u != truth and u not in tentative for u in uids)
+        self.wrong += firm_wrong
+        self.tentative_wrong += not firm_wrong and any(u != truth for u in tentative)
         if ms is not None:
             self.ms.append(ms)
         if wall is not None:
@@ -188,6 +198,10 @@ class Tally:
     @property
     def wrong_pct(self) -> float:
         return 100.0 * self.wrong / self.n if self.n else float("nan")
+
+    @property
+    def tentative_wrong_pct(self) -> float:
+        return 100.0 * self.tentative_wrong / self.n if self.n else float("nan")
 
     @property
     def median_ms(self) -> float:
@@ -234,6 +248,10 @@ def _uids(res: FrameDecode) -> list[str]:
     return [d.uid for d in res.lamps if d.uid is not None]
 
 
+def _tentative(res: FrameDecode) -> list[str]:
+    return [d.uid for d in res.lamps if d.uid is not None and d.ambiguous]
+
+
 def run_cell(
     cell: Cell,
     index: int,
@@ -256,13 +274,15 @@ def run_cell(
         got: dict[str, list[str]] = {}
         blind, cpu = timed_decode(img, **kw)
         got["blind"] = _uids(blind)
-        result.tallies["blind"].add(got["blind"], uid, cpu, blind.elapsed_ms)
+        result.tallies["blind"].add(got["blind"], uid, cpu, blind.elapsed_ms, _tentative(blind))
         reg, cpu = timed_decode(img, registry=reg_lamps, **kw)
         got["registry"] = _uids(reg)
-        result.tallies["registry"].add(got["registry"], uid, cpu, reg.elapsed_ms)
+        result.tallies["registry"].add(got["registry"], uid, cpu, reg.elapsed_ms, _tentative(reg))
         missing = [r for r in reg_lamps if r.uid != uid]
         opened, cpu = timed_decode(img, registry=missing, **kw)
-        result.tallies["open set"].add(_uids(opened), uid, cpu, opened.elapsed_ms)
+        result.tallies["open set"].add(
+            _uids(opened), uid, cpu, opened.elapsed_ms, _tentative(opened)
+        )
         for name, peer in peers.items():
             t, c = time.perf_counter(), time.process_time()
             texts = peer(peer_input(img, render.draw.rotate90, binarise=name == "zbar"))
@@ -484,7 +504,9 @@ def report(
     emit("")
     emit(
         "Every crop's camera drawn from `app.positioning.synth.domain`; success % (wrong-UID %) "
-        "per cell; `open set` = wrong-UID % with the true UID left out of the registry; ms = "
+        "per cell (firm wrong UIDs; a tentative identity, a partial view answered ambiguous for "
+        "the pose to confirm, is not counted wrong); `open set` = firm wrong-UID % with the true "
+        "UID left out of the registry, tentative wrong ones in brackets; ms = "
         "median CPU ms of `decode_image` (ROI + decode) per crop."
     )
     groups: dict[str, list[CellResult]] = {}
@@ -494,7 +516,7 @@ def report(
         emit("")
         emit(f"## {group}")
         emit(
-            "| cell | n | periods | " + " | ".join(names) + " | open set wrong % "
+            "| cell | n | periods | " + " | ".join(names) + " | open set wrong % (tentative) "
             "| blind CPU ms | registry CPU ms | goal blind / registry | |"
         )
         emit("|---|---|---|" + "---|" * len(names) + "---|---|---|---|---|")
@@ -508,7 +530,8 @@ def report(
             emit(
                 f"| {r.cell.name} | {t['blind'].n} | {np.mean(r.periods):.2f} | "
                 + " | ".join(_pct(t[m]) for m in names)
-                + f" | {t['open set'].wrong_pct:.1f} | {t['blind'].median_ms:.1f} | "
+                + f" | {t['open set'].wrong_pct:.1f} ({t['open set'].tentative_wrong_pct:.1f})"
+                f" | {t['blind'].median_ms:.1f} | "
                 f"{t['registry'].median_ms:.1f} | {goal} | {verdict} |"
             )
 
@@ -540,11 +563,13 @@ def _report_cells(
     for name in (*DECODERS, "open set"):
         worst = max(results, key=lambda r: r.tallies[name].wrong_pct)
         tot_w = sum(r.tallies[name].wrong for r in results)
+        tot_t = sum(r.tallies[name].tentative_wrong for r in results)
         tot_n = sum(r.tallies[name].n for r in results)
         w_pct = worst.tallies[name].wrong_pct
         emit(
             f"| most wrong UIDs, {name} | {worst.cell.name} | {w_pct:.2f} % "
-            f"(all cells {tot_w}/{tot_n}) | < 0.1 % |"
+            f"(all cells {tot_w}/{tot_n}; tentative wrong, left to the pose: {tot_t}) "
+            "| < 0.1 % |"
         )
     for name in (*DECODERS, *peers):
         worst = max(results, key=lambda r: r.tallies[name].median_ms)

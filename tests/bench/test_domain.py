@@ -38,3 +38,15 @@ def test_a_tiny_run_writes_the_table_and_plots(tmp_path: Path) -> None:
     assert "## Worst cells" in text and "lowest success, blind" in text
     assert "## Full frames (1 frames" in text
     assert (tmp_path / "domain_rows_clear.png").stat().st_size > 1000
+
+
+def test_tentative_identities_are_counted_apart_from_wrong_uids() -> None:
+    """A wrong UID answered tentatively (left to the pose) is not a wrong UID; a firm one is,
+    whatever else the crop gave."""
+    t = Tally()
+    t.add(["0001"], "0001")  # right
+    t.add(["0002"], "0001", tentative=["0002"])  # a tentative lookalike
+    t.add(["0003", "0002"], "0001", tentative=["0002"])  # a firm wrong one beside it
+    t.add(["0001", "0004"], "0001", tentative=["0004"])
+    assert (t.n, t.ok, t.wrong, t.tentative_wrong) == (4, 2, 1, 2)
+    assert t.wrong_pct == 25.0 and t.tentative_wrong_pct == 50.0
